@@ -31,7 +31,10 @@ class MLP(nn.Module):
 def export_layers(mlp: MLP) -> list[tuple[np.ndarray, np.ndarray]]:
     """The MLP's ``(W, b)`` pairs as float64 numpy arrays, ``W`` of shape ``(out, in)``."""
     return [
-        (layer.weight.detach().cpu().double().numpy().copy(), layer.bias.detach().cpu().double().numpy().copy())
+        (
+            layer.weight.detach().cpu().double().numpy().copy(),
+            layer.bias.detach().cpu().double().numpy().copy(),
+        )
         for layer in mlp.layers
     ]
 

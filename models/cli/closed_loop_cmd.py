@@ -1,9 +1,206 @@
-"""Top-level `python -m models` commands for closed_loop."""
+"""``python -m models closed-loop``: the paper's closed-loop report (Table IV and Fig. 8 analogues)."""
 
 from __future__ import annotations
 
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
 import typer
+
+from models.cli.common import check_seed, fail, print_json, writable_dir
+
+SCENARIO_CHOICES = ("1", "2", "3", "4")
+
+
+def _parse_scenarios(value: str) -> list[str]:
+    if value == "all":
+        return list(SCENARIO_CHOICES)
+    names = [v.strip() for v in value.split(",") if v.strip()]
+    bad = [n for n in names if n not in SCENARIO_CHOICES]
+    if not names or bad:
+        fail(
+            f"--scenario must be 'all' or one of {', '.join(SCENARIO_CHOICES)} (comma-separated), got {value!r}"
+        )
+    return list(dict.fromkeys(names))
+
+
+def _parse_controllers(value: str) -> list[str]:
+    from models.simulation.report import CONTROLLER_KINDS
+
+    kinds = [v.strip().lower() for v in value.split(",") if v.strip()]
+    bad = [k for k in kinds if k not in CONTROLLER_KINDS]
+    if not kinds or bad:
+        fail(f"--controllers takes a comma-separated subset of {', '.join(CONTROLLER_KINDS)}, got {value!r}")
+    # Table order: Q-MPC, sQ-MPC, sRBF-MPC.
+    return [k for k in CONTROLLER_KINDS if k in kinds]
+
+
+def closed_loop(
+    scenario: Annotated[str, typer.Option("--scenario", help="all, or 1/2/3/4 (comma-separated)")] = "all",
+    as_json: Annotated[bool, typer.Option("--json", help="print the metrics as JSON on stdout")] = False,
+    figures: Annotated[
+        Path | None, typer.Option("--figures", help="folder for the Fig. 8 analogue PNG")
+    ] = None,
+    patient: Annotated[str, typer.Option("--patient", help="vpg (BNSSM virtual patients) or cohort")] = "vpg",
+    seed: Annotated[
+        int, typer.Option("--seed", help="run seed (patient draws, sensor noise, fine-tunes)")
+    ] = 0,
+    controllers: Annotated[str, typer.Option("--controllers", help="subset of srbf,sq,q")] = "srbf,sq,q",
+    no_fine_tune: Annotated[bool, typer.Option("--no-fine-tune", help="keep the nominal UVAE-SSM")] = False,
+    duration_min: Annotated[
+        float | None, typer.Option("--duration-min", help="stop each run early (quick checks; default 180)")
+    ] = None,
+    checkpoints: Annotated[
+        Path | None, typer.Option("--checkpoints", help="checkpoint folder (default: the shipped one)")
+    ] = None,
+) -> None:
+    """Run scenarios 1-4 with Q-MPC, sQ-MPC and sRBF-MPC in closed loop (paper section IV, Table IV)."""
+    names = _parse_scenarios(scenario)
+    kinds = _parse_controllers(controllers)
+    check_seed(seed)
+    if patient not in ("vpg", "cohort"):
+        fail(f"--patient must be 'vpg' or 'cohort', got {patient!r}")
+    if duration_min is not None and not (30.0 < duration_min <= 180.0):
+        fail(f"--duration-min must be in (30, 180], got {duration_min}")
+    if figures is not None:
+        writable_dir(figures)
+
+    import torch
+
+    from models import cohort
+    from models.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm
+    from models.simulation.engine import FineTuneSettings
+    from models.simulation.patients import DEFAULT_SENSOR_NOISE_SD_MMHG
+    from models.simulation.report import plot_fig8, rounded, run_metrics, run_scenarios
+
+    torch.set_num_threads(1)
+    try:
+        uvae, uvae_card = load_uvae_ssm(checkpoints)
+        bnssm, bnssm_card = load_bnssm(checkpoints) if patient == "vpg" else (None, None)
+    except CheckpointError as exc:
+        fail(str(exc))
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    console = Console(stderr=True)
+    started = time.perf_counter()
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        transient=as_json,
+    ) as bar:
+        tasks: dict[tuple[str, str], Any] = {}
+
+        def on_step(s: str, c: str, step: int, n: int) -> None:
+            key = (s, c)
+            if key not in tasks:
+                tasks[key] = bar.add_task(f"scenario {s} {c}", total=n)
+            if step % 50 == 0 or step == n:
+                bar.update(tasks[key], completed=step)
+
+        results = run_scenarios(
+            names,
+            kinds,
+            patient_kind=patient,
+            seed=seed,
+            uvae=uvae,
+            bnssm=bnssm,
+            fine_tune=FineTuneSettings(enabled=not no_fine_tune),
+            duration_min=duration_min,
+            progress=on_step,
+        )
+    wall_s = time.perf_counter() - started
+
+    table: dict[str, Any] = {}
+    details: dict[str, Any] = {}
+    for res in results:
+        table[res.scenario] = {name: rounded(run_metrics(run)) for name, run in res.runs.items()}
+        first = next(iter(res.runs.values()))
+        details[res.scenario] = {
+            "patient": first.patient,
+            "fine_tunes": {name: [e.as_dict() for e in run.fine_tunes] for name, run in res.runs.items()},
+            "constraint_unmet_steps": {
+                name: int(
+                    sum(
+                        1 for r in run.control_results if r.constraint_enforced and not r.constraint_satisfied
+                    )
+                )
+                for name, run in res.runs.items()
+            },
+            "wall_s": {name: round(run.wall_s, 2) for name, run in res.runs.items()},
+        }
+    cohort_info = uvae_card.cohort or {"generator_version": cohort.GENERATOR_VERSION}
+    meta: dict[str, Any] = {
+        "patient": patient,
+        "seed": seed,
+        "uvae_ssm": uvae_card.version,
+        "bnssm": bnssm_card.version if bnssm_card is not None else None,
+        "training_cohort": cohort_info,
+        "cohort_generator": cohort.GENERATOR_VERSION if patient == "cohort" else None,
+        "fine_tune": not no_fine_tune,
+        "sensor_noise_sd_mmhg": DEFAULT_SENSOR_NOISE_SD_MMHG if patient == "vpg" else "cohort generator's",
+        "metrics_on": "noiseless patient MAP at t >= 30 min, percent of the 80 mmHg target",
+        "duration_min": duration_min or 180.0,
+        "wall_s": round(wall_s, 1),
+        "scenarios": details,
+    }
+    provenance = (
+        f"patient={patient} seed={seed}; UVAE-SSM {uvae_card.version}"
+        + (f", BNSSM {bnssm_card.version}" if bnssm_card is not None else f", {cohort.GENERATOR_VERSION}")
+        + f"; training cohort {cohort_info}"
+    )
+    if figures is not None:
+        png = plot_fig8(results, figures / f"closed_loop_{patient}_seed{seed}.png", provenance=provenance)
+        meta["figure"] = str(png)
+    if as_json:
+        print_json({**table, "meta": meta})
+        return
+    _print_table(table, meta, provenance)
+
+
+def _print_table(table: dict[str, Any], meta: dict[str, Any], provenance: str) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from models.paper import paper_tables
+
+    paper = paper_tables()["closed_loop"]["results"]
+    out = Table(title=f"Closed loop vs paper Table IV ({provenance})")
+    for col in (
+        "scenario",
+        "controller",
+        "RMSE %",
+        "MAE %",
+        "MDAPE %",
+        "B60 %",
+        "infusion ml",
+        "solve ms",
+        "paper RMSE/B60",
+    ):
+        out.add_column(col)
+    for name, rows in table.items():
+        for controller, m in rows.items():
+            ref = paper.get(name, {}).get(controller, {})
+            out.add_row(
+                name,
+                controller,
+                f"{m['rmse']:.2f}",
+                f"{m['mae']:.2f}",
+                f"{m['mdape']:.2f}",
+                f"{m['b60']:.1f}",
+                f"{m['infusion_ml']:.0f}",
+                f"{m['solve_ms'][0]:.1f} ± {m['solve_ms'][1]:.1f}",
+                f"{ref.get('rmse', float('nan')):.2f} / {ref.get('b60', float('nan')):.1f}",
+            )
+    Console().print(out)
+    Console().print(f"wall time {meta['wall_s']} s")
 
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the top-level app."""
+    app.command("closed-loop")(closed_loop)

@@ -1,7 +1,51 @@
-"""`python -m models lumped ...` commands."""
+"""`python -m models lumped ...`: the lumped hemodynamic baseline on the held-out and evaluation subjects."""
 
 from __future__ import annotations
 
-import typer
+from typing import Annotated
 
-app = typer.Typer(help="lumped commands", no_args_is_help=True)
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from models.cli.common import check_seed, fail, print_json
+from models.cohort import DEFAULT_SEED, make_human_cohort, make_sheep_cohort, report_names
+
+app = typer.Typer(help="Lumped hemodynamic baseline (after Bighamian et al. 2018).", no_args_is_help=True)
+
+
+@app.command("evaluate")
+def evaluate(
+    as_json: Annotated[bool, typer.Option("--json", help="Print the scores as JSON.")] = False,
+    subject: Annotated[
+        str | None, typer.Option("--subject", help="Only this report name, e.g. Subject1 (animal and human).")
+    ] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Cohort seed (non-negative integer).")] = DEFAULT_SEED,
+) -> None:
+    """Fit the lumped model per subject on its own record; score its open-loop prediction (percent of measured MAP).
+
+    Animal: the 2 held-out sheep; human: the 6 evaluation sessions ("Subject1".."Subject6").
+    """
+    from models.lumped import lumped_report
+
+    check_seed(seed)
+    sheep, human = make_sheep_cohort(seed), make_human_cohort(seed)
+    known = sorted(set(report_names(sheep)) | set(report_names(human)))
+    if subject is not None and subject not in known:
+        fail(f"unknown subject {subject!r}; choose one of {', '.join(known)}")
+    report = lumped_report(sheep, human, subject)
+    if as_json:
+        print_json(report)
+        return
+    provenance = report["cohort"]
+    table = Table(
+        title=f"Lumped model prediction, % of measured MAP ({provenance['generator_version']}, seed {seed})"
+    )
+    for column in ("cohort", "subject", "RMSE %", "MAE %", "MDAPE %"):
+        table.add_column(column)
+    for group in ("animal", "human"):
+        for name, scores in report[group].items():
+            table.add_row(
+                group, name, f"{scores['rmse']:.2f}", f"{scores['mae']:.2f}", f"{scores['mdape']:.2f}"
+            )
+    Console(width=120).print(table)

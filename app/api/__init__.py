@@ -1,0 +1,1 @@
+"""HTTP routers and the WebSocket; thin: parse, authenticate, call a service, shape the response."""

@@ -1,0 +1,53 @@
+"""Readings in, recommendations and infusions."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, status
+
+from app.api.deps import ERRORS, CtxDep, IdPath, Limit, Offset, PrincipalDep, SinceSeq
+from app.schemas.jobs import InfusionIn, InfusionOut, InfusionPage
+from app.schemas.readings import IngestOut, ReadingBatch, ReadingPage
+from app.schemas.recommendations import RecommendationOut, RecommendationPage
+from app.services import ingest, records
+
+router = APIRouter(prefix="/v1/sessions/{session_id}", tags=["readings"], responses=ERRORS)
+
+
+def to_inputs(body: ReadingBatch) -> list[ingest.ReadingInput]:
+    return [ingest.ReadingInput(r.seq, r.time, r.map_mmhg, r.delivered_rate_ml_min) for r in body.readings]
+
+
+@router.post("/readings", response_model=IngestOut, summary="Post one reading or a batch")
+def post_readings(session_id: IdPath, body: ReadingBatch, ctx: CtxDep, principal: PrincipalDep) -> Any:
+    return ingest.ingest(ctx, principal, session_id, to_inputs(body))
+
+
+@router.get("/readings", response_model=ReadingPage, summary="Stored readings after since_seq")
+def get_readings(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, since_seq: SinceSeq = -1,
+                 limit: Limit = 500) -> Any:
+    return records.readings_page(ctx, principal, session_id, since_seq, limit)
+
+
+@router.get("/recommendations/latest", response_model=RecommendationOut, summary="The latest recommendation")
+def latest(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
+    return records.latest_recommendation(ctx, principal, session_id)
+
+
+@router.get("/recommendations", response_model=RecommendationPage, summary="Recommendations after since_seq")
+def recommendations(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, since_seq: SinceSeq = -1,
+                    limit: Limit = 200) -> Any:
+    return records.recommendations_page(ctx, principal, session_id, since_seq, limit)
+
+
+@router.post("/infusions", response_model=InfusionOut, status_code=status.HTTP_201_CREATED,
+             summary="Record what was actually started (enacted)")
+def post_infusion(session_id: IdPath, body: InfusionIn, ctx: CtxDep, principal: PrincipalDep) -> Any:
+    return records.create_infusion(ctx, principal, session_id, body.model_dump())
+
+
+@router.get("/infusions", response_model=InfusionPage, summary="Enacted infusions")
+def get_infusions(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, limit: Limit = 100,
+                  offset: Offset = 0) -> Any:
+    return records.infusions_page(ctx, principal, session_id, limit, offset)

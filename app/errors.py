@@ -1,0 +1,63 @@
+"""One error base class, one JSON shape: ``{"error": code, "detail": text, "field": path | null}``.
+
+ServiceError
+ ├── Unauthorized (401)      no, unknown or revoked token
+ ├── Forbidden (403)         the role may never use this route
+ ├── NotFound (404)          no such object, or one the token may not see
+ ├── Conflict (409)          seq conflicts, closed session, job state
+ ├── Invalid (422)           a value the schema could not catch (cross-field, state dependent)
+ ├── TooManyJobs (429)       the bounded job queue is full
+ └── NotReady (503)          the service cannot serve yet
+"""
+
+from __future__ import annotations
+
+
+class ServiceError(Exception):
+    status_code = 500
+    code = "internal_error"
+
+    def __init__(self, detail: str, *, field: str | None = None, code: str | None = None) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        self.field = field
+        if code is not None:
+            self.code = code
+
+    def body(self) -> dict[str, str | None]:
+        return {"error": self.code, "detail": self.detail, "field": self.field}
+
+
+class Unauthorized(ServiceError):
+    status_code = 401
+    code = "unauthorized"
+
+
+class Forbidden(ServiceError):
+    status_code = 403
+    code = "forbidden"
+
+
+class NotFound(ServiceError):
+    status_code = 404
+    code = "not_found"
+
+
+class Conflict(ServiceError):
+    status_code = 409
+    code = "conflict"
+
+
+class Invalid(ServiceError):
+    status_code = 422
+    code = "validation_error"
+
+
+class TooManyJobs(ServiceError):
+    status_code = 429
+    code = "job_queue_full"
+
+
+class NotReady(ServiceError):
+    status_code = 503
+    code = "not_ready"

@@ -1,0 +1,49 @@
+"""Fan-out of typed frames to the WebSocket connections of a session; publish() is safe from any thread."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+QUEUE_LIMIT = 1000
+
+
+@dataclass(eq=False)
+class Subscription:
+    session_id: str
+    loop: asyncio.AbstractEventLoop
+    queue: asyncio.Queue[dict[str, Any]] = field(default_factory=lambda: asyncio.Queue(QUEUE_LIMIT))
+    overflowed: bool = False
+
+
+class EventBroker:
+    def __init__(self) -> None:
+        self._subs: dict[str, set[Subscription]] = defaultdict(set)
+        self._lock = threading.Lock()
+
+    def subscribe(self, session_id: str) -> Subscription:
+        sub = Subscription(session_id, asyncio.get_running_loop())
+        with self._lock:
+            self._subs[session_id].add(sub)
+        return sub
+
+    def unsubscribe(self, sub: Subscription) -> None:
+        with self._lock:
+            self._subs[sub.session_id].discard(sub)
+
+    def publish(self, session_id: str, frame: dict[str, Any]) -> None:
+        with self._lock:
+            subs = list(self._subs.get(session_id, ()))
+        for sub in subs:
+            sub.loop.call_soon_threadsafe(_offer, sub, frame)
+
+
+def _offer(sub: Subscription, frame: dict[str, Any]) -> None:
+    # A consumer that cannot keep up is cut off (it reconnects with since_seq) rather than growing memory.
+    try:
+        sub.queue.put_nowait(frame)
+    except asyncio.QueueFull:
+        sub.overflowed = True

@@ -1,0 +1,115 @@
+"""One patient's in-process state: its own UVAE-SSM copy, controller, safety supervisor and lock.
+
+Lock order: ``lock`` (ingest, settings, model swap; held for the whole ingest of a batch) is taken
+before ``solve_lock`` (the controller object itself: a solve abandoned after its timeout keeps it
+until it finishes, so a later solve cannot run on the same warm start concurrently).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Any
+
+import numpy as np
+
+from models.control import ControlResult, ControllerConfig, MPCController, make_controller
+from models.safety import Mode, SafetyConfig, SessionSafety
+from models.uvae_ssm import UVAESSM
+
+
+@dataclass(frozen=True)
+class PatientSettings:
+    """The parts of a session row the runtime needs (rebuilt on every settings change)."""
+
+    weight_kg: float
+    controller: str
+    target_map_mmhg: float
+    floor_map_mmhg: float
+    confidence: float
+    u_max_ml_min: float
+    sample_interval_s: float
+    safety: dict[str, Any]
+    fine_tune: dict[str, Any]
+
+    @classmethod
+    def from_row(cls, row: Any) -> PatientSettings:
+        return cls(
+            weight_kg=row.weight_kg,
+            controller=row.controller,
+            target_map_mmhg=row.target_map_mmhg,
+            floor_map_mmhg=row.floor_map_mmhg,
+            confidence=row.confidence,
+            u_max_ml_min=row.u_max_ml_min,
+            sample_interval_s=row.sample_interval_s,
+            safety=dict(row.safety),
+            fine_tune=dict(row.fine_tune),
+        )
+
+    def controller_config(self) -> ControllerConfig:
+        return ControllerConfig(
+            target_mmhg=self.target_map_mmhg,
+            floor_mmhg=self.floor_map_mmhg,
+            confidence=self.confidence,
+            u_max_ml_min=self.u_max_ml_min,
+        )
+
+    def safety_config(self, absolute_u_max_ml_min: float, future_tolerance_s: float) -> SafetyConfig:
+        s = self.safety
+        session_max = min(self.u_max_ml_min, s.get("max_rate_ml_min") or self.u_max_ml_min)
+        # "off" for the optional caps = a limit that can never bind.
+        step = s.get("max_step_increase_ml_min") or 10 * absolute_u_max_ml_min
+        volume = s.get("volume_cap_ml_kg") or 1e9
+        return SafetyConfig.for_session(
+            weight_kg=self.weight_kg,
+            u_max_ml_min=session_max,
+            sample_interval_s=self.sample_interval_s,
+            floor_mmhg=self.floor_map_mmhg,
+            absolute_u_max_ml_min=min(absolute_u_max_ml_min, self.u_max_ml_min),
+            future_tolerance_s=future_tolerance_s,
+            max_step_increase_ml_min=step,
+            volume_cap_ml_per_kg=volume,
+            volume_period_min=s.get("volume_period_min", 60.0),
+            policy=s.get("fallback", "hold_last"),
+            safe_rate_ml_min=s.get("safe_rate_ml_min", 0.0),
+        )
+
+
+@dataclass
+class PatientRuntime:
+    session_id: str
+    settings: PatientSettings
+    model: UVAESSM
+    model_version: str
+    model_version_id: str
+    controller: MPCController
+    safety: SessionSafety
+    last_seq: int | None = None
+    last_time: datetime | None = None
+    first_reading_time: datetime | None = None
+    last_delivered_rate_ml_min: float | None = None
+    open: bool = True
+    lock: threading.RLock = field(default_factory=threading.RLock)
+    solve_lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def mode(self) -> Mode:
+        return self.safety.mode
+
+    def solve(self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float) -> ControlResult:
+        with self.solve_lock:
+            return self.controller.solve(map_window, infusion_window, previous_rate_ml_min)
+
+    def swap_model(self, model: UVAESSM, version: str, version_id: str) -> None:
+        """Install a validated fine-tuned model (caller holds ``lock``)."""
+        with self.solve_lock:
+            self.controller.update_model(model)
+            self.model = model
+            self.model_version = version
+            self.model_version_id = version_id
+
+    def rebuild_controller(self) -> None:
+        """New targets/limits: a fresh controller on the same model (caller holds ``lock``)."""
+        with self.solve_lock:
+            self.controller = make_controller(self.settings.controller, self.model, self.settings.controller_config())

@@ -1,0 +1,100 @@
+"""The registry of open sessions' runtimes, built from the database at start-up and on create."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from typing import Any
+
+from models.control import make_controller
+from models.safety import Mode, Reading, SessionSafety
+from models.uvae_ssm import UVAESSM
+
+from app.runtime import weights
+from app.runtime.patient import PatientRuntime, PatientSettings
+
+# Enough history for the encoder window, the flat-line check and the jump baseline (SAFETY_API: >= 40).
+RESTORE_READINGS = 60
+
+
+class Registry:
+    def __init__(self, base_model: UVAESSM, base_version: str, *, absolute_u_max_ml_min: float,
+                 future_tolerance_s: float) -> None:
+        self.base_model = base_model
+        self.base_version = base_version
+        self.absolute_u_max_ml_min = absolute_u_max_ml_min
+        self.future_tolerance_s = future_tolerance_s
+        self._sessions: dict[str, PatientRuntime] = {}
+        self._lock = threading.Lock()
+        self._weights_cache: dict[str, UVAESSM] = {}
+
+    def get(self, session_id: str) -> PatientRuntime | None:
+        with self._lock:
+            return self._sessions.get(session_id)
+
+    def all(self) -> list[PatientRuntime]:
+        with self._lock:
+            return list(self._sessions.values())
+
+    def remove(self, session_id: str) -> None:
+        with self._lock:
+            self._sessions.pop(session_id, None)
+
+    def model_from_blob(self, version_id: str, blob: bytes | None) -> UVAESSM:
+        if blob is None:
+            return weights.private_copy(self.base_model)
+        with self._lock:
+            cached = self._weights_cache.get(version_id)
+        if cached is None:
+            cached = weights.from_bytes(blob)
+            with self._lock:
+                self._weights_cache[version_id] = cached
+        return weights.private_copy(cached)
+
+    def build(
+        self,
+        row: Any,
+        *,
+        model: UVAESSM,
+        model_version: str,
+        recent: Sequence[Any] = (),
+        last_enacted_rate_ml_min: float | None = None,
+    ) -> PatientRuntime:
+        """A runtime for a session row; ``recent`` readings (oldest first) rebuild the safety monitor."""
+        settings = PatientSettings.from_row(row)
+        safety_cfg = settings.safety_config(self.absolute_u_max_ml_min, self.future_tolerance_s)
+        safety = SessionSafety.restore(
+            safety_cfg,
+            [to_safety_reading(r) for r in recent],
+            mode=Mode(row.mode),
+            last_enacted_rate_ml_min=last_enacted_rate_ml_min,
+        )
+        controller = make_controller(settings.controller, model, settings.controller_config())
+        last = recent[-1] if recent else None
+        runtime = PatientRuntime(
+            session_id=row.id,
+            settings=settings,
+            model=model,
+            model_version=model_version,
+            model_version_id=row.model_version_id,
+            controller=controller,
+            safety=safety,
+            last_seq=row.last_seq,
+            last_time=last.time if last is not None else None,
+            first_reading_time=row.first_reading_time,
+            last_delivered_rate_ml_min=last.delivered_rate_ml_min if last is not None else None,
+        )
+        with self._lock:
+            self._sessions[row.id] = runtime
+        return runtime
+
+
+def to_safety_reading(row: Any) -> Reading:
+    rate = row.delivered_rate_ml_min
+    return Reading(
+        seq=row.seq,
+        time_s=row.time.timestamp(),
+        map_mmhg=row.map_mmhg,
+        delivered_rate_ml_min=0.0 if rate is None else rate,
+        received_s=row.received_at.timestamp(),
+    )

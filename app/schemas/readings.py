@@ -1,0 +1,71 @@
+"""Reading batches in, ingest results out."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from pydantic import ConfigDict, Field
+
+from app.schemas.base import AwareDatetime, Out, Strict
+from app.schemas.recommendations import RecommendationOut
+
+MAX_SEQ = 2**53  # JSON-safe integer range
+
+
+class ReadingIn(Strict):
+    seq: int = Field(ge=0, le=MAX_SEQ, description="Client sequence number, strictly increasing per session.")
+    time: AwareDatetime = Field(description="Measurement time (UTC, with zone).")
+    map_mmhg: float = Field(
+        ge=0, le=400, description="Mean arterial pressure; outside 30-200 it is stored but flagged and not modelled."
+    )
+    delivered_rate_ml_min: float | None = Field(
+        None, ge=0, le=1000, description="Rate actually delivered since the previous reading; null = unknown."
+    )
+
+
+class ReadingBatch(Strict):
+    readings: list[ReadingIn] = Field(min_length=1, description="1..RDSS_MAX_BATCH_READINGS readings.")
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "readings": [
+                        {"seq": 0, "time": "2026-12-13T09:00:00Z", "map_mmhg": 72.4, "delivered_rate_ml_min": 0.0}
+                    ]
+                }
+            ]
+        }
+    )
+
+
+class ReadingResult(Out):
+    seq: int
+    duplicate: bool
+    quality_flags: list[str]
+
+
+class IngestOut(Out):
+    accepted: int = Field(description="New readings stored by this request.")
+    duplicates: int = Field(description="Readings already stored with the same payload (not stored again).")
+    last_seq: int
+    status: Literal["ok", "warming_up"]
+    readings_needed: int = Field(description="Usable readings still needed before the encoder window is full.")
+    readings: list[ReadingResult]
+    recommendation: RecommendationOut | None
+
+
+class ReadingOut(Out):
+    seq: int
+    time: datetime
+    map_mmhg: float
+    delivered_rate_ml_min: float | None
+    received_at: datetime
+    quality_flags: list[str]
+    used_by_model: bool
+
+
+class ReadingPage(Out):
+    items: list[ReadingOut]
+    next_since_seq: int | None

@@ -1,0 +1,69 @@
+"""Recommendations as served: the suggested rate, its horizon, the solver and every reason."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from app.schemas.base import Out
+
+
+class HorizonStep(Out):
+    step: int
+    time_offset_min: float
+    planned_rate_ml_min: float
+    predicted_map_mean_mmhg: float
+    predicted_map_sigma_mmhg: float
+    lower_bound_mmhg: float
+    margin_mmhg: float
+
+
+class SolverInfo(Out):
+    status: str | None
+    message: str | None
+    iterations: int | None
+    solve_ms: float | None
+
+
+class ReasonOut(Out):
+    code: str
+    level: str
+    message: str
+
+
+class CapOut(Out):
+    code: str
+    limit_ml_min: float
+    before_ml_min: float
+    after_ml_min: float
+    message: str
+
+
+class RecommendationOut(Out):
+    id: str
+    session_id: str
+    after_seq: int
+    rate_ml_min: float
+    controller_rate_ml_min: float | None
+    controller: str
+    mode: Literal["advisory", "closed_loop"]
+    model_version: str
+    created_at: datetime
+    reading_time: datetime
+    valid_until: datetime
+    stale: bool
+    fallback: bool
+    fallback_reason: str | None
+    min_margin_mmhg: float | None
+    constraint_enforced: bool
+    constraint_satisfied: bool | None
+    solver: SolverInfo
+    horizon: list[HorizonStep]
+    reasons: list[ReasonOut]
+    caps_bound: list[CapOut]
+    quality_flags: list[str]
+
+
+class RecommendationPage(Out):
+    items: list[RecommendationOut]
+    next_since_seq: int | None

@@ -1,0 +1,115 @@
+"""Session schemas: create, update, mode switch, the session as served."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal, Self
+
+from pydantic import ConfigDict, Field, model_validator
+
+from app.schemas.base import Label, Out, Strict
+
+ControllerKind = Literal["srbf", "sq", "q"]
+ModeName = Literal["advisory", "closed_loop"]
+
+
+class FineTuneSchedule(Strict):
+    enabled: bool = Field(True, description="Run the automatic fine-tunes at all.")
+    start_min: float = Field(60.0, ge=0, le=10_000, description="First fine-tune, minutes of session time.")
+    every_min: float = Field(30.0, gt=0, le=10_000, description="Minutes between scheduled fine-tunes.")
+    stop_min: float = Field(150.0, ge=0, le=10_000, description="No scheduled fine-tune after this minute.")
+    window_min: float = Field(30.0, ge=2, le=600, description="Train on the latest this many minutes of data.")
+    epochs: int = Field(12, ge=1, le=200, description="Epochs per fine-tune (the paper's 12).")
+
+
+class SafetySettings(Strict):
+    max_rate_ml_min: float | None = Field(
+        None, gt=0, le=1000, description="The session's own rate cap; null = u_max_ml_min."
+    )
+    max_step_increase_ml_min: float | None = Field(
+        25.0, gt=0, le=1000, description="Largest increase over the last enacted rate per step; null = off."
+    )
+    volume_cap_ml_kg: float | None = Field(
+        40.0, gt=0, le=1000, description="Cumulative volume cap (ml/kg) per volume_period_min; null = off."
+    )
+    volume_period_min: float = Field(60.0, gt=0, le=1440, description="Trailing period of the volume cap.")
+    fallback: Literal["hold_last", "safe_rate"] = Field(
+        "hold_last", description="On a fallback hold the last enacted rate, or give safe_rate_ml_min."
+    )
+    safe_rate_ml_min: float = Field(0.0, ge=0, le=1000, description="Rate used by the safe_rate fallback.")
+
+
+class SessionCreate(Strict):
+    patient_label: Label
+    weight_kg: float = Field(gt=0, le=300)
+    controller: ControllerKind = "srbf"
+    target_map_mmhg: float = Field(80.0, ge=40, le=150)
+    floor_map_mmhg: float = Field(60.0, ge=30, le=150)
+    confidence: float = Field(0.95, ge=0.5, le=0.999)
+    u_max_ml_min: float = Field(100.0, gt=0, le=1000)
+    sample_interval_s: float = Field(6.0, ge=1, le=60)
+    mode: ModeName = "advisory"
+    fine_tune: FineTuneSchedule = Field(default_factory=FineTuneSchedule)
+    safety: SafetySettings = Field(default_factory=SafetySettings)
+
+    model_config = ConfigDict(
+        json_schema_extra={"examples": [{"patient_label": "bed 4", "weight_kg": 40.0, "controller": "srbf"}]}
+    )
+
+    @model_validator(mode="after")
+    def _floor_below_target(self) -> Self:
+        if self.floor_map_mmhg >= self.target_map_mmhg:
+            raise ValueError("floor_map_mmhg must be below target_map_mmhg")
+        return self
+
+
+class SessionUpdate(Strict):
+    patient_label: Label | None = None
+    target_map_mmhg: float | None = Field(None, ge=40, le=150)
+    floor_map_mmhg: float | None = Field(None, ge=30, le=150)
+    confidence: float | None = Field(None, ge=0.5, le=0.999)
+    u_max_ml_min: float | None = Field(None, gt=0, le=1000)
+    fine_tune: FineTuneSchedule | None = None
+    safety: SafetySettings | None = None
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"target_map_mmhg": 75.0}]})
+
+
+class ModeChange(Strict):
+    mode: ModeName
+    by: Label = Field(description="Who switched (recorded in the audit log).")
+    reason: str | None = Field(None, max_length=500)
+
+    model_config = ConfigDict(
+        json_schema_extra={"examples": [{"mode": "closed_loop", "by": "dr. a", "reason": "pump attached"}]}
+    )
+
+
+class SessionOut(Out):
+    id: str
+    patient_label: str
+    weight_kg: float
+    controller: ControllerKind
+    target_map_mmhg: float
+    floor_map_mmhg: float
+    confidence: float
+    u_max_ml_min: float
+    sample_interval_s: float
+    mode: ModeName
+    status: Literal["open", "closed"]
+    fine_tune: FineTuneSchedule
+    safety: SafetySettings
+    model_version: str
+    last_seq: int | None
+    readings_count: int
+    first_reading_time: datetime | None
+    created_at: datetime
+    updated_at: datetime
+    closed_at: datetime | None
+
+
+class SessionPage(Out):
+    items: list[SessionOut]
+    total: int
+    limit: int
+    offset: int

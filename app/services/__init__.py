@@ -1,0 +1,1 @@
+"""Orchestration without FastAPI: ingest -> safety -> model -> controller -> safety -> store -> publish."""

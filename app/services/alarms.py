@@ -1,0 +1,74 @@
+"""Alarms: store the safety layer's AlarmSpecs, push them (unless silenced), acknowledge with who and silence."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime, timedelta
+from typing import Any
+
+from sqlalchemy.orm import Session
+
+from app.db import repositories as repo
+from app.db.tables import AlarmRow
+from app.errors import NotFound
+from app.services import audit, serialize
+from app.services.auth import Principal, can_see, require_role, require_session_access
+from app.services.context import ServiceContext, new_id
+
+
+def store_specs(db: Session, session_id: str, specs: Any, now: datetime) -> list[tuple[AlarmRow, bool]]:
+    """Insert one row per AlarmSpec; returns (row, push?) with push False while the type is silenced."""
+    stored = []
+    for spec in specs:
+        row = AlarmRow(
+            id=new_id("alm"),
+            session_id=session_id,
+            type=str(spec.type.value if hasattr(spec.type, "value") else spec.type),
+            level=str(spec.level.value if hasattr(spec.level, "value") else spec.level),
+            message=spec.message,
+            after_seq=spec.seq,
+            created_at=now,
+        )
+        db.add(row)
+        push = repo.silenced_until(db, session_id, row.type, now) is None
+        stored.append((row, push))
+    return stored
+
+
+def publish(ctx: ServiceContext, stored: list[tuple[AlarmRow, bool]]) -> None:
+    for row, push in stored:
+        if push:
+            ctx.broker.publish(
+                row.session_id,
+                {"type": "alarm", "seq": row.after_seq, "alarm": serialize.jsonable(serialize.alarm(row))},
+            )
+
+
+def list_page(
+    ctx: ServiceContext, principal: Principal, session_id: str, *, active_only: bool, limit: int, offset: int
+) -> dict[str, Any]:
+    with ctx.db.read() as db:
+        require_session_access(db, principal, session_id)
+        rows, total = repo.alarms_page(db, session_id, active_only=active_only, limit=limit, offset=offset)
+        return {"items": [serialize.alarm(r) for r in rows], "total": total, "limit": limit, "offset": offset}
+
+
+def acknowledge(ctx: ServiceContext, principal: Principal, alarm_id: str, body: dict[str, Any]) -> dict[str, Any]:
+    now = ctx.clock.now()
+    with ctx.db.write() as db:
+        row = repo.get_alarm(db, alarm_id)
+        if row is None or not can_see(db, principal, row.session_id):
+            raise NotFound(f"alarm {alarm_id!r} not found", field="alarm_id")
+        require_role(principal, "admin", "clinician")
+        row.acknowledged_by = body["by"]
+        row.acknowledged_at = now
+        silence = float(body.get("silence_min", 0.0))
+        row.silenced_until = now + timedelta(minutes=silence) if silence > 0 else None
+        runtime = ctx.registry.get(row.session_id)
+        audit.record(db, principal, "alarm.ack", at=now, session_id=row.session_id,
+                     model_version=runtime.model_version if runtime else None,
+                     details={"alarm_id": row.id, "type": row.type, "by": body["by"], "silence_min": silence})
+        return serialize.alarm(row)
+
+
+def utc_from_s(seconds: float) -> datetime:
+    return datetime.fromtimestamp(seconds, tz=UTC)

@@ -1,0 +1,285 @@
+"""Fine-tune jobs: scheduled per session and on demand; train a copy in the job worker, validate, swap
+under the session lock, bump the model version and store the weights."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from typing import Any
+
+import numpy as np
+
+from app.db import repositories as repo
+from app.db.tables import JobRow, ModelVersionRow
+from app.errors import Conflict, NotFound, TooManyJobs
+from app.runtime import weights
+from app.runtime.patient import PatientRuntime
+from app.services import alarms, audit, serialize
+from app.services.auth import Principal, can_see, require_role, require_session_access
+from app.services.context import ServiceContext, new_id
+
+log = logging.getLogger(__name__)
+TERMINAL = ("SUCCEEDED", "FAILED", "CANCELLED")
+RESTART_REASON = "the server stopped while this job was pending or running; start a new fine-tune"
+
+
+def session_seed(session_id: str) -> int:
+    """A stable non-negative seed per session (the fine-tune seed derives from it and the trigger seq)."""
+    return int(hashlib.sha256(session_id.encode()).hexdigest()[:7], 16)
+
+
+def job_seed(session_id: str, trigger_seq: int) -> int:
+    from models.simulation.engine import derive_seed
+
+    return derive_seed(session_seed(session_id), trigger_seq)
+
+
+def schedule_slots(fine_tune: dict[str, Any]) -> list[float]:
+    if not fine_tune.get("enabled", True):
+        return []
+    start, every, stop = float(fine_tune["start_min"]), float(fine_tune["every_min"]), float(fine_tune["stop_min"])
+    slots = []
+    t = start
+    while t <= stop + 1e-9:
+        slots.append(round(t, 6))
+        t += every
+    return slots
+
+
+def maybe_schedule(ctx: ServiceContext, runtime: PatientRuntime, reading_time: Any) -> None:
+    """Called after each ingest: start the latest due slot's fine-tune unless done or one is active."""
+    if runtime.first_reading_time is None or runtime.last_seq is None:
+        return
+    session_min = (reading_time - runtime.first_reading_time).total_seconds() / 60.0
+    due = [s for s in schedule_slots(runtime.settings.fine_tune) if s <= session_min + 1e-9]
+    if not due:
+        return
+    slot = max(due)
+    with ctx.db.read() as db:
+        if slot in repo.scheduled_slots(db, runtime.session_id) or repo.active_job(db, runtime.session_id):
+            return
+    if not ctx.jobs.has_room():
+        log.warning("job queue full: scheduled fine-tune of %s at %.1f min deferred", runtime.session_id, slot)
+        return
+    _create_and_submit(ctx, None, runtime, trigger="scheduled", slot=slot,
+                       epochs=int(runtime.settings.fine_tune["epochs"]),
+                       window_min=float(runtime.settings.fine_tune["window_min"]))
+
+
+def request(ctx: ServiceContext, principal: Principal, session_id: str, body: dict[str, Any]) -> dict[str, Any]:
+    from app.services.sessions import open_runtime_checked
+
+    runtime = open_runtime_checked(ctx, principal, session_id, "admin", "clinician")
+    if runtime.last_seq is None:
+        raise Conflict("no readings yet: nothing to fine-tune on", code="no_data")
+    with ctx.db.read() as db:
+        if repo.active_job(db, session_id) is not None:
+            raise Conflict("the session already has a pending or running job", code="job_already_active")
+    if not ctx.jobs.has_room():
+        raise TooManyJobs("the fine-tune queue is full; try again later")
+    ft = runtime.settings.fine_tune
+    return _create_and_submit(
+        ctx, principal, runtime, trigger="on_demand", slot=None,
+        epochs=int(body.get("epochs") or ft["epochs"]), window_min=float(body.get("window_min") or ft["window_min"]),
+    )
+
+
+def _create_and_submit(
+    ctx: ServiceContext,
+    principal: Principal | None,
+    runtime: PatientRuntime,
+    *,
+    trigger: str,
+    slot: float | None,
+    epochs: int,
+    window_min: float,
+) -> dict[str, Any]:
+    if ctx.settings.fine_tune_epochs_cap is not None:
+        epochs = min(epochs, ctx.settings.fine_tune_epochs_cap)
+    now = ctx.clock.now()
+    trigger_seq = int(runtime.last_seq or 0)
+    params = {"epochs": epochs, "window_min": window_min, "trigger_seq": trigger_seq,
+              "seed": job_seed(runtime.session_id, trigger_seq)}
+    row = JobRow(
+        id=new_id("job"), session_id=runtime.session_id, kind="fine_tune", trigger=trigger, slot_min=slot,
+        status="PENDING", created_at=now, params=params, model_version_before=runtime.model_version,
+    )
+    with ctx.db.write() as db:
+        db.add(row)
+        audit.record(db, principal, "fine_tune.request", at=now, session_id=runtime.session_id,
+                     model_version=runtime.model_version, details={"job_id": row.id, "trigger": trigger, **params})
+    _publish(ctx, row)
+    if not ctx.jobs.submit(row.id, lambda should_stop: _run(ctx, row.id, should_stop)):
+        _finish(ctx, row.id, "FAILED", error="the job queue was full")
+    return serialize.job(row)
+
+
+def _publish(ctx: ServiceContext, row: JobRow) -> None:
+    ctx.broker.publish(row.session_id, {"type": "job", "job": serialize.jsonable(serialize.job(row))})
+
+
+def _finish(ctx: ServiceContext, job_id: str, status: str, *, error: str | None = None,
+            result: dict[str, Any] | None = None) -> None:
+    with ctx.db.write() as db:
+        row = repo.get_job(db, job_id)
+        assert row is not None
+        row.status = status
+        row.finished_at = ctx.clock.now()
+        row.error = error
+        if result is not None:
+            row.result = result
+    _publish(ctx, row)
+
+
+def training_data(
+    ctx: ServiceContext, session_id: str, trigger_seq: int, n_readings: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The latest ``n_readings`` before the trigger as (y[j], u[j]) with u[j] running over [t_j, t_j+1):
+    u[j] is the rate the next reading reports as delivered (the trigger reading supplies the last one)."""
+    with ctx.db.read() as db:
+        rows = [r for r in repo.recent_readings_upto(db, session_id, trigger_seq, n_readings + 1)]
+    if len(rows) < 2:
+        return np.zeros(0), np.zeros(0), None
+    ys, us, bad = [], [], []
+    last_good = next((r.map_mmhg for r in rows if r.used_by_model), rows[0].map_mmhg)
+    last_rate = 0.0
+    for current, following in zip(rows[:-1], rows[1:], strict=True):
+        if current.used_by_model:
+            last_good = current.map_mmhg
+        ys.append(last_good)
+        bad.append(not current.used_by_model)
+        rate = following.delivered_rate_ml_min
+        last_rate = last_rate if rate is None else rate
+        us.append(last_rate)
+    mask = np.asarray(bad, dtype=bool)
+    return np.asarray(ys, dtype=np.float64), np.asarray(us, dtype=np.float64), (mask if mask.any() else None)
+
+
+def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
+    from models.safety import fine_tune_rejected_alarm
+    from models.training import fine_tune_transition
+
+    try:
+        with ctx.db.write() as db:
+            row = repo.get_job(db, job_id)
+            if row is None or row.status != "PENDING":
+                return  # cancelled while queued
+            row.status = "RUNNING"
+            row.started_at = ctx.clock.now()
+        _publish(ctx, row)
+        runtime = ctx.registry.get(row.session_id)
+        if runtime is None:
+            _finish(ctx, job_id, "FAILED", error="the session was closed")
+            return
+        with runtime.lock:
+            base = weights.private_copy(runtime.model)
+            version_before, parent_id = runtime.model_version, runtime.model_version_id
+            interval_s = runtime.settings.sample_interval_s
+        params = row.params
+        n = max(2, round(float(params["window_min"]) * 60.0 / interval_s))
+        y, u, mask = training_data(ctx, row.session_id, int(params["trigger_seq"]), n)
+        result = fine_tune_transition(base, y, u, epochs=int(params["epochs"]), seed=int(params["seed"]),
+                                      should_stop=should_stop, artefact_mask=mask)
+        summary = {
+            "accepted": bool(result.accepted), "rmse_before_mmhg": float(result.rmse_before_mmhg),
+            "rmse_after_mmhg": float(result.rmse_after_mmhg), "n_windows": int(result.n_windows),
+            "epochs_run": int(result.epochs_run), "reason": str(result.reason), "n_readings": int(y.size),
+        }
+        if result.cancelled or should_stop():
+            _finish(ctx, job_id, "CANCELLED", result=summary)
+            return
+        if not result.accepted:
+            _reject(ctx, runtime, job_id, summary, fine_tune_rejected_alarm)
+            return
+        _swap(ctx, runtime, job_id, result.model, summary, version_before, parent_id)
+    except Exception as exc:
+        log.exception("fine-tune job %s failed", job_id)
+        _finish(ctx, job_id, "FAILED", error=f"{type(exc).__name__}: {exc}")
+
+
+def _reject(ctx: ServiceContext, runtime: PatientRuntime, job_id: str, summary: dict[str, Any], make_alarm: Any) -> None:
+    now = ctx.clock.now()
+    spec = make_alarm(summary["reason"], summary["rmse_before_mmhg"], summary["rmse_after_mmhg"], now_s=now.timestamp())
+    with ctx.db.write() as db:
+        row = repo.get_job(db, job_id)
+        assert row is not None
+        row.status, row.finished_at, row.result = "SUCCEEDED", now, summary
+        stored = alarms.store_specs(db, runtime.session_id, [spec], now)
+        audit.record(db, None, "fine_tune.rejected", at=now, session_id=runtime.session_id,
+                     model_version=runtime.model_version, details={"job_id": job_id, **summary})
+    _publish(ctx, row)
+    alarms.publish(ctx, stored)
+
+
+def _swap(ctx: ServiceContext, runtime: PatientRuntime, job_id: str, model: Any, summary: dict[str, Any],
+          version_before: str, parent_id: str) -> None:
+    blob = weights.to_bytes(model)
+    with runtime.lock:
+        if not runtime.open:
+            _finish(ctx, job_id, "FAILED", error="the session was closed during the fine-tune")
+            return
+        now = ctx.clock.now()
+        with ctx.db.write() as db:
+            count = repo.count_fine_tuned_versions(db, runtime.session_id)
+            base = ctx.registry.base_version if parent_id is None else version_before.split("/")[0]
+            version = f"{base}/{runtime.session_id}/ft{count + 1}"
+            mv = ModelVersionRow(
+                id=new_id("mv"), session_id=runtime.session_id, version=version, parent_id=parent_id,
+                source="fine_tune", job_id=job_id, created_at=now, metrics=summary,
+                sha256=weights.sha256(blob), weights=blob,
+            )
+            db.add(mv)
+            db.flush()
+            session_row = repo.get_session(db, runtime.session_id)
+            assert session_row is not None
+            session_row.model_version_id = mv.id
+            session_row.updated_at = now
+            row = repo.get_job(db, job_id)
+            assert row is not None
+            row.status, row.finished_at, row.result, row.model_version_after = "SUCCEEDED", now, summary, version
+            audit.record(db, None, "model.swap", at=now, session_id=runtime.session_id, model_version=version,
+                         details={"job_id": job_id, "from": version_before, "to": version, **summary})
+        # Committed: now the live session uses it (still under the lock, so no solve sees half a swap).
+        runtime.swap_model(model, version, mv.id)
+    _publish(ctx, row)
+
+
+def get(ctx: ServiceContext, principal: Principal, job_id: str) -> dict[str, Any]:
+    with ctx.db.read() as db:
+        row = repo.get_job(db, job_id)
+        if row is None or not can_see(db, principal, row.session_id):
+            raise NotFound(f"job {job_id!r} not found", field="job_id")
+        return serialize.job(row)
+
+
+def list_for_session(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
+    with ctx.db.read() as db:
+        require_session_access(db, principal, session_id)
+        return {"items": [serialize.job(r) for r in repo.session_jobs(db, session_id)]}
+
+
+def cancel(ctx: ServiceContext, principal: Principal, job_id: str) -> dict[str, Any]:
+    now = ctx.clock.now()
+    with ctx.db.write() as db:
+        row = repo.get_job(db, job_id)
+        if row is None or not can_see(db, principal, row.session_id):
+            raise NotFound(f"job {job_id!r} not found", field="job_id")
+        require_role(principal, "admin", "clinician")
+        if row.status in TERMINAL:
+            raise Conflict(f"job is already {row.status}", code="job_not_cancellable")
+        if row.status == "PENDING":
+            row.status, row.finished_at, row.error = "CANCELLED", now, "cancelled before it started"
+        audit.record(db, principal, "fine_tune.cancel", at=now, session_id=row.session_id,
+                     model_version=row.model_version_before, details={"job_id": job_id, "status": row.status})
+    ctx.jobs.request_stop(job_id)  # a RUNNING job stops at its next epoch and records CANCELLED
+    if row.status == "CANCELLED":
+        _publish(ctx, row)
+    return serialize.job(row)
+
+
+def fail_interrupted(ctx: ServiceContext) -> list[str]:
+    with ctx.db.write() as db:
+        ids = repo.fail_interrupted_jobs(db, ctx.clock.now(), RESTART_REASON)
+        for job_id in ids:
+            audit.record(db, None, "fine_tune.interrupted", at=ctx.clock.now(), details={"job_id": job_id})
+    return ids

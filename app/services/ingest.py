@@ -1,0 +1,291 @@
+"""The ingest path, one batch at a time under the session's lock:
+
+validate (seq, idempotency, time) -> commit the readings (now they are acknowledged) -> safety monitor
+-> controller in the compute pool with a timeout -> safety supervisor (caps, fallback, alarms) -> store
+the recommendation and alarms -> publish frames -> maybe schedule a fine-tune.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+from models.safety import Reading, SafetyDecision
+
+from app.db import repositories as repo
+from app.db.tables import ReadingRow, RecommendationRow
+from app.errors import Conflict, Invalid
+from app.runtime.patient import PatientRuntime
+from app.services import alarms, finetune, serialize
+from app.services.alarms import utc_from_s
+from app.services.auth import Principal
+from app.services.context import ServiceContext, new_id
+from app.services.sessions import open_runtime_checked
+
+INGEST_ROLES = ("admin", "clinician", "device")
+
+
+@dataclass(frozen=True)
+class ReadingInput:
+    seq: int
+    time: datetime
+    map_mmhg: float
+    delivered_rate_ml_min: float | None
+
+    def same_as(self, row: ReadingRow) -> bool:
+        return (
+            row.time == self.time
+            and row.map_mmhg == self.map_mmhg
+            and row.delivered_rate_ml_min == self.delivered_rate_ml_min
+        )
+
+
+def ingest(ctx: ServiceContext, principal: Principal, session_id: str, batch: list[ReadingInput]) -> dict[str, Any]:
+    if len(batch) > ctx.settings.max_batch_readings:
+        raise Invalid(f"at most {ctx.settings.max_batch_readings} readings per batch", field="readings")
+    runtime = open_runtime_checked(ctx, principal, session_id, *INGEST_ROLES)
+    with runtime.lock:
+        if not runtime.open:
+            raise Conflict("the session is closed", code="session_closed")
+        new, duplicates = _classify(ctx, runtime, batch)
+        if not new:
+            return _original_result(ctx, runtime, batch, duplicates)
+        return _process(ctx, principal, runtime, new, duplicates)
+
+
+def _classify(
+    ctx: ServiceContext, runtime: PatientRuntime, batch: list[ReadingInput]
+) -> tuple[list[ReadingInput], list[ReadingInput]]:
+    for i in range(1, len(batch)):
+        if batch[i].seq <= batch[i - 1].seq:
+            raise Conflict("seq must be strictly increasing within a batch", field=f"readings.{i}.seq",
+                           code="seq_out_of_order")
+    with ctx.db.read() as db:
+        stored = repo.readings_by_seq(db, runtime.session_id, [r.seq for r in batch])
+    new: list[ReadingInput] = []
+    duplicates: list[ReadingInput] = []
+    last_time = runtime.last_time
+    for i, reading in enumerate(batch):
+        row = stored.get(reading.seq)
+        if row is not None:
+            if not reading.same_as(row):
+                raise Conflict(f"seq {reading.seq} is already stored with a different payload",
+                               field=f"readings.{i}.seq", code="seq_conflict")
+            if new:
+                raise Conflict("a stored seq cannot follow a new one", field=f"readings.{i}.seq",
+                               code="seq_out_of_order")
+            duplicates.append(reading)
+            continue
+        if runtime.last_seq is not None and reading.seq <= runtime.last_seq:
+            raise Conflict(f"seq {reading.seq} is not after the last stored seq {runtime.last_seq}",
+                           field=f"readings.{i}.seq", code="seq_out_of_order")
+        if last_time is not None and reading.time < last_time:
+            raise Invalid("time is earlier than the previous reading", field=f"readings.{i}.time")
+        last_time = reading.time
+        new.append(reading)
+    return new, duplicates
+
+
+def _original_result(
+    ctx: ServiceContext, runtime: PatientRuntime, batch: list[ReadingInput], duplicates: list[ReadingInput]
+) -> dict[str, Any]:
+    """A batch of repeats: the result computed after its latest seq, nothing stored."""
+    last = batch[-1].seq
+    now = ctx.clock.now()
+    with ctx.db.read() as db:
+        rec = repo.recommendation_after_seq(db, runtime.session_id, last)
+        rows = repo.readings_by_seq(db, runtime.session_id, [r.seq for r in duplicates])
+    window = runtime.safety.encoder_window()
+    return {
+        "accepted": 0,
+        "duplicates": len(duplicates),
+        "last_seq": runtime.last_seq if runtime.last_seq is not None else last,
+        "status": "ok" if rec is not None else "warming_up",
+        "readings_needed": 0 if rec is not None else window.readings_needed,
+        "readings": [
+            {"seq": r.seq, "duplicate": True, "quality_flags": list(rows[r.seq].quality_flags)} for r in duplicates
+        ],
+        "recommendation": serialize.recommendation(rec, now) if rec is not None else None,
+    }
+
+
+def _process(
+    ctx: ServiceContext,
+    principal: Principal,
+    runtime: PatientRuntime,
+    new: list[ReadingInput],
+    duplicates: list[ReadingInput],
+) -> dict[str, Any]:
+    now = ctx.clock.now()
+    now_s = now.timestamp()
+    safety = runtime.safety
+    rows: list[ReadingRow] = []
+    verdict = None
+    for reading in new:
+        delivered = reading.delivered_rate_ml_min
+        effective = delivered if delivered is not None else (safety.last_enacted_rate_ml_min or 0.0)
+        verdict = safety.observe(
+            Reading(seq=reading.seq, time_s=reading.time.timestamp(), map_mmhg=reading.map_mmhg,
+                    delivered_rate_ml_min=effective, received_s=now_s),
+            now_s=now_s,
+        )
+        rows.append(
+            ReadingRow(
+                session_id=runtime.session_id,
+                seq=reading.seq,
+                time=reading.time,
+                map_mmhg=reading.map_mmhg,
+                delivered_rate_ml_min=delivered,
+                received_at=now,
+                quality_flags=verdict.codes(),
+                used_by_model=verdict.usable,
+            )
+        )
+    assert verdict is not None
+    # 1. Commit the readings: from here on they are acknowledged and survive a kill -9.
+    with ctx.db.write() as db:
+        db.add_all(rows)
+        session_row = repo.get_session(db, runtime.session_id)
+        assert session_row is not None
+        session_row.last_seq = new[-1].seq
+        session_row.readings_count += len(new)
+        if session_row.first_reading_time is None:
+            session_row.first_reading_time = new[0].time
+        session_row.updated_at = now
+    runtime.last_seq = new[-1].seq
+    runtime.last_time = new[-1].time
+    runtime.first_reading_time = runtime.first_reading_time or new[0].time
+    runtime.last_delivered_rate_ml_min = new[-1].delivered_rate_ml_min
+
+    # 2. Controller (only for the newest reading of the batch) and the safety supervisor.
+    window = safety.encoder_window()
+    outcome: Any = None
+    if window.ready and verdict.run_controller:
+        previous = safety.last_enacted_rate_ml_min or 0.0
+        map_w, inf_w = window.map_window.copy(), window.infusion_window.copy()
+        try:
+            outcome = ctx.compute.run(lambda: runtime.solve(map_w, inf_w, previous), ctx.settings.solve_timeout_s)
+        except Exception as exc:  # timeout or solver crash: the supervisor turns it into a fallback
+            outcome = exc
+    decision = safety.decide(outcome, verdict, now_s=now_s)
+
+    # 3. Store the recommendation (when the window is full) and the alarms.
+    rec_row = None
+    if window.ready:
+        rec_row = _recommendation_row(runtime, decision, outcome, new[-1], now, verdict.codes())
+    with ctx.db.write() as db:
+        if rec_row is not None:
+            db.add(rec_row)
+        stored_alarms = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
+
+    # 4. Push frames, then maybe schedule a fine-tune (after the solve: a swap never races this step).
+    if rec_row is not None:
+        ctx.broker.publish(
+            runtime.session_id,
+            {"type": "recommendation", "seq": rec_row.after_seq,
+             "recommendation": serialize.jsonable(serialize.recommendation(rec_row, now))},
+        )
+    alarms.publish(ctx, stored_alarms)
+    finetune.maybe_schedule(ctx, runtime, new[-1].time)
+
+    flags_by_seq = {r.seq: list(r.quality_flags) for r in rows}
+    return {
+        "accepted": len(new),
+        "duplicates": len(duplicates),
+        "last_seq": new[-1].seq,
+        "status": "ok" if rec_row is not None else "warming_up",
+        "readings_needed": window.readings_needed,
+        "readings": [{"seq": r.seq, "duplicate": True, "quality_flags": []} for r in duplicates]
+        + [{"seq": r.seq, "duplicate": False, "quality_flags": flags_by_seq[r.seq]} for r in new],
+        "recommendation": serialize.recommendation(rec_row, now) if rec_row is not None else None,
+    }
+
+
+def _recommendation_row(
+    runtime: PatientRuntime,
+    decision: SafetyDecision,
+    outcome: Any,
+    reading: ReadingInput,
+    now: datetime,
+    flags: list[str],
+) -> RecommendationRow:
+    result = None if decision.fallback or isinstance(outcome, BaseException) or outcome is None else outcome
+    horizon: list[dict[str, Any]] = []
+    solver: dict[str, Any] = {"status": None, "message": None, "iterations": None, "solve_ms": None}
+    if outcome is not None and not isinstance(outcome, BaseException):
+        solver = {
+            "status": str(outcome.solver_status),
+            "message": str(outcome.solver_message),
+            "iterations": int(outcome.iterations),
+            "solve_ms": float(outcome.solve_ms) if math.isfinite(outcome.solve_ms) else None,
+        }
+    elif isinstance(outcome, BaseException):
+        solver["message"] = f"{type(outcome).__name__}: {outcome}"
+    reasons = [
+        {"code": r.code.value, "level": r.level.value, "message": r.detail} for r in decision.reasons
+    ]
+    if result is not None:
+        dt_min = runtime.settings.sample_interval_s / 60.0
+        for i in range(len(result.mean_mmhg)):
+            horizon.append(
+                {
+                    "step": i + 1,
+                    "time_offset_min": round((i + 1) * dt_min, 9),
+                    "planned_rate_ml_min": float(result.planned_ml_min[i]),
+                    "predicted_map_mean_mmhg": float(result.mean_mmhg[i]),
+                    "predicted_map_sigma_mmhg": float(result.sigma_mmhg[i]),
+                    "lower_bound_mmhg": float(result.lower_mmhg[i]),
+                    "margin_mmhg": float(result.margin_mmhg[i]),
+                }
+            )
+        # The controller's own binding limits come first; the caps after it follow in decision.reasons.
+        reasons = [{"code": b, "level": "info", "message": f"controller first move bound by {b}"}
+                   for b in result.bound] + reasons
+    caps = [
+        {"code": b.code.value, "limit_ml_min": b.limit_ml_min, "before_ml_min": b.before_ml_min,
+         "after_ml_min": b.after_ml_min, "message": b.detail}
+        for b in decision.caps_bound
+    ]
+    return RecommendationRow(
+        id=new_id("rec"),
+        session_id=runtime.session_id,
+        after_seq=reading.seq,
+        rate_ml_min=float(decision.rate_ml_min),
+        controller_rate_ml_min=decision.suggested_rate_ml_min,
+        controller=(result.controller if result is not None else (decision.controller or runtime.controller.name)),
+        mode=decision.mode.value,
+        model_version=runtime.model_version,
+        created_at=now,
+        reading_time=reading.time,
+        valid_until=utc_from_s(decision.valid_until_s),
+        fallback=decision.fallback,
+        fallback_reason=decision.fallback_reason.value if decision.fallback_reason else None,
+        min_margin_mmhg=float(result.min_margin_mmhg) if result is not None else None,
+        constraint_enforced=bool(result.constraint_enforced) if result is not None else False,
+        constraint_satisfied=bool(result.constraint_satisfied) if result is not None else None,
+        solver=solver,
+        horizon=horizon,
+        reasons=reasons,
+        caps_bound=caps,
+        quality_flags=list(flags),
+    )
+
+
+def stale_check(ctx: ServiceContext, runtime: PatientRuntime) -> None:
+    """Watchdog: once per silent stretch, raise the stale alarm (the latest recommendation already expired)."""
+    if not runtime.lock.acquire(blocking=False):
+        return  # an ingest is running: the stream is not stale
+    try:
+        now = ctx.clock.now()
+        decision = runtime.safety.check_stale(now.timestamp())
+        if decision is None or not decision.alarms:
+            return
+        with ctx.db.write() as db:
+            stored = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
+        alarms.publish(ctx, stored)
+    finally:
+        runtime.lock.release()
+
+

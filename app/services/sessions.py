@@ -1,0 +1,268 @@
+"""Sessions: create, read, update, mode, close; start-up restore of every open session."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from app.db import repositories as repo
+from app.db.tables import ModelVersionRow, SessionRow
+from app.errors import Conflict, Invalid, NotFound
+from app.runtime import weights
+from app.runtime.patient import PatientSettings
+from app.runtime.registry import RESTORE_READINGS
+from app.services import audit, serialize
+from app.services.auth import Principal, require_role, require_session_access, visible_session_ids
+from app.services.context import ServiceContext, new_id
+
+log = logging.getLogger(__name__)
+
+
+def ensure_base_version(ctx: ServiceContext) -> str:
+    """The shipped weights as a model_versions row (stored, so sessions survive a checkpoint change)."""
+    reg = ctx.registry
+    with ctx.db.write() as db:
+        row = repo.model_version_by_name(db, reg.base_version)
+        if row is None:
+            blob = weights.to_bytes(reg.base_model)
+            row = ModelVersionRow(
+                id=new_id("mv"),
+                session_id=None,
+                version=reg.base_version,
+                parent_id=None,
+                source="shipped",
+                job_id=None,
+                created_at=ctx.clock.now(),
+                metrics={},
+                sha256=weights.sha256(blob),
+                weights=blob,
+            )
+            db.add(row)
+        return row.id
+
+
+def _out(ctx: ServiceContext, db: Any, row: SessionRow) -> dict[str, Any]:
+    runtime = ctx.registry.get(row.id)
+    if runtime is not None:
+        version = runtime.model_version
+    else:
+        mv = repo.get_model_version(db, row.model_version_id)
+        version = mv.version if mv else "unknown"
+    return serialize.session(row, version)
+
+
+def create(ctx: ServiceContext, principal: Principal, body: dict[str, Any]) -> dict[str, Any]:
+    require_role(principal, "admin", "clinician")
+    if body["u_max_ml_min"] > ctx.settings.absolute_max_rate_ml_min:
+        raise Invalid(
+            f"u_max_ml_min exceeds the system cap RDSS_ABSOLUTE_MAX_RATE_ML_MIN={ctx.settings.absolute_max_rate_ml_min:g}",
+            field="u_max_ml_min",
+        )
+    now = ctx.clock.now()
+    base_id = ensure_base_version(ctx)
+    with ctx.db.write() as db:
+        row = SessionRow(
+            id=new_id("ses"),
+            patient_label=body["patient_label"],
+            weight_kg=body["weight_kg"],
+            controller=body["controller"],
+            target_map_mmhg=body["target_map_mmhg"],
+            floor_map_mmhg=body["floor_map_mmhg"],
+            confidence=body["confidence"],
+            u_max_ml_min=body["u_max_ml_min"],
+            sample_interval_s=body["sample_interval_s"],
+            mode=body["mode"],
+            status="open",
+            fine_tune=body["fine_tune"],
+            safety=body["safety"],
+            model_version_id=base_id,
+            last_seq=None,
+            readings_count=0,
+            created_by_token_id=principal.token_id,
+            created_at=now,
+            updated_at=now,
+        )
+        db.add(row)
+        db.flush()
+        if principal.role == "clinician":
+            repo.add_grant(db, principal.token_id, row.id)
+        audit.record(db, principal, "session.create", at=now, session_id=row.id,
+                     model_version=ctx.registry.base_version, details={"settings": _settings_of(row)})
+    # The runtime exists only once the row is committed.
+    model = weights.private_copy(ctx.registry.base_model)
+    ctx.registry.build(row, model=model, model_version=ctx.registry.base_version)
+    return serialize.session(row, ctx.registry.base_version)
+
+
+def _settings_of(row: SessionRow) -> dict[str, Any]:
+    keys = ("patient_label", "weight_kg", "controller", "target_map_mmhg", "floor_map_mmhg", "confidence",
+            "u_max_ml_min", "sample_interval_s", "mode", "fine_tune", "safety")
+    return {k: getattr(row, k) for k in keys}
+
+
+def get(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
+    with ctx.db.read() as db:
+        require_session_access(db, principal, session_id)
+        row = repo.get_session(db, session_id)
+        assert row is not None
+        return _out(ctx, db, row)
+
+
+def list_page(
+    ctx: ServiceContext, principal: Principal, *, status: str | None, limit: int, offset: int
+) -> dict[str, Any]:
+    with ctx.db.read() as db:
+        rows, total = repo.list_sessions(
+            db, status=status, visible_ids=visible_session_ids(db, principal), limit=limit, offset=offset
+        )
+        return {"items": [_out(ctx, db, r) for r in rows], "total": total, "limit": limit, "offset": offset}
+
+
+def update(ctx: ServiceContext, principal: Principal, session_id: str, changes: dict[str, Any]) -> dict[str, Any]:
+    now = ctx.clock.now()
+    runtime = ctx.registry.get(session_id)
+    lock = runtime.lock if runtime is not None else None
+    if lock is not None:
+        lock.acquire()
+    try:
+        with ctx.db.write() as db:
+            require_session_access(db, principal, session_id, "admin", "clinician")
+            row = repo.get_session(db, session_id)
+            assert row is not None
+            if row.status != "open":
+                raise Conflict("the session is closed", code="session_closed")
+            target = changes.get("target_map_mmhg", row.target_map_mmhg)
+            floor = changes.get("floor_map_mmhg", row.floor_map_mmhg)
+            if floor >= target:
+                raise Invalid("floor_map_mmhg must be below target_map_mmhg", field="floor_map_mmhg")
+            u_max = changes.get("u_max_ml_min", row.u_max_ml_min)
+            if u_max > ctx.settings.absolute_max_rate_ml_min:
+                raise Invalid("u_max_ml_min exceeds RDSS_ABSOLUTE_MAX_RATE_ML_MIN", field="u_max_ml_min")
+            before = _settings_of(row)
+            for key, value in changes.items():
+                setattr(row, key, value)
+            row.updated_at = now
+            db.flush()
+            if runtime is not None:
+                _apply_settings(ctx, runtime, row)
+            audit.record(db, principal, "session.update", at=now, session_id=session_id,
+                         model_version=runtime.model_version if runtime else None,
+                         details={"before": {k: before[k] for k in changes}, "after": changes})
+            return _out(ctx, db, row)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _apply_settings(ctx: ServiceContext, runtime: Any, row: SessionRow) -> None:
+    from models.safety import SessionSafety
+
+    runtime.settings = PatientSettings.from_row(row)
+    cfg = runtime.settings.safety_config(ctx.settings.absolute_max_rate_ml_min, ctx.settings.future_tolerance_s)
+    # Keep the monitor's history and the volume ledger; only the limits change.
+    old = runtime.safety
+    fresh = SessionSafety(cfg, mode=old.mode, last_enacted_rate_ml_min=old.last_enacted_rate_ml_min)
+    fresh.monitor = old.monitor
+    fresh.state = old.state
+    runtime.safety = fresh
+    runtime.rebuild_controller()
+
+
+def set_mode(ctx: ServiceContext, principal: Principal, session_id: str, body: dict[str, Any]) -> dict[str, Any]:
+    from models.safety import Mode
+
+    now = ctx.clock.now()
+    runtime = _open_runtime(ctx, session_id)
+    with runtime.lock, ctx.db.write() as db:
+        require_session_access(db, principal, session_id, "admin", "clinician")
+        row = repo.get_session(db, session_id)
+        assert row is not None
+        if row.status != "open":
+            raise Conflict("the session is closed", code="session_closed")
+        before = row.mode
+        row.mode = body["mode"]
+        row.updated_at = now
+        runtime.safety.set_mode(Mode(body["mode"]))
+        audit.record(db, principal, "session.mode", at=now, session_id=session_id,
+                     model_version=runtime.model_version,
+                     details={"from": before, "to": body["mode"], "by": body["by"], "reason": body.get("reason")})
+        return _out(ctx, db, row)
+
+
+def close(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
+    now = ctx.clock.now()
+    runtime = ctx.registry.get(session_id)
+    with ctx.db.write() as db:
+        require_session_access(db, principal, session_id, "admin", "clinician")
+        row = repo.get_session(db, session_id)
+        assert row is not None
+        if row.status == "open":
+            if runtime is not None:
+                runtime.lock.acquire()
+            try:
+                row.status = "closed"
+                row.closed_at = now
+                row.updated_at = now
+                audit.record(db, principal, "session.close", at=now, session_id=session_id,
+                             model_version=runtime.model_version if runtime else None)
+                if runtime is not None:
+                    runtime.open = False
+                    ctx.registry.remove(session_id)
+            finally:
+                if runtime is not None:
+                    runtime.lock.release()
+        return _out(ctx, db, row)
+
+
+def _open_runtime(ctx: ServiceContext, session_id: str) -> Any:
+    runtime = ctx.registry.get(session_id)
+    if runtime is None:
+        # Closed, or unknown: let the access check decide between 404 and 409.
+        raise _closed_or_missing(ctx, session_id)
+    return runtime
+
+
+def _closed_or_missing(ctx: ServiceContext, session_id: str) -> Exception:
+    with ctx.db.read() as db:
+        row = repo.get_session(db, session_id)
+    if row is None:
+        return NotFound(f"session {session_id!r} not found", field="session_id")
+    return Conflict("the session is closed", code="session_closed")
+
+
+def open_runtime_checked(ctx: ServiceContext, principal: Principal, session_id: str, *roles: str) -> Any:
+    """Access check first (404/403 before revealing that a session is closed), then the live runtime."""
+    with ctx.db.read() as db:
+        require_session_access(db, principal, session_id, *roles)
+    return _open_runtime(ctx, session_id)
+
+
+def restore_all(ctx: ServiceContext) -> int:
+    """Start-up: every open session comes back with its current model version and recent window."""
+    with ctx.db.read() as db:
+        rows = repo.open_sessions(db)
+        loaded = []
+        for row in rows:
+            mv = repo.get_model_version(db, row.model_version_id)
+            if mv is None:
+                raise RuntimeError(f"session {row.id} points at a missing model version {row.model_version_id}")
+            recent = repo.recent_readings(db, row.id, RESTORE_READINGS)
+            infusion = repo.last_infusion(db, row.id)
+            last_enacted = None
+            if infusion is not None and (not recent or infusion.started_at >= recent[-1].time):
+                last_enacted = infusion.rate_ml_min
+            loaded.append((row, mv, recent, last_enacted))
+    for row, mv, recent, last_enacted in loaded:
+        model = ctx.registry.model_from_blob(mv.id, mv.weights)
+        ctx.registry.build(row, model=model, model_version=mv.version, recent=recent,
+                           last_enacted_rate_ml_min=last_enacted)
+        log.info("restored session %s at model version %s (%d recent readings)", row.id, mv.version, len(recent))
+    return len(loaded)
+
+
+def model_versions(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
+    with ctx.db.read() as db:
+        require_session_access(db, principal, session_id)
+        row = repo.get_session(db, session_id)
+        assert row is not None
+        return {"items": [serialize.model_version(r) for r in repo.session_model_versions(db, session_id, row.model_version_id)]}

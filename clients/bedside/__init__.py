@@ -1,0 +1,76 @@
+"""Bedside client: a typed HTTP client (sync and async) and a terminal program (``python -m clients.bedside``).
+
+The exception tree is documented in ``clients.bedside.errors``; the record types in
+``clients.bedside.types``.
+"""
+
+from clients.bedside.client import AsyncBedsideClient, BedsideClient
+from clients.bedside.errors import (
+    AuthenticationFailed,
+    BedsideError,
+    Conflict,
+    InvalidRequest,
+    NotFound,
+    PermissionDenied,
+    ProtocolError,
+    RateLimited,
+    RequestTimeout,
+    ServerError,
+    ServiceError,
+    TransportError,
+)
+from clients.bedside.types import (
+    Alarm,
+    AuditEntry,
+    AuditPage,
+    CreatedToken,
+    History,
+    HorizonStep,
+    Infusion,
+    IngestResult,
+    Job,
+    ModelVersion,
+    Page,
+    Reading,
+    ReadingIn,
+    ReadingStatus,
+    Reason,
+    Recommendation,
+    Session,
+    SolverInfo,
+)
+
+__all__ = [
+    "Alarm",
+    "AsyncBedsideClient",
+    "AuditEntry",
+    "AuditPage",
+    "AuthenticationFailed",
+    "BedsideClient",
+    "BedsideError",
+    "Conflict",
+    "CreatedToken",
+    "History",
+    "HorizonStep",
+    "Infusion",
+    "IngestResult",
+    "InvalidRequest",
+    "Job",
+    "ModelVersion",
+    "NotFound",
+    "Page",
+    "PermissionDenied",
+    "ProtocolError",
+    "RateLimited",
+    "Reading",
+    "ReadingIn",
+    "ReadingStatus",
+    "Reason",
+    "Recommendation",
+    "RequestTimeout",
+    "ServerError",
+    "ServiceError",
+    "Session",
+    "SolverInfo",
+    "TransportError",
+]

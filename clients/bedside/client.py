@@ -1,0 +1,358 @@
+"""Sync and async HTTP clients for the decision-support service.
+
+Both clients expose the same methods with the same arguments and return the dataclasses of
+``clients.bedside.types``; errors are raised as described in ``clients.bedside.errors``.
+``post_readings`` is safe to retry after a ``TransportError``: the service is idempotent by
+(session, seq), a repeated batch returns the original result.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from datetime import datetime
+from types import TracebackType
+from typing import Any, Self, TypeVar
+
+import httpx
+
+from clients.bedside import calls
+from clients.bedside.calls import Call
+from clients.bedside.errors import RequestTimeout, TransportError
+from clients.bedside.types import (
+    Alarm,
+    AuditPage,
+    CreatedToken,
+    History,
+    Infusion,
+    IngestResult,
+    Job,
+    ModelVersion,
+    Page,
+    Reading,
+    ReadingIn,
+    Recommendation,
+    Session,
+)
+
+T = TypeVar("T")
+DEFAULT_TIMEOUT_S = 30.0
+USER_AGENT = "rdss-bedside-client/0.1"
+
+
+def _headers(token: str | None) -> dict[str, str]:
+    headers = {"User-Agent": USER_AGENT, "Accept": "application/json"}
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
+    return headers
+
+
+def _transport_error(call: Call[Any], exc: httpx.TransportError) -> TransportError:
+    what = f"{call.method} {call.path}"
+    if isinstance(exc, httpx.TimeoutException):
+        return RequestTimeout(f"{what}: no answer in time ({type(exc).__name__})")
+    return TransportError(f"{what}: {type(exc).__name__}: {exc}")
+
+
+class BedsideClient:
+    """Blocking client. Use as a context manager, or call ``close()``.
+
+    ``transport`` replaces the network (``httpx.MockTransport`` in tests, ``httpx.WSGITransport``...).
+    """
+
+    def __init__(
+        self,
+        base_url: str,
+        token: str | None = None,
+        *,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        self._http = httpx.Client(
+            base_url=base_url.rstrip("/"), headers=_headers(token), timeout=timeout_s, transport=transport
+        )
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def run(self, call: Call[T]) -> T:
+        """Send one prepared call and read its answer (the methods below are thin wrappers)."""
+        try:
+            response = self._http.request(call.method, call.path, json=call.json, params=call.params or None)
+        except httpx.TransportError as exc:
+            raise _transport_error(call, exc) from exc
+        calls.check(response)
+        return call.parse(response)
+
+    # health
+    def health(self) -> dict[str, Any]:
+        return self.run(calls.health())
+
+    def ready(self) -> dict[str, Any]:
+        return self.run(calls.ready())
+
+    # sessions
+    def create_session(self, patient_label: str, weight_kg: float, **options: Any) -> Session:
+        """Open a session; ``options`` are the optional fields of ``POST /v1/sessions`` (docs/API.md)."""
+        return self.run(calls.create_session(patient_label, weight_kg, options))
+
+    def get_session(self, session_id: str) -> Session:
+        return self.run(calls.get_session(session_id))
+
+    def list_sessions(
+        self, *, limit: int | None = None, offset: int | None = None, status: str | None = None
+    ) -> Page[Session]:
+        return self.run(calls.list_sessions(limit, offset, status))
+
+    def update_session(self, session_id: str, **changes: Any) -> Session:
+        return self.run(calls.update_session(session_id, changes))
+
+    def set_mode(self, session_id: str, mode: str, *, by: str, reason: str | None = None) -> Session:
+        return self.run(calls.set_mode(session_id, mode, by, reason))
+
+    def close_session(self, session_id: str) -> Session:
+        return self.run(calls.close_session(session_id))
+
+    # readings and recommendations
+    def post_readings(self, session_id: str, readings: Iterable[ReadingIn]) -> IngestResult:
+        return self.run(calls.post_readings(session_id, readings))
+
+    def list_readings(
+        self, session_id: str, *, since_seq: int | None = None, limit: int | None = None
+    ) -> Page[Reading]:
+        return self.run(calls.list_readings(session_id, since_seq, limit))
+
+    def latest_recommendation(self, session_id: str) -> Recommendation:
+        return self.run(calls.latest_recommendation(session_id))
+
+    def list_recommendations(
+        self, session_id: str, *, since_seq: int | None = None, limit: int | None = None
+    ) -> Page[Recommendation]:
+        return self.run(calls.list_recommendations(session_id, since_seq, limit))
+
+    # infusions
+    def record_infusion(
+        self,
+        session_id: str,
+        rate_ml_min: float,
+        *,
+        by: str | None = None,
+        recommendation_id: str | None = None,
+        started_at: datetime | None = None,
+    ) -> Infusion:
+        return self.run(calls.record_infusion(session_id, rate_ml_min, by, recommendation_id, started_at))
+
+    def list_infusions(
+        self, session_id: str, *, limit: int | None = None, offset: int | None = None
+    ) -> Page[Infusion]:
+        return self.run(calls.list_infusions(session_id, limit, offset))
+
+    # jobs
+    def request_fine_tune(
+        self, session_id: str, *, epochs: int | None = None, window_min: float | None = None
+    ) -> Job:
+        return self.run(calls.request_fine_tune(session_id, epochs, window_min))
+
+    def get_job(self, job_id: str) -> Job:
+        return self.run(calls.get_job(job_id))
+
+    def cancel_job(self, job_id: str) -> Job:
+        return self.run(calls.cancel_job(job_id))
+
+    def list_jobs(self, session_id: str) -> list[Job]:
+        return self.run(calls.list_jobs(session_id))
+
+    def model_versions(self, session_id: str) -> list[ModelVersion]:
+        return self.run(calls.model_versions(session_id))
+
+    # alarms, history, audit, tokens
+    def list_alarms(
+        self,
+        session_id: str,
+        *,
+        active_only: bool = False,
+        limit: int | None = None,
+        offset: int | None = None,
+    ) -> Page[Alarm]:
+        return self.run(calls.list_alarms(session_id, active_only, limit, offset))
+
+    def acknowledge_alarm(self, alarm_id: str, *, by: str, silence_min: float | None = None) -> Alarm:
+        return self.run(calls.acknowledge_alarm(alarm_id, by, silence_min))
+
+    def history(self, session_id: str) -> History:
+        return self.run(calls.history_json(session_id))
+
+    def history_text(self, session_id: str, fmt: str = "csv") -> str:
+        """The history export exactly as the service wrote it (``csv`` or ``json``)."""
+        return self.run(calls.history_raw(session_id, fmt))
+
+    def audit(
+        self, *, session_id: str | None = None, limit: int | None = None, before_id: int | None = None
+    ) -> AuditPage:
+        return self.run(calls.audit(session_id, limit, before_id))
+
+    def create_token(
+        self, role: str, *, label: str | None = None, session_id: str | None = None
+    ) -> CreatedToken:
+        return self.run(calls.create_token(role, label, session_id))
+
+    def grant_session(self, session_id: str, token_id: str) -> None:
+        self.run(calls.grant_session(session_id, token_id))
+
+
+class AsyncBedsideClient:
+    """The same API as ``BedsideClient``, for asyncio (every method is a coroutine)."""
+
+    def __init__(
+        self,
+        base_url: str,
+        token: str | None = None,
+        *,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        transport: httpx.AsyncBaseTransport | None = None,
+        max_connections: int = 100,
+    ) -> None:
+        self._http = httpx.AsyncClient(
+            base_url=base_url.rstrip("/"),
+            headers=_headers(token),
+            timeout=timeout_s,
+            transport=transport,
+            limits=httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections),
+        )
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        await self.aclose()
+
+    async def run(self, call: Call[T]) -> T:
+        try:
+            response = await self._http.request(
+                call.method, call.path, json=call.json, params=call.params or None
+            )
+        except httpx.TransportError as exc:
+            raise _transport_error(call, exc) from exc
+        calls.check(response)
+        return call.parse(response)
+
+    async def health(self) -> dict[str, Any]:
+        return await self.run(calls.health())
+
+    async def ready(self) -> dict[str, Any]:
+        return await self.run(calls.ready())
+
+    async def create_session(self, patient_label: str, weight_kg: float, **options: Any) -> Session:
+        return await self.run(calls.create_session(patient_label, weight_kg, options))
+
+    async def get_session(self, session_id: str) -> Session:
+        return await self.run(calls.get_session(session_id))
+
+    async def list_sessions(
+        self, *, limit: int | None = None, offset: int | None = None, status: str | None = None
+    ) -> Page[Session]:
+        return await self.run(calls.list_sessions(limit, offset, status))
+
+    async def update_session(self, session_id: str, **changes: Any) -> Session:
+        return await self.run(calls.update_session(session_id, changes))
+
+    async def set_mode(self, session_id: str, mode: str, *, by: str, reason: str | None = None) -> Session:
+        return await self.run(calls.set_mode(session_id, mode, by, reason))
+
+    async def close_session(self, session_id: str) -> Session:
+        return await self.run(calls.close_session(session_id))
+
+    async def post_readings(self, session_id: str, readings: Iterable[ReadingIn]) -> IngestResult:
+        return await self.run(calls.post_readings(session_id, readings))
+
+    async def list_readings(
+        self, session_id: str, *, since_seq: int | None = None, limit: int | None = None
+    ) -> Page[Reading]:
+        return await self.run(calls.list_readings(session_id, since_seq, limit))
+
+    async def latest_recommendation(self, session_id: str) -> Recommendation:
+        return await self.run(calls.latest_recommendation(session_id))
+
+    async def list_recommendations(
+        self, session_id: str, *, since_seq: int | None = None, limit: int | None = None
+    ) -> Page[Recommendation]:
+        return await self.run(calls.list_recommendations(session_id, since_seq, limit))
+
+    async def record_infusion(
+        self,
+        session_id: str,
+        rate_ml_min: float,
+        *,
+        by: str | None = None,
+        recommendation_id: str | None = None,
+        started_at: datetime | None = None,
+    ) -> Infusion:
+        return await self.run(
+            calls.record_infusion(session_id, rate_ml_min, by, recommendation_id, started_at)
+        )
+
+    async def list_infusions(
+        self, session_id: str, *, limit: int | None = None, offset: int | None = None
+    ) -> Page[Infusion]:
+        return await self.run(calls.list_infusions(session_id, limit, offset))
+
+    async def request_fine_tune(
+        self, session_id: str, *, epochs: int | None = None, window_min: float | None = None
+    ) -> Job:
+        return await self.run(calls.request_fine_tune(session_id, epochs, window_min))
+
+    async def get_job(self, job_id: str) -> Job:
+        return await self.run(calls.get_job(job_id))
+
+    async def cancel_job(self, job_id: str) -> Job:
+        return await self.run(calls.cancel_job(job_id))
+
+    async def list_jobs(self, session_id: str) -> list[Job]:
+        return await self.run(calls.list_jobs(session_id))
+
+    async def model_versions(self, session_id: str) -> list[ModelVersion]:
+        return await self.run(calls.model_versions(session_id))
+
+    async def list_alarms(
+        self,
+        session_id: str,
+        *,
+        active_only: bool = False,
+        limit: int | None = None,
+        offset: int | None = None,
+    ) -> Page[Alarm]:
+        return await self.run(calls.list_alarms(session_id, active_only, limit, offset))
+
+    async def acknowledge_alarm(self, alarm_id: str, *, by: str, silence_min: float | None = None) -> Alarm:
+        return await self.run(calls.acknowledge_alarm(alarm_id, by, silence_min))
+
+    async def history(self, session_id: str) -> History:
+        return await self.run(calls.history_json(session_id))
+
+    async def history_text(self, session_id: str, fmt: str = "csv") -> str:
+        return await self.run(calls.history_raw(session_id, fmt))
+
+    async def audit(
+        self, *, session_id: str | None = None, limit: int | None = None, before_id: int | None = None
+    ) -> AuditPage:
+        return await self.run(calls.audit(session_id, limit, before_id))
+
+    async def create_token(
+        self, role: str, *, label: str | None = None, session_id: str | None = None
+    ) -> CreatedToken:
+        return await self.run(calls.create_token(role, label, session_id))
+
+    async def grant_session(self, session_id: str, token_id: str) -> None:
+        await self.run(calls.grant_session(session_id, token_id))

@@ -1,0 +1,71 @@
+"""Latency and throughput bookkeeping for the load test (pure, no I/O)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class LatencyRecorder:
+    """Collects end-to-end latencies (ms) and error counts by kind."""
+
+    latencies_ms: list[float] = field(default_factory=list)
+    errors: dict[str, int] = field(default_factory=dict)
+    recommendations: int = 0
+    warming_up: int = 0
+
+    def record(self, latency_ms: float, *, got_recommendation: bool) -> None:
+        self.latencies_ms.append(latency_ms)
+        if got_recommendation:
+            self.recommendations += 1
+        else:
+            self.warming_up += 1
+
+    def record_error(self, kind: str) -> None:
+        self.errors[kind] = self.errors.get(kind, 0) + 1
+
+    @property
+    def n_ok(self) -> int:
+        return len(self.latencies_ms)
+
+    @property
+    def n_errors(self) -> int:
+        return sum(self.errors.values())
+
+
+@dataclass(frozen=True)
+class LatencySummary:
+    n: int
+    mean_ms: float
+    p50_ms: float
+    p95_ms: float
+    p99_ms: float
+    max_ms: float
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {
+            "n": self.n,
+            "mean_ms": self.mean_ms,
+            "p50_ms": self.p50_ms,
+            "p95_ms": self.p95_ms,
+            "p99_ms": self.p99_ms,
+            "max_ms": self.max_ms,
+        }
+
+
+def summarize_latencies(latencies_ms: list[float]) -> LatencySummary:
+    """Percentiles by numpy's default linear interpolation; all zeros for an empty sample."""
+    if not latencies_ms:
+        return LatencySummary(0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    arr = np.asarray(latencies_ms, dtype=float)
+    p50, p95, p99 = np.percentile(arr, [50, 95, 99])
+    return LatencySummary(
+        n=int(arr.size),
+        mean_ms=round(float(arr.mean()), 2),
+        p50_ms=round(float(p50), 2),
+        p95_ms=round(float(p95), 2),
+        p99_ms=round(float(p99), 2),
+        max_ms=round(float(arr.max()), 2),
+    )

@@ -1,0 +1,314 @@
+"""BNSSM: deterministic autoencoder + Bayes-by-backprop transition, and the virtual patient generator.
+
+Structure (docs/CONTRACTS.md): encoder ``MLP(2N -> L)`` on the same input as the UVAE-SSM, decoder
+``MLP(L -> 1)`` with ``y = y_mean + y_std * o0``, transition ``x + BayesianMLP(concat(x, u / U_SCALE))``
+whose weights are mean-field Gaussians ``N(mu, softplus(rho)^2)`` (Blundell et al. 2015).
+
+A virtual patient is one weight draw held for a whole trajectory (paper Fig. 1b). Patients step in
+numpy so that an 1800-step closed-loop run costs milliseconds, and expose their latent state so that
+the closed-loop engine can inject hemorrhage as a latent perturbation.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from models.nets import MLP, export_layers, mlp_forward_numpy
+from models.uvae_ssm import DT_MIN, U_SCALE, as_batch, encoder_input
+
+BNSSM_FORMAT = "bnssm-1"
+RHO_INIT = -6.0  # softplus(-6) ~ 2.5e-3: start close to a deterministic network
+
+# One sampled weight set: per layer (W [T, out, in], b [T, out]).
+SampledWeights = list[tuple[torch.Tensor, torch.Tensor]]
+
+
+class BayesianLinear(nn.Module):
+    """Linear layer with a factorised Gaussian posterior over weights and biases."""
+
+    def __init__(self, n_in: int, n_out: int) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(n_in)
+        self.weight_mu = nn.Parameter(torch.empty(n_out, n_in).uniform_(-bound, bound))
+        self.weight_rho = nn.Parameter(torch.full((n_out, n_in), RHO_INIT))
+        self.bias_mu = nn.Parameter(torch.empty(n_out).uniform_(-bound, bound))
+        self.bias_rho = nn.Parameter(torch.full((n_out,), RHO_INIT))
+
+    def sigmas(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return F.softplus(self.weight_rho), F.softplus(self.bias_rho)
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``n`` reparameterised draws ``mu + sigma * eps`` (differentiable in mu and rho)."""
+        w_sigma, b_sigma = self.sigmas()
+        eps_w = torch.randn((n, *self.weight_mu.shape), generator=generator)
+        eps_b = torch.randn((n, *self.bias_mu.shape), generator=generator)
+        return self.weight_mu + w_sigma * eps_w, self.bias_mu + b_sigma * eps_b
+
+    def kl_to_prior(self, prior_sigma: float) -> torch.Tensor:
+        """Closed-form ``KL(q || N(0, prior_sigma^2))`` summed over this layer's parameters."""
+        total = torch.zeros(())
+        for mu, sigma in ((self.weight_mu, self.sigmas()[0]), (self.bias_mu, self.sigmas()[1])):
+            total = (
+                total
+                + (torch.log(prior_sigma / sigma) + (sigma**2 + mu**2) / (2 * prior_sigma**2) - 0.5).sum()
+            )
+        return total
+
+
+class BayesianMLP(nn.Module):
+    """``BayesianLinear -> tanh -> ... -> BayesianLinear`` (same shape convention as ``models.nets.MLP``)."""
+
+    def __init__(self, n_in: int, n_hidden: int, n_out: int, n_hidden_layers: int = 2) -> None:
+        super().__init__()
+        sizes = [n_in] + [n_hidden] * n_hidden_layers + [n_out]
+        self.layers = nn.ModuleList(BayesianLinear(a, b) for a, b in itertools.pairwise(sizes))
+
+    def sample_weights(self, n: int, generator: torch.Generator | None = None) -> SampledWeights:
+        return [layer.sample(n, generator) for layer in self.layers]
+
+    def mean_weights(self) -> SampledWeights:
+        return [(layer.weight_mu.unsqueeze(0), layer.bias_mu.unsqueeze(0)) for layer in self.layers]
+
+    def forward(self, h: torch.Tensor, weights: SampledWeights | None = None) -> torch.Tensor:
+        """``h`` of shape ``[T, B, in]`` with ``T`` weight draws (``weights=None``: posterior means, T=1)."""
+        weights = self.mean_weights() if weights is None else weights
+        for i, (w, b) in enumerate(weights):
+            h = torch.baddbmm(b.unsqueeze(1), h, w.transpose(1, 2))
+            if i < len(weights) - 1:
+                h = torch.tanh(h)
+        return h
+
+    def kl_to_prior(self, prior_sigma: float) -> torch.Tensor:
+        return sum((layer.kl_to_prior(prior_sigma) for layer in self.layers), torch.zeros(()))
+
+    def n_parameters(self) -> int:
+        return sum(layer.weight_mu.numel() + layer.bias_mu.numel() for layer in self.layers)
+
+
+class BNSSM(nn.Module):
+    """Deterministic AE (encoder, decoder) + Bayesian residual transition ``x + f_beta(x, u)``."""
+
+    dt_min = DT_MIN
+
+    def __init__(
+        self,
+        *,
+        window: int = 20,
+        latent_dim: int = 6,
+        hidden: int = 48,
+        n_hidden_layers: int = 2,
+        prior_sigma: float = 0.1,
+        y_mean: float = 80.0,
+        y_std: float = 15.0,
+    ) -> None:
+        super().__init__()
+        self.window = window
+        self.latent_dim = latent_dim
+        self.hidden = hidden
+        self.n_hidden_layers = n_hidden_layers
+        self.prior_sigma = prior_sigma
+        self.encoder = MLP(2 * window, hidden, latent_dim, n_hidden_layers)
+        self.decoder = MLP(latent_dim, hidden, 1, n_hidden_layers)
+        self.transition_net = BayesianMLP(latent_dim + 1, hidden, latent_dim, n_hidden_layers)
+        self.register_buffer("y_mean", torch.tensor(float(y_mean)))
+        self.register_buffer("y_std", torch.tensor(float(y_std)))
+        with torch.no_grad():
+            self.transition_net.layers[-1].weight_mu.mul_(0.1)
+            self.transition_net.layers[-1].bias_mu.zero_()
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return {
+            "format": BNSSM_FORMAT,
+            "window": self.window,
+            "latent_dim": self.latent_dim,
+            "hidden": self.hidden,
+            "n_hidden_layers": self.n_hidden_layers,
+            "prior_sigma": self.prior_sigma,
+            "u_scale": U_SCALE,
+            "dt_min": DT_MIN,
+        }
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> BNSSM:
+        return cls(
+            window=int(config["window"]),
+            latent_dim=int(config["latent_dim"]),
+            hidden=int(config["hidden"]),
+            n_hidden_layers=int(config["n_hidden_layers"]),
+            prior_sigma=float(config["prior_sigma"]),
+        )
+
+    def set_normalisation(self, y_mean: float, y_std: float) -> None:
+        if not np.isfinite(y_mean) or not np.isfinite(y_std) or y_std <= 0:
+            raise ValueError(f"normalisation needs finite mean and positive std, got {y_mean}, {y_std}")
+        self.y_mean.fill_(float(y_mean))
+        self.y_std.fill_(float(y_std))
+
+    def encode(self, map_window: torch.Tensor, infusion_window: torch.Tensor) -> torch.Tensor:
+        """Deterministic latent state ``[B, L]`` at the newest reading of the window."""
+        return self.encoder(encoder_input(map_window, infusion_window, self.y_mean, self.y_std))
+
+    def transition(
+        self, x: torch.Tensor, u_ml_min: torch.Tensor, weights: SampledWeights | None = None
+    ) -> torch.Tensor:
+        """One step for ``T`` weight draws: ``x`` ``[T, B, L]`` (or ``[B, L]`` with posterior means)."""
+        squeeze = x.dim() == 2
+        x3 = x.unsqueeze(0) if squeeze else x
+        u = u_ml_min.reshape(*x3.shape[:-1], 1).to(x3.dtype) / U_SCALE
+        x_next = x3 + self.transition_net(torch.cat((x3, u), dim=-1), weights)
+        return x_next.squeeze(0) if squeeze else x_next
+
+    def decode(self, x: torch.Tensor) -> torch.Tensor:
+        """MAP in mmHg, shape ``x.shape[:-1]``."""
+        return self.y_mean + self.y_std * self.decoder(x)[..., 0]
+
+    def kl(self) -> torch.Tensor:
+        return self.transition_net.kl_to_prior(self.prior_sigma)
+
+    def rollout(
+        self, x0: torch.Tensor, future_infusion_ml_min: torch.Tensor, weights: SampledWeights | None = None
+    ) -> torch.Tensor:
+        """``y[k+1..k+H]`` ``[T, B, H]`` from ``x0`` ``[T, B, L]`` (or ``[B, H]`` from ``[B, L]``)."""
+        x = x0
+        ys = []
+        for j in range(future_infusion_ml_min.shape[-1]):
+            u = future_infusion_ml_min[..., j].expand(x.shape[:-1])
+            x = self.transition(x, u, weights)
+            ys.append(self.decode(x))
+        return torch.stack(ys, dim=-1)
+
+
+class VirtualPatient:
+    """One BNSSM weight draw held for a whole trajectory, stepped in numpy."""
+
+    def __init__(
+        self,
+        encoder: list[tuple[np.ndarray, np.ndarray]],
+        transition: list[tuple[np.ndarray, np.ndarray]],
+        decoder: list[tuple[np.ndarray, np.ndarray]],
+        y_mean: float,
+        y_std: float,
+        window: int,
+        draw_index: int,
+    ) -> None:
+        self._encoder = encoder
+        self._transition = transition
+        self._decoder = decoder
+        self._y_mean = y_mean
+        self._y_std = y_std
+        self.window = window
+        self.draw_index = draw_index
+        self.latent_dim = decoder[0][0].shape[1]
+        self._state = np.zeros(self.latent_dim)
+
+    @property
+    def state(self) -> np.ndarray:
+        """The latent state (a copy); assign to perturb it, e.g. to inject hemorrhage."""
+        return self._state.copy()
+
+    @state.setter
+    def state(self, value: np.ndarray) -> None:
+        value = np.asarray(value, dtype=np.float64).reshape(-1)
+        if value.shape != (self.latent_dim,) or not np.all(np.isfinite(value)):
+            raise ValueError(f"state must be {self.latent_dim} finite values, got {value!r}")
+        self._state = value.copy()
+
+    def reset(self, map_window: np.ndarray, infusion_window: np.ndarray) -> float:
+        """Encode the start state from a measured window (``y[k-N+1..k]``, ``u[k-N..k-1]``); returns its MAP."""
+        map_window = np.asarray(map_window, dtype=np.float64)
+        infusion_window = np.asarray(infusion_window, dtype=np.float64)
+        if map_window.shape != (self.window,) or infusion_window.shape != (self.window,):
+            raise ValueError(f"windows must hold {self.window} values each")
+        h = np.concatenate(((map_window - self._y_mean) / self._y_std, infusion_window / U_SCALE))
+        self._state = mlp_forward_numpy(self._encoder, h)
+        return self.map_of(self._state)
+
+    def step(self, infusion_ml_min: float) -> float:
+        """Advance one 0.1-min interval under ``infusion_ml_min``; returns the (noiseless) MAP at its end."""
+        u = float(infusion_ml_min)
+        if not math.isfinite(u):
+            raise ValueError(f"infusion rate must be finite, got {infusion_ml_min}")
+        h = np.append(self._state, u / U_SCALE)
+        self._state = self._state + mlp_forward_numpy(self._transition, h)
+        return self.map_of(self._state)
+
+    def map_of(self, state: np.ndarray) -> float:
+        return float(self._y_mean + self._y_std * mlp_forward_numpy(self._decoder, np.asarray(state))[0])
+
+    def map_gradient(self, state: np.ndarray) -> np.ndarray:
+        """``d MAP / d state`` (mmHg per latent unit) by the chain rule through the tanh decoder."""
+        h = np.asarray(state, dtype=np.float64)
+        jac = np.eye(h.shape[0])
+        for i, (w, b) in enumerate(self._decoder):
+            h = w @ h + b
+            jac = w @ jac
+            if i < len(self._decoder) - 1:
+                h = np.tanh(h)
+                jac = (1.0 - h**2)[:, None] * jac
+        return self._y_std * jac[0]
+
+
+class VirtualPatientGenerator:
+    """Draws virtual patients (independent transition-weight samples) from a trained BNSSM."""
+
+    def __init__(self, bnssm: BNSSM) -> None:
+        self.window = bnssm.window
+        self._encoder = export_layers(bnssm.encoder)
+        self._decoder = export_layers(bnssm.decoder)
+        self._y_mean = float(bnssm.y_mean)
+        self._y_std = float(bnssm.y_std)
+        self._posterior = [
+            (
+                layer.weight_mu.detach().double().numpy().copy(),
+                layer.sigmas()[0].detach().double().numpy().copy(),
+                layer.bias_mu.detach().double().numpy().copy(),
+                layer.sigmas()[1].detach().double().numpy().copy(),
+            )
+            for layer in bnssm.transition_net.layers
+        ]
+
+    def draw(self, n: int, seed: int) -> list[VirtualPatient]:
+        """``n`` patients; the same ``seed`` gives the same patients, patient i from its own draw."""
+        if n < 1:
+            raise ValueError(f"n must be positive, got {n}")
+        if seed < 0:
+            raise ValueError(f"seed must be non-negative, got {seed}")
+        rng = np.random.default_rng(seed)
+        patients = []
+        for i in range(n):
+            transition = [
+                (
+                    w_mu + w_sigma * rng.standard_normal(w_mu.shape),
+                    b_mu + b_sigma * rng.standard_normal(b_mu.shape),
+                )
+                for w_mu, w_sigma, b_mu, b_sigma in self._posterior
+            ]
+            patients.append(
+                VirtualPatient(
+                    self._encoder, transition, self._decoder, self._y_mean, self._y_std, self.window, i
+                )
+            )
+        return patients
+
+    def nominal(self) -> VirtualPatient:
+        """The posterior-mean patient (no weight noise), useful as a reference trajectory."""
+        transition = [(w_mu.copy(), b_mu.copy()) for w_mu, _, b_mu, _ in self._posterior]
+        return VirtualPatient(
+            self._encoder, transition, self._decoder, self._y_mean, self._y_std, self.window, -1
+        )
+
+
+def encode_batch(model: BNSSM, map_window: np.ndarray, infusion_window: np.ndarray) -> torch.Tensor:
+    """Convenience: encode numpy windows (``[N]`` or ``[B, N]``) with the BNSSM encoder."""
+    return model.encode(
+        as_batch(map_window, model.window, "map_window"),
+        as_batch(infusion_window, model.window, "infusion_window"),
+    )

@@ -1,0 +1,80 @@
+"""The controllers' shared settings and the plain result of one solve (docs/CONTRACTS.md)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.stats import norm
+
+CONTROLLER_NAMES: dict[str, str] = {"srbf": "sRBF-MPC", "sq": "sQ-MPC", "q": "Q-MPC"}
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Paper section II-B / IV defaults; every limit is a parameter."""
+
+    horizon: int = 20  # Nh steps of dt_min
+    n_basis: int = 10  # Nb Gaussian RBFs (sRBF-MPC only)
+    epsilon: float = 0.5  # RBF shape parameter
+    q: float = 3.0  # weight on (mu_y - target)^2
+    r: float = 0.1  # weight on u^2
+    s: float = 0.01  # weight on (delta u)^2
+    target_mmhg: float = 80.0
+    floor_mmhg: float = 60.0
+    confidence: float = 0.95  # P(y >= floor) required at every step
+    u_max_ml_min: float = 100.0
+    dt_min: float = 0.1
+    max_iter: int = 60  # SLSQP iterations per solve
+    slack_penalty: float = 1.0e3  # per mmHg of unmet margin, in units of the normalised cost
+    ftol: float = 1.0e-6  # SLSQP accuracy on the normalised cost
+    max_outer: int = 2  # re-linearisations of the uncertainty terms per solve
+    outer_tol_ml_min: float = 1.0  # re-linearise when the plan moved further than this from the reference
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.n_basis < 1:
+            raise ValueError("horizon and n_basis must be >= 1")
+        if not 0.5 <= self.confidence < 1.0:
+            raise ValueError(f"confidence must be in [0.5, 1), got {self.confidence}")
+        if not np.isfinite(self.u_max_ml_min) or self.u_max_ml_min <= 0.0:
+            raise ValueError(f"u_max_ml_min must be positive and finite, got {self.u_max_ml_min}")
+        if not (np.isfinite(self.target_mmhg) and np.isfinite(self.floor_mmhg)):
+            raise ValueError("target and floor must be finite")
+        if min(self.q, self.r, self.s) < 0.0 or self.q <= 0.0:
+            raise ValueError("cost weights must be non-negative and q > 0")
+        if self.epsilon <= 0.0 or self.max_iter < 1 or self.max_outer < 1:
+            raise ValueError("epsilon, max_iter and max_outer must be positive")
+
+    @property
+    def z(self) -> float:
+        """``Phi^-1(confidence)``: 1.645 for 95 %."""
+        return float(norm.ppf(self.confidence))
+
+
+@dataclass
+class ControlResult:
+    """One recommendation; arrays cover the predictions ``y[k+1..k+Nh]`` under ``planned_ml_min``."""
+
+    controller: str  # "sRBF-MPC" | "sQ-MPC" | "Q-MPC"
+    rate_ml_min: float  # first move: finite, in [0, u_max]
+    planned_ml_min: np.ndarray
+    mean_mmhg: np.ndarray
+    sigma_mmhg: np.ndarray
+    lower_mmhg: np.ndarray  # mean - z sigma
+    margin_mmhg: np.ndarray  # lower - floor
+    min_margin_mmhg: float
+    constraint_enforced: bool  # False for Q-MPC
+    constraint_satisfied: bool  # min margin >= 0 at the returned plan (verified with the full propagation)
+    solver_status: str  # "optimal" | "iteration_limit" | "constraint_unmet" | "solver_error" | "fallback"
+    solver_message: str
+    iterations: int
+    solve_ms: float
+    bound: list[str] = field(default_factory=list)  # "u_max" | "u_min" | "chance_constraint"
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready copy (lists instead of arrays)."""
+        out: dict[str, Any] = {}
+        for key, value in self.__dict__.items():
+            out[key] = value.tolist() if isinstance(value, np.ndarray) else value
+        return out

@@ -1,0 +1,341 @@
+"""sRBF-MPC, sQ-MPC and Q-MPC: one receding-horizon SLSQP solver over the shared problem.
+
+Per solve (docs/control.md has the reasoning):
+
+1. encode the window -> posterior ``(mu_x, std_x)`` of the latent state now;
+2. reference plan = the previous plan shifted by one step (warm start), else the running rate;
+3. sigma-point propagation with exact derivatives at the reference -> the uncertainty terms,
+   linearised (``problem.Linearisation``);
+4. SLSQP on the Gauss-Newton-rescaled variables; each iterate shoots the posterior-mean trajectory
+   through the transition network with exact forward-mode derivatives (``network.py``);
+5. the full sigma-point propagation at the new plan verifies the chance constraint; if the
+   linearisation was off by more than ``LINEARISATION_TOL_MMHG`` the terms are re-linearised there and
+   the solve repeats (at most ``max_outer`` times);
+6. the first rate is returned, clipped to ``[0, u_max]``; any failure falls back to the best of a few
+   safe plans and says so.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+
+from models.control.config import CONTROLLER_NAMES, ControlResult, ControllerConfig
+from models.control.network import NumpyUVAESSM
+from models.control.problem import (
+    Evaluation,
+    Linearisation,
+    evaluate,
+    gauss_newton_scaling,
+    rbf_basis,
+    tracking_cost,
+)
+from models.control.uncertainty import PredictiveMoments, unscented_moments
+from models.uvae_ssm import UVAESSM
+
+LINEARISATION_TOL_MMHG = 0.1  # re-linearise when the frozen uncertainty terms are off by more than this
+ACTIVE_TOL_MMHG = 0.1  # a margin this close to zero counts as binding
+SATISFIED_TOL_MMHG = 1e-3  # numerical tolerance on "margin >= 0"
+BOUND_TOL_ML_MIN = 1e-3
+SLSQP_STATUS = {0: "optimal", 9: "iteration_limit"}
+
+
+@dataclass
+class _Plan:
+    """A candidate answer: rates and the verified predictive moments along them."""
+
+    u: np.ndarray
+    moments: PredictiveMoments
+
+
+class MPCController:
+    """One controller instance per patient session; ``solve`` may run on a worker thread."""
+
+    def __init__(self, kind: str, model: UVAESSM, config: ControllerConfig | None = None) -> None:
+        if kind not in CONTROLLER_NAMES:
+            raise ValueError(f"unknown controller {kind!r}; choose one of {sorted(CONTROLLER_NAMES)}")
+        self.kind = kind
+        self.name = CONTROLLER_NAMES[kind]
+        self.config = config or ControllerConfig()
+        self.enforce_chance = kind in ("srbf", "sq")
+        h = self.config.horizon
+        self.basis = rbf_basis(h, self.config.n_basis, self.config.epsilon) if kind == "srbf" else np.eye(h)
+        self._basis_pinv = np.linalg.pinv(self.basis)
+        self._lock = threading.Lock()
+        self._model = NumpyUVAESSM(model)
+        self._warm_u: np.ndarray | None = None
+
+    # --- public API ---------------------------------------------------------------------------------
+    def update_model(self, model: UVAESSM) -> None:
+        """Swap in a fine-tuned model; the warm start is kept (the plan is still a good first guess)."""
+        numpy_model = NumpyUVAESSM(model)
+        with self._lock:
+            self._model = numpy_model
+
+    def reset(self) -> None:
+        """Forget the previous plan (next solve starts cold)."""
+        with self._lock:
+            self._warm_u = None
+
+    def solve(
+        self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float
+    ) -> ControlResult:
+        """The recommended rate for the interval starting now (see CONTRACTS.md for the window layout)."""
+        y_win = np.asarray(map_window, dtype=np.float64).reshape(-1)
+        u_win = np.asarray(infusion_window, dtype=np.float64).reshape(-1)
+        with self._lock:
+            model = self._model
+            if y_win.shape[0] != model.window or u_win.shape[0] != model.window:
+                raise ValueError(
+                    f"windows must hold {model.window} values each, got {y_win.shape[0]} and {u_win.shape[0]}"
+                )
+            started = time.perf_counter()
+            try:
+                result = self._solve(model, y_win, u_win, previous_rate_ml_min, started)
+            except Exception as exc:  # never no answer: a safe plan, and the reason
+                result = self._fallback(model, y_win, u_win, previous_rate_ml_min, started, f"{type(exc).__name__}: {exc}")
+            self._warm_u = result.planned_ml_min.copy() if result.solver_status != "fallback" else None
+            return result
+
+    # --- the solve ----------------------------------------------------------------------------------
+    def _solve(
+        self, model: NumpyUVAESSM, y_win: np.ndarray, u_win: np.ndarray, previous_rate: float, started: float
+    ) -> ControlResult:
+        cfg = self.config
+        if not (np.all(np.isfinite(y_win)) and np.all(np.isfinite(u_win))):
+            raise ValueError("the MAP or infusion window holds non-finite values")
+        prev = float(np.clip(previous_rate, 0.0, cfg.u_max_ml_min)) if np.isfinite(previous_rate) else 0.0
+        mu_x, std_x = model.encode(y_win, u_win)
+        if not (np.all(np.isfinite(mu_x)) and np.all(np.isfinite(std_x))):
+            raise FloatingPointError("the encoder returned a non-finite latent state")
+        w_ref = self._warm_weights(prev)
+        iterations = 0
+        status, message = "optimal", ""
+        for outer in range(cfg.max_outer):
+            u_ref = self.basis @ w_ref
+            ref = unscented_moments(model, mu_x, std_x, u_ref, with_jacobian=True)
+            lin = _linearise(u_ref, ref)
+            w_new, s_new, res_status, message, nit = self._slsqp(model, mu_x, w_ref, prev, lin)
+            iterations += nit
+            status = SLSQP_STATUS.get(res_status, "solver_error")
+            u_new = np.clip(self.basis @ w_new, 0.0, cfg.u_max_ml_min)
+            verified = unscented_moments(model, mu_x, std_x, u_new, with_jacobian=False)
+            if not (np.all(np.isfinite(verified.mean_mmhg)) and np.all(np.isfinite(verified.sigma_mmhg))):
+                raise FloatingPointError("the model's prediction along the plan is non-finite")
+            predicted = _predicted_by_linearisation(model, mu_x, u_new, lin)
+            lin_error = max(
+                float(np.max(np.abs(predicted[0] - verified.mean_mmhg))),
+                float(np.max(np.abs(predicted[1] - verified.sigma_mmhg))) * cfg.z,
+            )
+            if lin_error <= LINEARISATION_TOL_MMHG or outer + 1 == cfg.max_outer:
+                break
+            if float(np.max(np.abs(u_new - u_ref))) <= cfg.outer_tol_ml_min:
+                break
+            w_ref = w_new
+        plan = _Plan(u_new, verified)
+        if status == "solver_error":
+            # SLSQP stopped abnormally: keep its (projected) iterate only if it beats the safe plans
+            safe = self._best_safe_plan(model, mu_x, std_x, prev)
+            if self._merit(safe, prev) < self._merit(plan, prev):
+                return self._result(safe, prev, "fallback", f"SLSQP: {message}; used the best safe plan", iterations, started)
+        return self._result(plan, prev, status, message, iterations, started)
+
+    def _slsqp(
+        self, model: NumpyUVAESSM, mu_x: np.ndarray, w_ref: np.ndarray, prev: float, lin: Linearisation
+    ) -> tuple[np.ndarray, float, int, str, int]:
+        cfg = self.config
+        basis = self.basis
+        dmean_ref = lin.d_offset + _centre(model, mu_x, lin.u_ref)[1]
+        scaling = gauss_newton_scaling(cfg, basis, dmean_ref)
+        n_w = basis.shape[1]
+        cache: dict[str, object] = {"key": None, "eval": None}
+
+        def at(v: np.ndarray) -> Evaluation:
+            key = v[:n_w].tobytes()
+            if cache["key"] != key:
+                w = w_ref + scaling @ v[:n_w]
+                centre, dcentre = _centre(model, mu_x, basis @ w)
+                cache["eval"] = evaluate(cfg, basis, w, prev, centre, dcentre, lin)
+                cache["key"] = key
+            ev = cache["eval"]
+            assert isinstance(ev, Evaluation)
+            return ev
+
+        enforce = self.enforce_chance
+        n_v = n_w + (1 if enforce else 0)
+        rho = cfg.slack_penalty
+
+        def fun(v: np.ndarray) -> float:
+            return at(v).cost + (rho * float(v[n_w]) if enforce else 0.0)
+
+        def jac(v: np.ndarray) -> np.ndarray:
+            g = np.zeros(n_v)
+            g[:n_w] = scaling.T @ at(v).grad_w
+            if enforce:
+                g[n_w] = rho
+            return g
+
+        k_u = basis @ scaling  # du/dy, constant
+        zero_col = np.zeros((cfg.horizon, n_v - n_w))
+        bounds_jac_lo = np.hstack((k_u, zero_col))
+        constraints: list[dict[str, object]] = [
+            {"type": "ineq", "fun": lambda v: at(v).u, "jac": lambda v: bounds_jac_lo},
+            {"type": "ineq", "fun": lambda v: cfg.u_max_ml_min - at(v).u, "jac": lambda v: -bounds_jac_lo},
+        ]
+        if enforce:
+            ones = np.ones((cfg.horizon, 1))
+            constraints.append(
+                {
+                    "type": "ineq",
+                    "fun": lambda v: at(v).margin + v[n_w],
+                    "jac": lambda v: np.hstack((at(v).dmargin_dw @ scaling, ones)),
+                }
+            )
+        v0 = np.zeros(n_v)
+        if enforce:
+            v0[n_w] = max(0.0, -float(np.min(at(v0).margin)))
+        bounds = [(None, None)] * n_w + ([(0.0, None)] if enforce else [])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            res = minimize(
+                fun,
+                v0,
+                jac=jac,
+                method="SLSQP",
+                bounds=bounds,
+                constraints=constraints,
+                options={"maxiter": cfg.max_iter, "ftol": cfg.ftol},
+            )
+        v = np.asarray(res.x, dtype=float)
+        if not np.all(np.isfinite(v)):
+            raise FloatingPointError(f"SLSQP returned a non-finite iterate ({res.message})")
+        w = w_ref + scaling @ v[:n_w]
+        return w, float(v[n_w]) if enforce else 0.0, int(res.status), str(res.message), int(res.nit)
+
+    # --- warm start, fallback, result -----------------------------------------------------------------
+    def _warm_weights(self, prev: float) -> np.ndarray:
+        h = self.config.horizon
+        if self._warm_u is not None and self._warm_u.shape == (h,) and np.all(np.isfinite(self._warm_u)):
+            shifted = np.append(self._warm_u[1:], self._warm_u[-1])
+        else:
+            shifted = np.full(h, prev)
+        shifted = np.clip(shifted, 0.0, self.config.u_max_ml_min)
+        return self._basis_pinv @ shifted
+
+    def _merit(self, plan: _Plan, prev: float) -> float:
+        cost = tracking_cost(self.config, plan.u, plan.moments.mean_mmhg, prev)
+        if self.enforce_chance:
+            margin = _margin(self.config, plan.moments)
+            cost += self.config.slack_penalty * max(0.0, -float(np.min(margin)))
+        return cost if np.isfinite(cost) else float("inf")
+
+    def _best_safe_plan(self, model: NumpyUVAESSM, mu_x: np.ndarray, std_x: np.ndarray, prev: float) -> _Plan:
+        cfg = self.config
+        candidates = [np.full(cfg.horizon, prev), np.zeros(cfg.horizon), np.full(cfg.horizon, cfg.u_max_ml_min)]
+        if self._warm_u is not None and np.all(np.isfinite(self._warm_u)):
+            candidates.insert(0, np.clip(np.append(self._warm_u[1:], self._warm_u[-1]), 0.0, cfg.u_max_ml_min))
+        plans = [_Plan(u, unscented_moments(model, mu_x, std_x, u, with_jacobian=False)) for u in candidates]
+        return min(plans, key=lambda plan: self._merit(plan, prev))
+
+    def _fallback(
+        self,
+        model: NumpyUVAESSM,
+        y_win: np.ndarray,
+        u_win: np.ndarray,
+        previous_rate: float,
+        started: float,
+        reason: str,
+    ) -> ControlResult:
+        cfg = self.config
+        prev = float(np.clip(previous_rate, 0.0, cfg.u_max_ml_min)) if np.isfinite(previous_rate) else 0.0
+        try:
+            mu_x, std_x = model.encode(y_win, u_win)
+            plan = self._best_safe_plan(model, mu_x, std_x, prev)
+            if not np.isfinite(self._merit(plan, prev)):
+                raise FloatingPointError("no safe plan has a finite prediction")
+            return self._result(plan, prev, "fallback", f"{reason}; used the best safe plan", 0, started)
+        except Exception as exc:  # the model itself cannot predict: hold the running rate
+            nan = np.full(cfg.horizon, np.nan)
+            moments = PredictiveMoments(nan, nan.copy(), nan.copy(), None, None, None)
+            plan = _Plan(np.full(cfg.horizon, prev), moments)
+            message = f"{reason}; no prediction possible ({type(exc).__name__}), holding the running rate"
+            return self._result(plan, prev, "fallback", message, 0, started)
+
+    def _result(
+        self, plan: _Plan, prev: float, status: str, message: str, iterations: int, started: float
+    ) -> ControlResult:
+        cfg = self.config
+        u = np.clip(np.nan_to_num(plan.u, nan=prev), 0.0, cfg.u_max_ml_min)
+        mean, sigma = plan.moments.mean_mmhg, plan.moments.sigma_mmhg
+        lower = mean - cfg.z * sigma
+        margin = lower - cfg.floor_mmhg
+        min_margin = float(np.min(margin)) if np.all(np.isfinite(margin)) else float("nan")
+        satisfied = bool(np.isfinite(min_margin) and min_margin >= -SATISFIED_TOL_MMHG)
+        if self.enforce_chance and not satisfied and status == "optimal":
+            status = "constraint_unmet"
+            message = f"{message}; the {cfg.confidence:.0%} floor cannot be met (min margin {min_margin:.2f} mmHg)"
+        rate = float(u[0])
+        bound: list[str] = []
+        if rate >= cfg.u_max_ml_min - BOUND_TOL_ML_MIN:
+            bound.append("u_max")
+        if rate <= BOUND_TOL_ML_MIN:
+            bound.append("u_min")
+        if self.enforce_chance and np.isfinite(min_margin) and min_margin <= ACTIVE_TOL_MMHG:
+            bound.append("chance_constraint")
+        return ControlResult(
+            controller=self.name,
+            rate_ml_min=rate,
+            planned_ml_min=u,
+            mean_mmhg=mean,
+            sigma_mmhg=sigma,
+            lower_mmhg=lower,
+            margin_mmhg=margin,
+            min_margin_mmhg=min_margin,
+            constraint_enforced=self.enforce_chance,
+            constraint_satisfied=satisfied,
+            solver_status=status,
+            solver_message=message,
+            iterations=iterations,
+            solve_ms=(time.perf_counter() - started) * 1e3,
+            bound=bound,
+        )
+
+
+def _centre(model: NumpyUVAESSM, mu_x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Decoder mean along the posterior-mean trajectory, and its exact Jacobian in ``u``."""
+    roll = model.rollout(mu_x, u, with_jacobian=True)
+    assert roll.dmu_du is not None
+    return roll.mu_mmhg[0], roll.dmu_du[0]
+
+
+def _linearise(u_ref: np.ndarray, ref: PredictiveMoments) -> Linearisation:
+    assert ref.dmean_du is not None and ref.dsigma_du is not None and ref.dcentre_du is not None
+    return Linearisation(
+        u_ref=u_ref.copy(),
+        offset_ref=ref.mean_mmhg - ref.centre_mmhg,
+        d_offset=ref.dmean_du - ref.dcentre_du,
+        sigma_ref=ref.sigma_mmhg,
+        d_sigma=ref.dsigma_du,
+    )
+
+
+def _predicted_by_linearisation(
+    model: NumpyUVAESSM, mu_x: np.ndarray, u: np.ndarray, lin: Linearisation
+) -> tuple[np.ndarray, np.ndarray]:
+    centre = model.rollout(mu_x, u, with_jacobian=False).mu_mmhg[0]
+    delta = u - lin.u_ref
+    return centre + lin.offset_ref + lin.d_offset @ delta, lin.sigma_ref + lin.d_sigma @ delta
+
+
+def _margin(config: ControllerConfig, moments: PredictiveMoments) -> np.ndarray:
+    return moments.mean_mmhg - config.z * moments.sigma_mmhg - config.floor_mmhg
+
+
+def make_controller(kind: str, model: UVAESSM, config: ControllerConfig | None = None) -> MPCController:
+    """``kind`` in ``{"srbf", "sq", "q"}`` (sRBF-MPC, sQ-MPC, Q-MPC)."""
+    return MPCController(kind, model, config)

@@ -1,0 +1,296 @@
+"""The UVAE-SSM as plain arrays: encoder, horizon roll-outs and their exact derivatives, without torch.
+
+The controller evaluates tiny networks thousands of times per second; torch's per-call overhead
+dominates at these sizes, so the weights are exported once (``models.nets.export_layers``) and the
+roll-out runs in a numba kernel that carries exact derivatives through the ``tanh`` layers:
+
+* per step, the transition Jacobian ``[dx_next/dx, dx_next/du]`` by forward mode (``L + 1`` directions);
+* the decoder gradients ``d o0/dx``, ``d o1/dx`` by reverse mode (two outputs);
+* the trajectory sensitivity ``S_k = dx_k / du_{0..Nh-1}`` by ``S_{k+1} = A_k S_k + B_k e_k^T``.
+
+Everything the model defines (``U_SCALE``, ``SIGMA_FLOOR``, the log-std clamp, the MAP normalisation)
+is read from the model object, never copied.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from models.nets import MLP, export_layers, mlp_forward_numpy
+from models.uvae_ssm import UVAESSM
+
+
+@dataclass(frozen=True)
+class PackedMLP:
+    """A uniform-width ``tanh`` MLP as contiguous arrays the numba kernel can take."""
+
+    w_in: np.ndarray  # (n_in, H): transposed, so the kernel's inner loops are contiguous
+    b_in: np.ndarray  # (H,)
+    w_hidden: np.ndarray  # (n_hidden_layers - 1, H, H), each transposed
+    b_hidden: np.ndarray  # (n_hidden_layers - 1, H)
+    w_out: np.ndarray  # (H, n_out), transposed
+    b_out: np.ndarray  # (n_out,)
+
+    @classmethod
+    def from_mlp(cls, mlp: MLP) -> PackedMLP:
+        layers = export_layers(mlp)
+        if len(layers) < 2:
+            raise ValueError("the controller needs MLPs with at least one hidden layer")
+        (w_in, b_in), *hidden, (w_out, b_out) = layers
+        width = w_in.shape[0]
+        if any(w.shape != (width, width) for w, _ in hidden):
+            raise ValueError("the controller needs MLPs whose hidden layers all have the same width")
+        w_hidden = np.stack([w.T for w, _ in hidden]) if hidden else np.zeros((0, width, width))
+        b_hidden = np.stack([b for _, b in hidden]) if hidden else np.zeros((0, width))
+        return cls(
+            np.ascontiguousarray(w_in.T),
+            np.ascontiguousarray(b_in),
+            np.ascontiguousarray(w_hidden),
+            np.ascontiguousarray(b_hidden),
+            np.ascontiguousarray(w_out.T),
+            np.ascontiguousarray(b_out),
+        )
+
+    @property
+    def width(self) -> int:
+        return int(self.w_in.shape[1])
+
+
+@numba.njit(cache=True, inline="always")
+def _softplus(v: float) -> float:
+    return max(v, 0.0) + np.log1p(np.exp(-abs(v)))
+
+
+@numba.njit(cache=True, inline="always")
+def _sigmoid(v: float) -> float:
+    if v >= 0.0:
+        return 1.0 / (1.0 + np.exp(-v))
+    e = np.exp(v)
+    return e / (1.0 + e)
+
+
+@numba.njit(cache=True, inline="always")
+def _tanh(v: float) -> float:
+    # exact to rounding and ~3x faster than libm's tanh, which dominated the kernel's time
+    e = np.expm1(-2.0 * abs(v))
+    t = -e / (2.0 + e)
+    return t if v >= 0.0 else -t
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _layer_forward(w_t: np.ndarray, b: np.ndarray, h: np.ndarray, out: np.ndarray, squash: bool) -> None:
+    """``out = w @ h + b`` (optionally ``tanh``) from the transposed weights ``w_t = w.T``, no allocation."""
+    n_in, n_out = w_t.shape
+    for i in range(n_out):
+        out[i] = b[i]
+    for c in range(n_in):
+        hc = h[c]
+        for i in range(n_out):
+            out[i] += w_t[c, i] * hc
+    if squash:
+        for i in range(n_out):
+            out[i] = _tanh(out[i])
+
+
+@numba.njit(cache=True, fastmath=True)
+def _rollout_kernel(
+    x0: np.ndarray,  # (P, L)
+    u: np.ndarray,  # (Nh,) ml/min
+    tw_in: np.ndarray,  # transition weights, transposed: (in, out)
+    tb_in: np.ndarray,
+    tw_hid: np.ndarray,
+    tb_hid: np.ndarray,
+    tw_out: np.ndarray,
+    tb_out: np.ndarray,
+    dw_in: np.ndarray,  # decoder weights, transposed
+    db_in: np.ndarray,
+    dw_hid: np.ndarray,
+    db_hid: np.ndarray,
+    dw_out: np.ndarray,
+    db_out: np.ndarray,
+    y_mean: float,
+    y_std: float,
+    u_scale: float,
+    sigma_floor: float,
+    with_jacobian: bool,
+    mu: np.ndarray,  # out (P, Nh)
+    sigma: np.ndarray,  # out (P, Nh)
+    dmu: np.ndarray,  # out (P, Nh, Nh): d mu[p, k] / d u[j]
+    dsigma: np.ndarray,  # out (P, Nh, Nh)
+) -> None:
+    n_points, n_latent = x0.shape
+    horizon = u.shape[0]
+    width = tw_in.shape[1]
+    n_mid = tw_hid.shape[0]
+    n_mid_d = dw_hid.shape[0]
+    n_in = n_latent + 1
+    acts = np.empty((max(n_mid, n_mid_d) + 1, width))
+    inp = np.empty(n_in)
+    x = np.empty(n_latent)
+    dx = np.empty(n_latent)
+    out = np.empty(2)
+    # tangents are stored (direction, unit) so that every inner loop runs over contiguous memory
+    tan = np.empty((n_in, width))
+    tan_next = np.empty((n_in, width))
+    jout = np.empty((n_in, n_latent))  # jout[c, i] = d dx_i / d input_c
+    grad = np.empty((2, width))
+    grad_next = np.empty((2, width))
+    gx = np.empty((2, n_latent))
+    sens = np.zeros((horizon, n_latent))  # sens[j, i] = d x_i / d u_j
+    sens_new = np.empty(n_latent)
+    for p in range(n_points):
+        for i in range(n_latent):
+            x[i] = x0[p, i]
+        sens[:, :] = 0.0
+        for k in range(horizon):
+            # ---- transition forward, keeping the activations for the derivatives
+            for i in range(n_latent):
+                inp[i] = x[i]
+            inp[n_latent] = u[k] / u_scale
+            _layer_forward(tw_in, tb_in, inp, acts[0], True)
+            for m in range(n_mid):
+                _layer_forward(tw_hid[m], tb_hid[m], acts[m], acts[m + 1], True)
+            _layer_forward(tw_out, tb_out, acts[n_mid], dx, False)
+            if with_jacobian:
+                # ---- forward mode through the transition MLP, one tangent per input (L + 1)
+                for c in range(n_in):
+                    for i in range(width):
+                        tan[c, i] = (1.0 - acts[0, i] * acts[0, i]) * tw_in[c, i]
+                for m in range(n_mid):
+                    w_t = tw_hid[m]
+                    for c in range(n_in):
+                        for i in range(width):
+                            tan_next[c, i] = 0.0
+                        for q in range(width):
+                            tq = tan[c, q]
+                            for i in range(width):
+                                tan_next[c, i] += w_t[q, i] * tq
+                        for i in range(width):
+                            tan_next[c, i] *= 1.0 - acts[m + 1, i] * acts[m + 1, i]
+                    tan, tan_next = tan_next, tan
+                for c in range(n_in):
+                    for i in range(n_latent):
+                        jout[c, i] = 0.0
+                    for q in range(width):
+                        tq = tan[c, q]
+                        for i in range(n_latent):
+                            jout[c, i] += tw_out[q, i] * tq
+                # ---- S_{k+1} = (I + J_x) S_k, plus the direct effect of u_k
+                for j in range(k):
+                    for i in range(n_latent):
+                        sens_new[i] = sens[j, i]
+                    for c in range(n_latent):
+                        sc = sens[j, c]
+                        for i in range(n_latent):
+                            sens_new[i] += jout[c, i] * sc
+                    for i in range(n_latent):
+                        sens[j, i] = sens_new[i]
+                for i in range(n_latent):
+                    sens[k, i] = jout[n_latent, i] / u_scale
+            for i in range(n_latent):
+                x[i] += dx[i]
+            # ---- decoder forward
+            _layer_forward(dw_in, db_in, x, acts[0], True)
+            for m in range(n_mid_d):
+                _layer_forward(dw_hid[m], db_hid[m], acts[m], acts[m + 1], True)
+            _layer_forward(dw_out, db_out, acts[n_mid_d], out, False)
+            mu[p, k] = y_mean + y_std * out[0]
+            sigma[p, k] = y_std * (_softplus(out[1]) + sigma_floor)
+            if with_jacobian:
+                # ---- reverse mode: gradients of both decoder outputs w.r.t. the latent state
+                for r in range(2):
+                    for i in range(width):
+                        grad[r, i] = dw_out[i, r] * (1.0 - acts[n_mid_d, i] * acts[n_mid_d, i])
+                for m in range(n_mid_d - 1, -1, -1):
+                    w_t = dw_hid[m]  # w_t[q, i] = w[i, q]
+                    for r in range(2):
+                        for q in range(width):
+                            acc = 0.0
+                            for i in range(width):
+                                acc += w_t[q, i] * grad[r, i]
+                            grad_next[r, q] = acc * (1.0 - acts[m, q] * acts[m, q])
+                    grad, grad_next = grad_next, grad
+                for r in range(2):
+                    for c in range(n_latent):
+                        acc = 0.0
+                        for i in range(width):
+                            acc += dw_in[c, i] * grad[r, i]
+                        gx[r, c] = acc
+                scale_sigma = y_std * _sigmoid(out[1])
+                for j in range(k + 1):
+                    a0 = 0.0
+                    a1 = 0.0
+                    for c in range(n_latent):
+                        a0 += gx[0, c] * sens[j, c]
+                        a1 += gx[1, c] * sens[j, c]
+                    dmu[p, k, j] = y_std * a0
+                    dsigma[p, k, j] = scale_sigma * a1
+                for j in range(k + 1, horizon):
+                    dmu[p, k, j] = 0.0
+                    dsigma[p, k, j] = 0.0
+
+
+@dataclass
+class Rollout:
+    """Decoder outputs along the horizon for ``P`` start states (and optionally their u-derivatives)."""
+
+    mu_mmhg: np.ndarray  # (P, Nh)
+    sigma_mmhg: np.ndarray  # (P, Nh)
+    dmu_du: np.ndarray | None  # (P, Nh, Nh): d mu[p, k] / d u[j], zero for j > k (causality)
+    dsigma_du: np.ndarray | None
+
+
+class NumpyUVAESSM:
+    """Read-only array copy of a ``UVAESSM`` for the controller (safe to share between threads)."""
+
+    def __init__(self, model: UVAESSM) -> None:
+        config = model.config
+        self.window = int(model.window)
+        self.latent_dim = int(model.latent_dim)
+        self.u_scale = float(config["u_scale"])
+        self.sigma_floor = float(config["sigma_floor"])
+        self.log_std_min, self.log_std_max = (float(v) for v in config["log_std_bounds"])
+        self.y_mean = float(model.y_mean)
+        self.y_std = float(model.y_std)
+        self.encoder_layers = export_layers(model.encoder)
+        self.transition = PackedMLP.from_mlp(model.transition_net)
+        self.decoder = PackedMLP.from_mlp(model.decoder)
+        if self.decoder.width != self.transition.width:
+            raise ValueError("the transition and decoder networks must have the same hidden width")
+
+    def encode(
+        self, map_window_mmhg: np.ndarray, infusion_window_ml_min: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean and std of the latent state at the newest reading (same maths as ``UVAESSM.encode``)."""
+        features = np.concatenate(
+            ((map_window_mmhg - self.y_mean) / self.y_std, infusion_window_ml_min / self.u_scale)
+        )
+        out = mlp_forward_numpy(self.encoder_layers, features)
+        mu_x = out[: self.latent_dim]
+        std_x = np.exp(np.clip(out[self.latent_dim :], self.log_std_min, self.log_std_max))
+        return mu_x, std_x
+
+    def rollout(self, x0: np.ndarray, u_ml_min: np.ndarray, *, with_jacobian: bool) -> Rollout:
+        """``mu``/``sigma`` of ``y[k+1..k+Nh]`` from each row of ``x0`` under the rates ``u[k..k+Nh-1]``."""
+        x0 = np.ascontiguousarray(np.atleast_2d(x0), dtype=np.float64)
+        u = np.ascontiguousarray(u_ml_min, dtype=np.float64)
+        n_points, horizon = x0.shape[0], u.shape[0]
+        mu = np.empty((n_points, horizon))
+        sigma = np.empty((n_points, horizon))
+        jac_shape = (n_points, horizon, horizon) if with_jacobian else (1, 1, 1)
+        dmu = np.empty(jac_shape)
+        dsigma = np.empty(jac_shape)
+        t, d = self.transition, self.decoder
+        _rollout_kernel(
+            x0, u,
+            t.w_in, t.b_in, t.w_hidden, t.b_hidden, t.w_out, t.b_out,
+            d.w_in, d.b_in, d.w_hidden, d.b_hidden, d.w_out, d.b_out,
+            self.y_mean, self.y_std, self.u_scale, self.sigma_floor, with_jacobian,
+            mu, sigma, dmu, dsigma,
+        )  # fmt: skip
+        if not with_jacobian:
+            return Rollout(mu, sigma, None, None)
+        return Rollout(mu, sigma, dmu, dsigma)

@@ -1,0 +1,124 @@
+"""The finite-horizon problem the three controllers share (paper eq. 16) and its exact derivatives.
+
+Decision variables ``w`` map linearly to the rates: ``u = M w`` with ``M`` the Gaussian RBF basis
+(sRBF-MPC, ``Nh x Nb``) or the identity (sQ-MPC, Q-MPC).  The state trajectory is not a decision
+variable: it is obtained by exact shooting through the transition network (docs/control.md says why).
+
+Cost, normalised by ``Q * Nh`` so that SLSQP's tolerances mean the same thing at any target:
+
+    J = [Q sum (mean_j - target)^2 + R sum u_j^2 + S sum (u_j - u_{j-1})^2] / (Q Nh) + rho * s
+
+with ``u_{-1}`` the rate running now and ``s >= 0`` one slack (mmHg) shared by the chance constraints
+
+    mean_j - z sigma_j - floor + s >= 0,   j = 1..Nh,
+
+so that an unreachable floor still yields the best-effort plan instead of an infeasible solve.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.control.config import ControllerConfig
+
+
+def rbf_basis(horizon: int, n_basis: int, epsilon: float) -> np.ndarray:
+    """``Phi[k, i] = exp(-epsilon^2 (k - c_i)^2)``, centres evenly spaced over ``k = 0..Nh-1``."""
+    steps = np.arange(horizon, dtype=float)[:, None]
+    centres = np.linspace(0.0, horizon - 1.0, n_basis)[None, :]
+    return np.exp(-(epsilon**2) * (steps - centres) ** 2)
+
+
+def difference_matrix(horizon: int) -> np.ndarray:
+    """``D u - e_0 u_prev`` gives ``(u_0 - u_prev, u_1 - u_0, ...)``."""
+    return np.eye(horizon) - np.eye(horizon, k=-1)
+
+
+@dataclass
+class Linearisation:
+    """The uncertainty terms frozen to first order around the reference plan ``u_ref``.
+
+    ``mean(u) = centre(u) + offset_ref + d_offset (u - u_ref)`` and
+    ``sigma(u) = sigma_ref + d_sigma (u - u_ref)``: exact in value and slope at ``u_ref``, while
+    ``centre(u)`` (the posterior-mean trajectory) is evaluated exactly at every iterate.
+    """
+
+    u_ref: np.ndarray
+    offset_ref: np.ndarray
+    d_offset: np.ndarray
+    sigma_ref: np.ndarray
+    d_sigma: np.ndarray
+
+
+@dataclass
+class Evaluation:
+    """Everything SLSQP asks for at one iterate (computed once, shared by cost and constraints)."""
+
+    u: np.ndarray
+    mean: np.ndarray
+    sigma: np.ndarray
+    margin: np.ndarray  # mean - z sigma - floor
+    cost: float
+    grad_w: np.ndarray  # d cost / d w (without the slack term)
+    dmargin_dw: np.ndarray  # (Nh, n_w)
+
+
+def tracking_cost(config: ControllerConfig, u: np.ndarray, mean: np.ndarray, previous_rate: float) -> float:
+    """The normalised cost without the slack (used by the solver and by the fallback's ranking)."""
+    du = np.diff(u, prepend=previous_rate)
+    raw = config.q * np.sum((mean - config.target_mmhg) ** 2) + config.r * np.sum(u**2) + config.s * np.sum(du**2)
+    return float(raw / (config.q * config.horizon))
+
+
+def evaluate(
+    config: ControllerConfig,
+    basis: np.ndarray,
+    w: np.ndarray,
+    previous_rate: float,
+    centre: np.ndarray,
+    dcentre_du: np.ndarray,
+    lin: Linearisation,
+) -> Evaluation:
+    """Cost, margins and their exact derivatives in ``w`` given the centre trajectory at ``u = M w``."""
+    u = basis @ w
+    delta = u - lin.u_ref
+    mean = centre + lin.offset_ref + lin.d_offset @ delta
+    sigma = lin.sigma_ref + lin.d_sigma @ delta
+    dmean_du = dcentre_du + lin.d_offset
+    z = config.z
+    margin = mean - z * sigma - config.floor_mmhg
+    dmargin_du = dmean_du - z * lin.d_sigma
+    norm = 1.0 / (config.q * config.horizon)
+    du = np.diff(u, prepend=previous_rate)
+    error = mean - config.target_mmhg
+    cost = norm * (config.q * error @ error + config.r * u @ u + config.s * du @ du)
+    # d/du of sum (D u - e0 u_prev)^2 is 2 D^T du
+    d_smooth = du.copy()
+    d_smooth[:-1] -= du[1:]
+    grad_u = norm * (2.0 * config.q * (dmean_du.T @ error) + 2.0 * config.r * u + 2.0 * config.s * d_smooth)
+    return Evaluation(u, mean, sigma, margin, float(cost), basis.T @ grad_u, dmargin_du @ basis)
+
+
+def gauss_newton_scaling(
+    config: ControllerConfig, basis: np.ndarray, dmean_du: np.ndarray
+) -> np.ndarray:
+    """``T`` with ``w = w_ref + T y`` making the cost's Gauss-Newton Hessian the identity in ``y``.
+
+    SLSQP starts its quasi-Newton model from the identity; handing it variables in which the
+    Hessian *is* about the identity saves most of the iterations spent learning the curvature.
+    """
+    norm = 2.0 / (config.q * config.horizon)
+    g = dmean_du @ basis
+    dm = difference_matrix(config.horizon) @ basis
+    hessian = norm * (config.q * g.T @ g + config.r * basis.T @ basis + config.s * dm.T @ dm)
+    ridge = 1e-9 * max(float(np.trace(hessian)) / hessian.shape[0], 1e-12)
+    try:
+        chol = np.linalg.cholesky(hessian + ridge * np.eye(hessian.shape[0]))
+        scaling = np.linalg.inv(chol.T)
+    except np.linalg.LinAlgError:
+        scaling = np.diag(1.0 / np.sqrt(np.maximum(np.diag(hessian), ridge)))
+    if not np.all(np.isfinite(scaling)):
+        scaling = np.eye(hessian.shape[0])
+    return scaling

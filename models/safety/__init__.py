@@ -1,0 +1,76 @@
+"""Safety layer around the controller: signal quality, layered caps, fallbacks, alarms and modes.
+
+Pure (standard library + numpy); the app wires it into ingest -> controller -> store.
+The API is documented in docs/SAFETY_API.md, the checks in docs/safety.md.
+"""
+
+from models.safety.alarms import AlarmSpec, alarm_key, fine_tune_rejected_alarm
+from models.safety.caps import CapBinding, CapOutcome, VolumeLedger, apply_caps, effective_ceiling_ml_min
+from models.safety.codes import (
+    ARTEFACT_CODES,
+    SOLVER_FAILURE_CODES,
+    AlarmType,
+    FallbackPolicy,
+    Level,
+    Mode,
+    Reason,
+    ReasonCode,
+)
+from models.safety.config import CapConfig, FallbackConfig, QualityConfig, SafetyConfig
+from models.safety.quality import (
+    EncoderWindow,
+    QualityVerdict,
+    Reading,
+    SignalQualityMonitor,
+    check_timestamp,
+    check_value,
+    is_stale,
+    valid_until,
+)
+from models.safety.session import SessionSafety
+from models.safety.supervisor import (
+    ControlResultLike,
+    SafetyDecision,
+    SessionSafetyState,
+    SolverTimeout,
+    stale_decision,
+    supervise,
+)
+
+__all__ = [
+    "ARTEFACT_CODES",
+    "SOLVER_FAILURE_CODES",
+    "AlarmSpec",
+    "AlarmType",
+    "CapBinding",
+    "CapConfig",
+    "CapOutcome",
+    "ControlResultLike",
+    "EncoderWindow",
+    "FallbackConfig",
+    "FallbackPolicy",
+    "Level",
+    "Mode",
+    "QualityConfig",
+    "QualityVerdict",
+    "Reading",
+    "Reason",
+    "ReasonCode",
+    "SafetyConfig",
+    "SafetyDecision",
+    "SessionSafety",
+    "SessionSafetyState",
+    "SignalQualityMonitor",
+    "SolverTimeout",
+    "VolumeLedger",
+    "alarm_key",
+    "apply_caps",
+    "check_timestamp",
+    "check_value",
+    "effective_ceiling_ml_min",
+    "fine_tune_rejected_alarm",
+    "is_stale",
+    "stale_decision",
+    "supervise",
+    "valid_until",
+]

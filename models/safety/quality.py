@@ -1,0 +1,362 @@
+"""Signal quality per reading: pure checks plus a small monitor that builds the encoder window.
+
+The monitor keeps only what the checks need (the encoder window, a short baseline, the flat-line
+run and a pending jump), so it is rebuilt after a restart by replaying the recent readings.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from models.safety.codes import Level, Reason, ReasonCode
+from models.safety.config import QualityConfig
+
+
+@dataclass(frozen=True)
+class Reading:
+    """One MAP sample; ``delivered_rate_ml_min`` is the rate that ran over (previous reading, this one]."""
+
+    seq: int
+    time_s: float
+    map_mmhg: float
+    delivered_rate_ml_min: float
+    received_s: float | None = None
+
+
+@dataclass(frozen=True)
+class QualityVerdict:
+    seq: int
+    usable: bool
+    flags: tuple[Reason, ...]
+    run_controller: bool
+    anchor_s: float
+    valid_until_s: float
+    map_mmhg: float = math.nan
+
+    def codes(self) -> list[str]:
+        return [flag.code.value for flag in self.flags]
+
+    def has(self, code: ReasonCode) -> bool:
+        return any(flag.code == code for flag in self.flags)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "seq": self.seq,
+            "usable": self.usable,
+            "run_controller": self.run_controller,
+            "flags": [flag.to_dict() for flag in self.flags],
+            "anchor_s": self.anchor_s,
+            "valid_until_s": self.valid_until_s,
+        }
+
+
+@dataclass(frozen=True)
+class EncoderWindow:
+    ready: bool
+    map_window: np.ndarray
+    infusion_window: np.ndarray
+    filled: int
+    readings_needed: int
+    reason: Reason | None
+
+
+def check_value(map_mmhg: float, cfg: QualityConfig) -> tuple[Reason, ...]:
+    """Flags for a MAP value on its own: non-finite, implausible, zeroing and flush artefacts."""
+    if not math.isfinite(map_mmhg):
+        return (Reason(ReasonCode.NON_FINITE_MAP, Level.WARNING, f"MAP is {map_mmhg!r}, not a number"),)
+    flags: list[Reason] = []
+    if map_mmhg < cfg.plausible_low_mmhg:
+        flags.append(
+            Reason(
+                ReasonCode.IMPLAUSIBLE_LOW,
+                Level.WARNING,
+                f"MAP {map_mmhg:.1f} mmHg below the plausible {cfg.plausible_low_mmhg:.0f} mmHg",
+            )
+        )
+        if abs(map_mmhg) < cfg.zeroing_below_mmhg:
+            flags.append(
+                Reason(
+                    ReasonCode.ZEROING_ARTEFACT,
+                    Level.WARNING,
+                    f"MAP {map_mmhg:.1f} mmHg near zero: transducer open to air or being zeroed",
+                )
+            )
+    elif map_mmhg > cfg.plausible_high_mmhg:
+        flags.append(
+            Reason(
+                ReasonCode.IMPLAUSIBLE_HIGH,
+                Level.WARNING,
+                f"MAP {map_mmhg:.1f} mmHg above the plausible {cfg.plausible_high_mmhg:.0f} mmHg",
+            )
+        )
+        if map_mmhg >= cfg.flush_above_mmhg:
+            flags.append(
+                Reason(
+                    ReasonCode.FLUSH_ARTEFACT,
+                    Level.WARNING,
+                    f"MAP {map_mmhg:.1f} mmHg: pressurised line flush or sampling",
+                )
+            )
+    return tuple(flags)
+
+
+def check_timestamp(
+    time_s: float, now_s: float, last_time_s: float | None, cfg: QualityConfig
+) -> tuple[Reason, ...]:
+    """Flags for a reading's time: from the future beyond the tolerance, or not after the previous one."""
+    if not math.isfinite(time_s):
+        return (Reason(ReasonCode.TIME_NOT_INCREASING, Level.WARNING, f"reading time is {time_s!r}"),)
+    if math.isfinite(now_s) and time_s > now_s + cfg.future_tolerance_s:
+        return (
+            Reason(
+                ReasonCode.FUTURE_TIMESTAMP,
+                Level.WARNING,
+                f"reading is {time_s - now_s:.1f} s in the future (tolerance {cfg.future_tolerance_s:.0f} s)",
+            ),
+        )
+    if last_time_s is not None and time_s <= last_time_s:
+        return (
+            Reason(
+                ReasonCode.TIME_NOT_INCREASING,
+                Level.WARNING,
+                f"reading time is {last_time_s - time_s:.1f} s at or before the previous reading",
+            ),
+        )
+    return ()
+
+
+def valid_until(anchor_s: float, cfg: QualityConfig) -> float:
+    """A recommendation based on a reading at ``anchor_s`` expires when the stream would be stale."""
+    return anchor_s + cfg.stale_after_s
+
+
+def is_stale(last_time_s: float | None, now_s: float, cfg: QualityConfig) -> bool:
+    """No reading for ``stale_after_intervals`` sample intervals (by the 2nd missed sample by default)."""
+    if last_time_s is None:
+        return False
+    return not (now_s < last_time_s + cfg.stale_after_s)
+
+
+@dataclass
+class _Slot:
+    map_mmhg: float
+    rate_ml_min: float
+    filled: bool
+
+
+@dataclass
+class SignalQualityMonitor:
+    """Applies the checks reading by reading and keeps the encoder window (carry-forward for bad slots)."""
+
+    cfg: QualityConfig
+    last_time_s: float | None = None
+    last_seq: int | None = None
+    last_good_mmhg: float | None = None
+    _slots: deque[_Slot] = field(init=False)
+    _baseline: deque[float] = field(init=False)
+    _pending: list[float] = field(default_factory=list, init=False)
+    _flat_value: float | None = field(default=None, init=False)
+    _flat_run: int = field(default=0, init=False)
+
+    def __post_init__(self) -> None:
+        self._slots = deque(maxlen=self.cfg.window)
+        self._baseline = deque(maxlen=self.cfg.baseline_count)
+
+    @classmethod
+    def restore(cls, cfg: QualityConfig, readings: Iterable[Reading]) -> SignalQualityMonitor:
+        """Rebuild the state by replaying stored readings (in seq order) with their receive times."""
+        monitor = cls(cfg)
+        for reading in sorted(readings, key=lambda r: r.seq):
+            now = reading.received_s if reading.received_s is not None else reading.time_s
+            monitor.observe(reading, now_s=now)
+        return monitor
+
+    def observe(self, reading: Reading, now_s: float) -> QualityVerdict:
+        cfg = self.cfg
+        time_flags = check_timestamp(reading.time_s, now_s, self.last_time_s, cfg)
+        if time_flags:
+            # A reading with a bad time cannot be placed in the window; the stream clock is unchanged.
+            anchor = self.last_time_s if self.last_time_s is not None else now_s - cfg.stale_after_s
+            if not math.isfinite(anchor):
+                anchor = -cfg.stale_after_s
+            return QualityVerdict(
+                reading.seq, False, time_flags, False, anchor, valid_until(anchor, cfg), reading.map_mmhg
+            )
+
+        flags: list[Reason] = []
+        rate = self._sanitised_rate(reading.delivered_rate_ml_min)
+        flags.extend(self._handle_gap(reading.time_s, rate))
+
+        value = reading.map_mmhg
+        value_flags = check_value(value, cfg)
+        flags.extend(value_flags)
+        flat = self._flat_line(value)
+        if flat is not None:
+            flags.append(flat)
+        usable = not value_flags and flat is None
+        if usable:
+            jump_flag, usable = self._jump(value)
+            if jump_flag is not None:
+                flags.append(jump_flag)
+
+        if usable:
+            self._slots.append(_Slot(value, rate, False))
+            self.last_good_mmhg = value
+            self._baseline.append(value)
+        elif self.last_good_mmhg is not None:
+            self._slots.append(_Slot(self.last_good_mmhg, rate, True))
+        else:
+            self._slots.clear()
+        self.last_time_s = reading.time_s
+        self.last_seq = reading.seq
+
+        window = self.encoder_window()
+        return QualityVerdict(
+            seq=reading.seq,
+            usable=usable,
+            flags=tuple(flags),
+            run_controller=usable and window.ready,
+            anchor_s=reading.time_s,
+            valid_until_s=valid_until(reading.time_s, cfg),
+            map_mmhg=value,
+        )
+
+    def encoder_window(self) -> EncoderWindow:
+        cfg = self.cfg
+        slots = list(self._slots)
+        filled = sum(slot.filled for slot in slots)
+        maps = np.array([slot.map_mmhg for slot in slots], dtype=np.float64)
+        rates = np.array([slot.rate_ml_min for slot in slots], dtype=np.float64)
+        reason: Reason | None = None
+        needed = 0
+        if len(slots) < cfg.window:
+            needed = cfg.window - len(slots)
+            reason = Reason(
+                ReasonCode.WARMING_UP,
+                Level.INFO,
+                f"warming up: {needed} more readings needed for the {cfg.window}-reading window",
+            )
+        elif filled > cfg.max_filled_in_window:
+            needed = filled - cfg.max_filled_in_window
+            reason = Reason(
+                ReasonCode.WINDOW_DEGRADED,
+                Level.INFO,
+                f"{filled} of {cfg.window} window slots carried forward (limit {cfg.max_filled_in_window})",
+            )
+        return EncoderWindow(reason is None, maps, rates, filled, needed, reason)
+
+    def is_stale(self, now_s: float) -> bool:
+        return is_stale(self.last_time_s, now_s, self.cfg)
+
+    # -- the individual stateful checks ------------------------------------------------------------
+
+    def _sanitised_rate(self, rate: float) -> float:
+        if math.isfinite(rate):
+            return max(0.0, rate)
+        return self._slots[-1].rate_ml_min if self._slots else 0.0
+
+    def _handle_gap(self, time_s: float, rate: float) -> list[Reason]:
+        if self.last_time_s is None:
+            return []
+        missed = round((time_s - self.last_time_s) / self.cfg.sample_interval_s) - 1
+        if missed <= 0:
+            return []
+        if missed > self.cfg.max_gap_fill_samples:
+            self._slots.clear()
+            self._baseline.clear()
+            self._pending.clear()
+            self._flat_value, self._flat_run = None, 0
+            return [
+                Reason(
+                    ReasonCode.GAP_RESET,
+                    Level.INFO,
+                    f"{missed} missed samples (> {self.cfg.max_gap_fill_samples}): encoder window restarts",
+                )
+            ]
+        if self.last_good_mmhg is not None:
+            for _ in range(missed):
+                self._slots.append(_Slot(self.last_good_mmhg, rate, True))
+        return [
+            Reason(
+                ReasonCode.GAP_FILLED,
+                Level.INFO,
+                f"{missed} missed samples filled with the last good MAP",
+            )
+        ]
+
+    def _flat_line(self, value: float) -> Reason | None:
+        if not math.isfinite(value):
+            self._flat_value, self._flat_run = None, 0
+            return None
+        if self._flat_value is not None and abs(value - self._flat_value) <= self.cfg.flat_tolerance_mmhg:
+            self._flat_run += 1
+        else:
+            self._flat_value, self._flat_run = value, 1
+        if self._flat_run >= self.cfg.flat_line_count:
+            return Reason(
+                ReasonCode.FLAT_LINE,
+                Level.WARNING,
+                f"MAP {value:.1f} mmHg unchanged for {self._flat_run} readings: sensor stuck?",
+            )
+        return None
+
+    def _jump(self, value: float) -> tuple[Reason | None, bool]:
+        """Classify a plausible value against the recent median: (flag, usable)."""
+        cfg = self.cfg
+        if not self._baseline:
+            return None, True
+        baseline = statistics.median(self._baseline)
+        if abs(value - baseline) <= cfg.jump_threshold_mmhg:
+            if self._pending:
+                n = len(self._pending)
+                self._pending.clear()
+                return (
+                    Reason(
+                        ReasonCode.SPIKE,
+                        Level.INFO,
+                        f"jump of {n} reading(s) returned to {baseline:.1f} mmHg: treated as an artefact",
+                    ),
+                    True,
+                )
+            return None, True
+        self._pending.append(value)
+        self._pending = self._pending[-cfg.level_shift_confirm_count :]
+        same_side = all((v > baseline) == (value > baseline) for v in self._pending)
+        steady = max(self._pending) - min(self._pending) <= cfg.jump_threshold_mmhg
+        if len(self._pending) >= cfg.level_shift_confirm_count and same_side and steady:
+            self._accept_level_shift()
+            return (
+                Reason(
+                    ReasonCode.LEVEL_SHIFT,
+                    Level.WARNING,
+                    f"MAP moved from {baseline:.1f} to {value:.1f} mmHg and stayed for "
+                    f"{cfg.level_shift_confirm_count} readings: accepted; check transducer zero and height",
+                ),
+                True,
+            )
+        return (
+            Reason(
+                ReasonCode.SUSPECT_JUMP,
+                Level.WARNING,
+                f"MAP {value:.1f} mmHg is {value - baseline:+.1f} mmHg from the recent median: held out",
+            ),
+            False,
+        )
+
+    def _accept_level_shift(self) -> None:
+        # The held-out readings were real after all: put them back into their window slots.
+        earlier = self._pending[:-1]
+        carried = [slot for slot in list(self._slots)[-len(earlier) :] if slot.filled] if earlier else []
+        if len(carried) == len(earlier):
+            for slot, value in zip(carried, earlier, strict=True):
+                slot.map_mmhg, slot.filled = value, False
+        self._baseline.clear()
+        self._baseline.extend(self._pending)
+        self._pending.clear()

@@ -1,0 +1,385 @@
+"""The supervisor: controller outcome + signal verdict + caps + session state -> the final decision.
+
+Whatever it is given (NaN everywhere, an exception, no result at all), the decision's rate is finite
+and in [0, u_max]. The controller's output is only ever lowered by caps or replaced by a fallback.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from models.safety.alarms import AlarmSpec, alarm_key
+from models.safety.caps import CapBinding, VolumeLedger, apply_caps, effective_ceiling_ml_min
+from models.safety.codes import (
+    ARTEFACT_CODES,
+    SOLVER_FAILURE_CODES,
+    AlarmType,
+    FallbackPolicy,
+    Level,
+    Mode,
+    Reason,
+    ReasonCode,
+)
+from models.safety.config import SafetyConfig
+from models.safety.quality import EncoderWindow, QualityVerdict, valid_until
+
+
+class SolverTimeout(TimeoutError):
+    """The app passes (or raises) this when ``solve()`` exceeded its time budget."""
+
+
+class ControlResultLike(Protocol):
+    """The fields of models.control.ControlResult the supervisor reads (docs/CONTRACTS.md)."""
+
+    controller: str
+    rate_ml_min: float
+    lower_mmhg: np.ndarray
+    mean_mmhg: np.ndarray
+    solver_status: str
+
+
+@dataclass
+class SessionSafetyState:
+    """What the supervisor remembers between decisions for one session."""
+
+    mode: Mode = Mode.ADVISORY
+    last_enacted_rate_ml_min: float | None = None
+    last_enacted_s: float | None = None
+    ledger: VolumeLedger = field(default_factory=VolumeLedger)
+    active_alarm_keys: set[str] = field(default_factory=set)
+
+    def volume_in_period_ml(self, now_s: float, period_min: float) -> float:
+        """Delivered volume over the trailing period, plus what the last rate has run since the ledger ends."""
+        if not math.isfinite(now_s):
+            return math.inf
+        volume = self.ledger.volume_ml(now_s - period_min * 60.0, now_s)
+        last_end = self.ledger.last_end_s
+        running = self.last_enacted_rate_ml_min
+        if last_end is not None and running is not None and math.isfinite(running) and now_s > last_end:
+            start = max(last_end, now_s - period_min * 60.0)
+            volume += max(0.0, running) * max(0.0, now_s - start) / 60.0
+        return volume
+
+
+@dataclass(frozen=True)
+class SafetyDecision:
+    rate_ml_min: float
+    suggested_rate_ml_min: float | None
+    fallback: bool
+    fallback_reason: ReasonCode | None
+    reasons: tuple[Reason, ...]
+    caps_bound: tuple[CapBinding, ...]
+    alarms: tuple[AlarmSpec, ...]
+    cleared_alarm_keys: tuple[str, ...]
+    issued_s: float
+    valid_until_s: float
+    fresh: bool
+    mode: Mode
+    based_on_seq: int | None
+    controller: str | None = None
+    solver_status: str | None = None
+
+    def reason_codes(self) -> list[str]:
+        return [r.code.value for r in self.reasons]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "rate_ml_min": self.rate_ml_min,
+            "suggested_rate_ml_min": self.suggested_rate_ml_min,
+            "fallback": self.fallback,
+            "fallback_reason": self.fallback_reason.value if self.fallback_reason else None,
+            "reasons": [r.to_dict() for r in self.reasons],
+            "caps_bound": [b.to_dict() for b in self.caps_bound],
+            "alarms": [a.to_dict() for a in self.alarms],
+            "cleared_alarm_keys": list(self.cleared_alarm_keys),
+            "issued_s": self.issued_s,
+            "valid_until_s": self.valid_until_s,
+            "fresh": self.fresh,
+            "mode": self.mode.value,
+            "based_on_seq": self.based_on_seq,
+            "controller": self.controller,
+            "solver_status": self.solver_status,
+        }
+
+
+def _finite_or(value: float, default: float) -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return default
+    return value if math.isfinite(value) else default
+
+
+def _all_finite(values: Any) -> bool:
+    try:
+        array = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        return False
+    return bool(np.all(np.isfinite(array)))
+
+
+def _judge_result(result: Any, cfg: SafetyConfig) -> tuple[Reason | None, float | None]:
+    """(fallback reason or None, the controller's finite first move or None)."""
+    rate = getattr(result, "rate_ml_min", math.nan)
+    try:
+        rate = float(rate)
+    except (TypeError, ValueError):
+        rate = math.nan
+    status = str(getattr(result, "solver_status", "missing"))
+    if not math.isfinite(rate):
+        return Reason(ReasonCode.NON_FINITE_OUTPUT, Level.WARNING, f"controller rate is {rate!r}"), None
+    for name in ("mean_mmhg", "lower_mmhg"):
+        values = getattr(result, name, None)
+        if values is not None and not _all_finite(values):
+            return (
+                Reason(ReasonCode.NON_FINITE_OUTPUT, Level.WARNING, f"model prediction {name} is not finite"),
+                rate,
+            )
+    if status not in cfg.fallback.accepted_statuses:
+        message = str(getattr(result, "solver_message", ""))[:200]
+        return (
+            Reason(
+                ReasonCode.SOLVER_STATUS, Level.WARNING, f"solver status {status!r}: {message}".rstrip(": ")
+            ),
+            rate,
+        )
+    return None, rate
+
+
+def _predicted_breach(result: Any, rate: float, ceiling: float, cfg: SafetyConfig) -> Reason | None:
+    lower = getattr(result, "lower_mmhg", None)
+    if lower is None or not _all_finite(lower) or np.size(lower) == 0:
+        return None
+    lowest = float(np.min(np.asarray(lower, dtype=np.float64)))
+    floor = cfg.fallback.floor_mmhg
+    if lowest < floor and rate >= ceiling - cfg.fallback.breach_rate_tolerance_ml_min:
+        return Reason(
+            ReasonCode.PREDICTED_FLOOR_BREACH,
+            Level.URGENT,
+            f"predicted lower bound {lowest:.1f} mmHg below the {floor:.0f} mmHg floor even at the "
+            f"maximum allowed rate {ceiling:.1f} ml/min",
+        )
+    return None
+
+
+def _fallback_base(cfg: SafetyConfig, state: SessionSafetyState) -> tuple[float, str]:
+    last = state.last_enacted_rate_ml_min
+    if cfg.fallback.policy == FallbackPolicy.HOLD_LAST and last is not None and math.isfinite(last):
+        return max(0.0, last), f"holding the last enacted rate {max(0.0, last):.1f} ml/min"
+    return (
+        cfg.fallback.safe_rate_ml_min,
+        f"using the configured safe rate {cfg.fallback.safe_rate_ml_min:.1f} ml/min",
+    )
+
+
+def _alarm_for(
+    reason: Reason, alarm_type: AlarmType, level: Level, now_s: float, seq: int | None
+) -> AlarmSpec:
+    return AlarmSpec(alarm_type, level, reason.code, reason.detail, now_s, seq)
+
+
+def _edge_trigger(
+    state: SessionSafetyState, conditions: Sequence[AlarmSpec], *, keep: set[str] | None = None
+) -> tuple[tuple[AlarmSpec, ...], tuple[str, ...]]:
+    """New alarms are conditions not already active; active keys without a condition are cleared."""
+    current = {a.key for a in conditions}
+    new = tuple(a for a in conditions if a.key not in state.active_alarm_keys)
+    kept = keep or set()
+    cleared = tuple(sorted(k for k in state.active_alarm_keys if k not in current and k not in kept))
+    state.active_alarm_keys = current | (state.active_alarm_keys & kept)
+    return new, cleared
+
+
+def _stale_level(mode: Mode) -> Level:
+    # Unsupervised in closed loop: the pump keeps running on data nobody is checking.
+    return Level.URGENT if mode == Mode.CLOSED_LOOP else Level.WARNING
+
+
+def _stale_reason(silent_s: float, cfg: SafetyConfig, mode: Mode) -> Reason:
+    return Reason(
+        ReasonCode.STALE_STREAM,
+        _stale_level(mode),
+        f"no reading for {silent_s:.0f} s (limit {cfg.quality.stale_after_intervals:g} sample intervals"
+        f" = {cfg.quality.stale_after_s:.0f} s)",
+    )
+
+
+def supervise(
+    outcome: ControlResultLike | BaseException | None,
+    verdict: QualityVerdict,
+    cfg: SafetyConfig,
+    state: SessionSafetyState,
+    *,
+    now_s: float,
+    window: EncoderWindow | None = None,
+) -> SafetyDecision:
+    """The final decision for one reading. Mutates ``state.active_alarm_keys`` only."""
+    issued = now_s if math.isfinite(now_s) else _finite_or(verdict.anchor_s, 0.0)
+    reasons: list[Reason] = list(verdict.flags)
+    conditions: list[AlarmSpec] = []
+    fallback: Reason | None = None
+    suggested: float | None = None
+    controller: str | None = None
+    status: str | None = None
+    seq = verdict.seq
+
+    artefact = next((c for c in ARTEFACT_CODES if verdict.has(c)), None)
+    if artefact is not None:
+        flag = next(f for f in verdict.flags if f.code == artefact)
+        conditions.append(_alarm_for(flag, AlarmType.ARTEFACT, Level.WARNING, issued, seq))
+
+    until = _finite_or(verdict.valid_until_s, issued)
+    expired = not (math.isfinite(now_s) and issued < until)
+    if expired:
+        # Issued after the data it rests on expired (late solve, replayed batch): never fresh, never acted on.
+        stale = _stale_reason(issued - _finite_or(verdict.anchor_s, issued), cfg, state.mode)
+        fallback = stale
+        conditions.append(_alarm_for(stale, AlarmType.STALE_DATA, stale.level, issued, seq))
+    elif not verdict.usable:
+        fallback = Reason(
+            ReasonCode.FLAGGED_INPUT, Level.WARNING, "newest reading flagged: not fed to the model"
+        )
+    elif outcome is None:
+        if window is not None and window.reason is not None:
+            fallback = window.reason
+        else:
+            fallback = Reason(ReasonCode.NO_CONTROLLER_RESULT, Level.WARNING, "the controller was not run")
+    elif isinstance(outcome, BaseException):
+        if isinstance(outcome, TimeoutError):
+            fallback = Reason(
+                ReasonCode.SOLVER_TIMEOUT, Level.WARNING, f"solver timed out: {outcome}".rstrip(": ")
+            )
+        else:
+            fallback = Reason(
+                ReasonCode.SOLVER_EXCEPTION,
+                Level.WARNING,
+                f"solver failed: {type(outcome).__name__}: {outcome}"[:300],
+            )
+    else:
+        controller = str(getattr(outcome, "controller", "")) or None
+        status = str(getattr(outcome, "solver_status", "")) or None
+        fallback, suggested = _judge_result(outcome, cfg)
+
+    if fallback is not None and fallback.code in SOLVER_FAILURE_CODES:
+        conditions.append(_alarm_for(fallback, AlarmType.SOLVER_FALLBACK, Level.WARNING, issued, seq))
+
+    volume = state.volume_in_period_ml(issued, cfg.caps.volume_period_min)
+    if fallback is None and suggested is not None:
+        ceiling = effective_ceiling_ml_min(cfg.caps, volume)
+        breach = _predicted_breach(outcome, suggested, ceiling, cfg)
+        if breach is not None:
+            reasons.append(breach)
+            conditions.append(_alarm_for(breach, AlarmType.PREDICTED_FLOOR_BREACH, Level.URGENT, issued, seq))
+        capped = apply_caps(
+            suggested,
+            cfg.caps,
+            last_enacted_ml_min=state.last_enacted_rate_ml_min,
+            volume_in_period_ml=volume,
+        )
+    else:
+        assert fallback is not None
+        base, how = _fallback_base(cfg, state)
+        reasons.append(Reason(fallback.code, fallback.level, f"fallback: {fallback.detail}; {how}"))
+        capped = apply_caps(
+            base,
+            cfg.caps,
+            last_enacted_ml_min=state.last_enacted_rate_ml_min,
+            volume_in_period_ml=volume,
+            limit_step=False,
+        )
+
+    floor = cfg.fallback.floor_mmhg
+    if verdict.usable and math.isfinite(verdict.map_mmhg) and verdict.map_mmhg < floor:
+        below = Reason(
+            ReasonCode.MEASURED_BELOW_FLOOR,
+            Level.URGENT,
+            f"measured MAP {verdict.map_mmhg:.1f} mmHg below the {floor:.0f} mmHg floor",
+        )
+        reasons.append(below)
+        conditions.append(_alarm_for(below, AlarmType.MEASURED_BELOW_FLOOR, Level.URGENT, issued, seq))
+
+    reasons.extend(Reason(b.code, Level.INFO, b.detail) for b in capped.bindings)
+    alarms, cleared = _edge_trigger(state, conditions)
+    rate = _finite_or(capped.rate_ml_min, 0.0)
+    rate = min(max(rate, 0.0), cfg.caps.u_max_ml_min)
+    return SafetyDecision(
+        rate_ml_min=rate,
+        suggested_rate_ml_min=suggested,
+        fallback=fallback is not None,
+        fallback_reason=fallback.code if fallback is not None else None,
+        reasons=tuple(reasons),
+        caps_bound=capped.bindings,
+        alarms=alarms,
+        cleared_alarm_keys=cleared,
+        issued_s=issued,
+        valid_until_s=until,
+        fresh=not expired,
+        mode=state.mode,
+        based_on_seq=seq,
+        controller=controller,
+        solver_status=status,
+    )
+
+
+def stale_decision(
+    cfg: SafetyConfig,
+    state: SessionSafetyState,
+    *,
+    now_s: float,
+    last_time_s: float | None,
+    based_on_seq: int | None,
+) -> SafetyDecision:
+    """The watchdog's decision when no reading came for 2 sample intervals: hold, alarm, never fresh."""
+    issued = _finite_or(now_s, 0.0)
+    anchor = (
+        last_time_s
+        if last_time_s is not None and math.isfinite(last_time_s)
+        else issued - cfg.quality.stale_after_s
+    )
+    until = min(valid_until(anchor, cfg.quality), issued)
+    stale = _stale_reason(issued - anchor, cfg, state.mode)
+    base, how = _fallback_base(cfg, state)
+    capped = apply_caps(
+        base,
+        cfg.caps,
+        last_enacted_ml_min=state.last_enacted_rate_ml_min,
+        volume_in_period_ml=state.volume_in_period_ml(issued, cfg.caps.volume_period_min),
+        limit_step=False,
+    )
+    reasons = [Reason(stale.code, stale.level, f"fallback: {stale.detail}; {how}")]
+    reasons.extend(Reason(b.code, Level.INFO, b.detail) for b in capped.bindings)
+    alarm = _alarm_for(stale, AlarmType.STALE_DATA, stale.level, issued, based_on_seq)
+    # Other open conditions stay open: nothing new is known about them while the stream is silent.
+    alarms, cleared = _edge_trigger(state, [alarm], keep=set(state.active_alarm_keys))
+    rate = min(max(_finite_or(capped.rate_ml_min, 0.0), 0.0), cfg.caps.u_max_ml_min)
+    return SafetyDecision(
+        rate_ml_min=rate,
+        suggested_rate_ml_min=None,
+        fallback=True,
+        fallback_reason=ReasonCode.STALE_STREAM,
+        reasons=tuple(reasons),
+        caps_bound=capped.bindings,
+        alarms=alarms,
+        cleared_alarm_keys=cleared,
+        issued_s=issued,
+        valid_until_s=until,
+        fresh=False,
+        mode=state.mode,
+        based_on_seq=based_on_seq,
+    )
+
+
+__all__ = [
+    "ControlResultLike",
+    "SafetyDecision",
+    "SessionSafetyState",
+    "SolverTimeout",
+    "alarm_key",
+    "stale_decision",
+    "supervise",
+]

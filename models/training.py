@@ -1,0 +1,810 @@
+"""The paper's three-stage curriculum for the UVAE-SSM and the BNSSM, and online fine-tuning.
+
+Pure functions: data (arrays) in, weights and reports out; explicit seeds; optional ``progress`` and
+``should_stop`` callbacks. Nothing here touches global RNG state, so a fine-tune can run in a
+background thread while other threads use the same model for inference.
+
+Stages (paper section III):
+
+1. representation: UVAE-SSM as a VAE, ``w_nll * NLL(y_k | decode(x_k)) + w_kl * beta_t * KL(q || N(0, I))``
+   with ``beta_t`` annealed linearly 0 -> 1 over ``kl_anneal_epochs``; BNSSM as a deterministic AE (MSE);
+2. transition consistency: ``w_t * |f(x_k, u_k) - enc(window_{k+1})|^2 + w_o * L_y(decode(f(x_k, u_k)), y_{k+1})``
+   (targets encoded from the measured window at k+1 and held fixed), plus the stage-1 loss so that the
+   pair stays a valid (V)AE; the BNSSM averages over ``T`` weight draws and adds ``lambda_KL * KL``;
+3. rollout: the same two terms summed over a 50-step (5-min) recursion on the model's own states.
+
+``L_y`` is the Gaussian NLL for the UVAE-SSM (its decoder is probabilistic) and MSE for the BNSSM.
+Losses are in normalised MAP units ``(y - y_mean) / y_std``. Samples flagged as artefacts are never
+used as targets (their windows still enter the encoder as recorded).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from models.bnssm import BNSSM
+from models.uvae_ssm import UVAESSM
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+# ------------------------------------------------------------------------------------------------
+# Data
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class Series:
+    """One recorded subject: MAP readings and the rate running over each following interval."""
+
+    subject_id: str
+    map_mmhg: np.ndarray
+    infusion_ml_min: np.ndarray
+    artefact_mask: np.ndarray | None = None
+
+
+@dataclass
+class WindowSet:
+    """All encoder windows of a list of series, contiguous per subject (index i+j is step k+j).
+
+    ``map_win[i] = y[k-N+1..k]``, ``inf_win[i] = u[k-N..k-1]``, ``y_now[i] = y[k]``, ``u_now[i] = u[k]``,
+    ``valid[i]`` is False where ``y[k]`` is an artefact, ``left[i]`` is how many further steps of the same
+    subject follow (so a rollout of H steps from i needs ``left[i] >= H``).
+    """
+
+    map_win: torch.Tensor
+    inf_win: torch.Tensor
+    y_now: torch.Tensor
+    u_now: torch.Tensor
+    valid: torch.Tensor
+    left: torch.Tensor
+    subject: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.y_now.shape[0])
+
+    def starts(self, horizon: int) -> np.ndarray:
+        """Indices from which a ``horizon``-step rollout stays inside one subject."""
+        return np.flatnonzero(self.left.numpy() >= horizon)
+
+
+def build_windows(series: Sequence[Series], window: int) -> WindowSet:
+    maps, infs, ys, us, valid, left, subj = [], [], [], [], [], [], []
+    for s in series:
+        y = np.asarray(s.map_mmhg, dtype=np.float64)
+        u = np.asarray(s.infusion_ml_min, dtype=np.float64)
+        if y.shape != u.shape or y.ndim != 1:
+            raise ValueError(f"{s.subject_id}: MAP and infusion must be 1-D arrays of equal length")
+        if y.size <= window + 1:
+            raise ValueError(f"{s.subject_id}: {y.size} samples are too few for a window of {window}")
+        ks = np.arange(window, y.size)
+        y_view = np.lib.stride_tricks.sliding_window_view(y, window)  # row j = y[j..j+N-1]
+        u_view = np.lib.stride_tricks.sliding_window_view(u, window)
+        maps.append(y_view[ks - window + 1])
+        infs.append(u_view[ks - window])
+        ys.append(y[ks])
+        us.append(u[ks])
+        mask = (
+            np.zeros(y.size, dtype=bool)
+            if s.artefact_mask is None
+            else np.asarray(s.artefact_mask, dtype=bool)
+        )
+        valid.append(~mask[ks] & np.isfinite(y[ks]))
+        left.append(y.size - 1 - ks)
+        subj.append(np.full(ks.size, s.subject_id, dtype=object))
+    return WindowSet(
+        map_win=torch.tensor(np.concatenate(maps), dtype=torch.float32),
+        inf_win=torch.tensor(np.concatenate(infs), dtype=torch.float32),
+        y_now=torch.tensor(np.concatenate(ys), dtype=torch.float32),
+        u_now=torch.tensor(np.concatenate(us), dtype=torch.float32),
+        valid=torch.tensor(np.concatenate(valid)),
+        left=torch.tensor(np.concatenate(left)),
+        subject=np.concatenate(subj),
+    )
+
+
+def normalisation_of(series: Sequence[Series]) -> tuple[float, float]:
+    """Mean and std of the non-artefact MAP readings (call with training subjects only)."""
+    values = []
+    for s in series:
+        y = np.asarray(s.map_mmhg, dtype=np.float64)
+        mask = (
+            np.zeros(y.size, dtype=bool)
+            if s.artefact_mask is None
+            else np.asarray(s.artefact_mask, dtype=bool)
+        )
+        values.append(y[~mask & np.isfinite(y)])
+    flat = np.concatenate(values)
+    return float(flat.mean()), float(flat.std())
+
+
+# ------------------------------------------------------------------------------------------------
+# Configuration and reports
+# ------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TrainConfig:
+    seed: int = 0
+    window: int = 20
+    latent_dim: int = 6
+    hidden: int = 48
+    n_hidden_layers: int = 2
+    batch_size: int = 256
+    rollout_batch_size: int = 128
+    lr: float = 2e-3
+    rollout_lr: float = 1e-3
+    weight_decay: float = 1e-5
+    grad_clip: float = 1.0
+    scheduler_patience: int = 4
+    scheduler_factor: float = 0.5
+    patience: int = 12  # early-stopping patience (epochs without a better validation loss)
+    # stage 1
+    vae_epochs: int = 160
+    w_nll: float = 10.0
+    w_kl: float = 1.0
+    kl_anneal_epochs: int = 120
+    # stage 2
+    transition_epochs: int = 40
+    w_t: float = 1.0
+    w_o: float = 0.3
+    # stage 3
+    rollout_epochs: int = 30
+    rollout_steps: int = 50
+    rollout_starts_per_epoch: int = 2048
+    windows_per_epoch: int | None = 8192  # sampled each epoch (None: all windows)
+    # BNSSM
+    bnn_mc_samples: int = 4
+    lambda_kl: float = 1e-7
+    prior_sigma: float = 0.1
+    # validation: animals drawn (seeded) from the training subjects, never the held-out ones
+    n_validation_subjects: int = 2
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+QUICK_OVERRIDES: dict[str, Any] = {
+    "vae_epochs": 30,
+    "kl_anneal_epochs": 20,
+    "transition_epochs": 8,
+    "rollout_epochs": 6,
+    "windows_per_epoch": 2048,
+    "rollout_starts_per_epoch": 512,
+    "patience": 5,
+}
+
+
+@dataclass
+class ProgressEvent:
+    model: str
+    stage: str
+    epoch: int
+    epochs: int
+    train_loss: float
+    val_loss: float
+    lr: float
+
+
+@dataclass
+class StageReport:
+    model: str
+    stage: str
+    epochs_run: int
+    best_epoch: int
+    best_val_loss: float
+    train_loss_before: float  # the stage objective on a fixed training subset, before the stage
+    train_loss_after: float  # ... and after (best weights restored)
+    stopped_early: bool
+    cancelled: bool
+    seconds: float
+
+
+@dataclass
+class TrainReport:
+    stages: list[StageReport] = field(default_factory=list)
+    seconds: float = 0.0
+    cancelled: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "seconds": self.seconds,
+            "cancelled": self.cancelled,
+            "stages": [asdict(s) for s in self.stages],
+        }
+
+
+class TrainingCancelled(Exception):
+    """Raised internally when ``should_stop`` answers True."""
+
+
+ProgressFn = Callable[[ProgressEvent], None]
+StopFn = Callable[[], bool]
+
+
+def kl_beta(epoch: int, anneal_epochs: int) -> float:
+    """Linear KL annealing: 0 at epoch 0, 1 from ``anneal_epochs`` on (epochs counted from 0)."""
+    if anneal_epochs <= 0:
+        return 1.0
+    return min(1.0, epoch / anneal_epochs)
+
+
+# ------------------------------------------------------------------------------------------------
+# Loss pieces (normalised units)
+# ------------------------------------------------------------------------------------------------
+def gaussian_nll(
+    y: torch.Tensor, mu: torch.Tensor, sigma: torch.Tensor, weight: torch.Tensor
+) -> torch.Tensor:
+    """Mean Gaussian negative log-likelihood over the samples with ``weight`` 1 (all in y_std units)."""
+    nll = 0.5 * ((y - mu) / sigma) ** 2 + torch.log(sigma) + 0.5 * LOG_2PI
+    return (nll * weight).sum() / weight.sum().clamp_min(1.0)
+
+
+def masked_mse(a: torch.Tensor, b: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    return (((a - b) ** 2) * weight).sum() / weight.sum().clamp_min(1.0)
+
+
+def kl_standard_normal(mu: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """Mean over the batch of ``KL(N(mu, std^2) || N(0, I))`` summed over latent dimensions."""
+    return (0.5 * (mu**2 + std**2 - 1.0) - torch.log(std)).sum(-1).mean()
+
+
+def _norm(model: UVAESSM | BNSSM, y: torch.Tensor) -> torch.Tensor:
+    return (y - model.y_mean) / model.y_std
+
+
+# --- UVAE-SSM objectives ---------------------------------------------------------------------
+def uvae_vae_loss(
+    model: UVAESSM,
+    data: WindowSet,
+    idx: torch.Tensor,
+    cfg: TrainConfig,
+    beta: float,
+    gen: torch.Generator | None,
+) -> torch.Tensor:
+    mu_x, std_x = model.encode(data.map_win[idx], data.inf_win[idx])
+    x = model.sample_latent(mu_x, std_x, gen) if gen is not None else mu_x
+    mu_y, sigma_y = model.decode(x)
+    w = data.valid[idx].float()
+    nll = gaussian_nll(_norm(model, data.y_now[idx]), _norm(model, mu_y), sigma_y / model.y_std, w)
+    return cfg.w_nll * nll + cfg.w_kl * beta * kl_standard_normal(mu_x, std_x)
+
+
+def uvae_rollout_loss(
+    model: UVAESSM,
+    data: WindowSet,
+    idx: torch.Tensor,
+    cfg: TrainConfig,
+    steps: int,
+    gen: torch.Generator | None,
+) -> torch.Tensor:
+    """``sum_j w_t |x_hat_{k+j} - enc(window_{k+j})|^2 + w_o NLL(y_{k+j})`` averaged over j = 1..steps."""
+    mu_x, std_x = model.encode(data.map_win[idx], data.inf_win[idx])
+    x = model.sample_latent(mu_x, std_x, gen) if gen is not None else mu_x
+    total = torch.zeros(())
+    for j in range(1, steps + 1):
+        nxt = idx + j
+        x = model.transition(x, data.u_now[nxt - 1])
+        with torch.no_grad():
+            target, _ = model.encode(data.map_win[nxt], data.inf_win[nxt])
+        mu_y, sigma_y = model.decode(x)
+        w = data.valid[nxt].float()
+        l_x = ((x - target) ** 2).sum(-1).mean()
+        l_y = gaussian_nll(_norm(model, data.y_now[nxt]), _norm(model, mu_y), sigma_y / model.y_std, w)
+        total = total + cfg.w_t * l_x + cfg.w_o * l_y
+    return total / steps
+
+
+# --- BNSSM objectives ------------------------------------------------------------------------
+def bnssm_ae_loss(model: BNSSM, data: WindowSet, idx: torch.Tensor) -> torch.Tensor:
+    x = model.encode(data.map_win[idx], data.inf_win[idx])
+    y_hat = model.decode(x)
+    return masked_mse(_norm(model, y_hat), _norm(model, data.y_now[idx]), data.valid[idx].float())
+
+
+def bnssm_rollout_loss(
+    model: BNSSM,
+    data: WindowSet,
+    idx: torch.Tensor,
+    cfg: TrainConfig,
+    steps: int,
+    gen: torch.Generator | None,
+) -> torch.Tensor:
+    """Expected transition loss over ``T`` weight draws (one draw per trajectory) + ``lambda_KL * KL``."""
+    n_draws = cfg.bnn_mc_samples if gen is not None else 1
+    weights = model.transition_net.sample_weights(n_draws, gen) if gen is not None else None
+    x = model.encode(data.map_win[idx], data.inf_win[idx]).unsqueeze(0).expand(n_draws, -1, -1)
+    total = torch.zeros(())
+    for j in range(1, steps + 1):
+        nxt = idx + j
+        x = model.transition(x, data.u_now[nxt - 1].unsqueeze(0).expand(n_draws, -1), weights)
+        with torch.no_grad():
+            target = model.encode(data.map_win[nxt], data.inf_win[nxt])
+        w = data.valid[nxt].float().unsqueeze(0).expand(n_draws, -1)
+        l_x = ((x - target) ** 2).sum(-1).mean()
+        l_y = masked_mse(_norm(model, model.decode(x)), _norm(model, data.y_now[nxt]).expand(n_draws, -1), w)
+        total = total + cfg.w_t * l_x + cfg.w_o * l_y
+    return total / steps + cfg.lambda_kl * model.kl()
+
+
+# ------------------------------------------------------------------------------------------------
+# The generic stage loop
+# ------------------------------------------------------------------------------------------------
+# loss_fn(data, idx, epoch, generator): generator None means a deterministic evaluation pass.
+LossFn = Callable[[WindowSet, torch.Tensor, int, torch.Generator | None], torch.Tensor]
+
+
+def _eval_loss(
+    model: nn.Module, loss_fn: LossFn, data: WindowSet, pool: np.ndarray, epoch: int, batch: int
+) -> float:
+    """Deterministic (posterior means, no sampling) stage loss over ``pool``."""
+    if pool.size == 0:
+        return math.nan
+    was_training = model.training
+    model.eval()
+    total, n = 0.0, 0
+    with torch.no_grad():
+        for start in range(0, pool.size, batch):
+            idx = torch.as_tensor(pool[start : start + batch])
+            total += float(loss_fn(data, idx, epoch, None)) * idx.numel()
+            n += idx.numel()
+    model.train(was_training)
+    return total / n
+
+
+@dataclass
+class StageSpec:
+    model_name: str
+    stage: str
+    params: list[nn.Parameter]
+    loss_fn: LossFn
+    horizon: int  # steps after k a sample needs inside its subject
+    epochs: int
+    batch_size: int
+    per_epoch: int | None
+    lr: float
+    seed: int
+    min_epochs: int = 0  # early stopping and LR decay only from here (KL annealing must finish)
+
+
+def run_stage(
+    model: nn.Module,
+    spec: StageSpec,
+    fit: WindowSet,
+    val: WindowSet | None,
+    cfg: TrainConfig,
+    *,
+    progress: ProgressFn | None = None,
+    should_stop: StopFn | None = None,
+) -> StageReport:
+    """Adam + weight decay + gradient clipping + ReduceLROnPlateau + early stopping on ``val``.
+
+    The best validation weights are restored at the end (without validation data: the last ones).
+    """
+    started = time.perf_counter()
+    rng = np.random.default_rng(spec.seed)
+    gen = torch.Generator().manual_seed(spec.seed)
+    train_pool = fit.starts(spec.horizon)
+    if train_pool.size == 0:
+        raise ValueError(f"{spec.stage}: no training sample has {spec.horizon} future steps")
+    val_pool = val.starts(spec.horizon) if val is not None else np.zeros(0, dtype=np.int64)
+    fixed_train = np.sort(rng.choice(train_pool, size=min(train_pool.size, 1024), replace=False))
+    last_epoch = max(spec.epochs - 1, 0)
+    before = _eval_loss(model, spec.loss_fn, fit, fixed_train, last_epoch, spec.batch_size)
+    optimiser = torch.optim.Adam(spec.params, lr=spec.lr, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimiser, factor=cfg.scheduler_factor, patience=cfg.scheduler_patience
+    )
+    best_val, best_epoch = math.inf, -1
+    best_state = copy.deepcopy(model.state_dict())
+    epochs_run, stopped_early, cancelled = 0, False, False
+    model.train()
+    for epoch in range(spec.epochs):
+        if should_stop is not None and should_stop():
+            cancelled = True
+            break
+        if spec.per_epoch is None or spec.per_epoch >= train_pool.size:
+            pool = rng.permutation(train_pool)
+        else:
+            pool = rng.choice(train_pool, spec.per_epoch, replace=False)
+        running, count = 0.0, 0
+        for start in range(0, pool.size, spec.batch_size):
+            idx = torch.as_tensor(pool[start : start + spec.batch_size])
+            loss = spec.loss_fn(fit, idx, epoch, gen)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(spec.params, cfg.grad_clip)
+            optimiser.step()
+            running += float(loss.detach()) * idx.numel()
+            count += idx.numel()
+        epochs_run = epoch + 1
+        train_loss = running / max(count, 1)
+        val_loss = (
+            _eval_loss(model, spec.loss_fn, val, val_pool, epoch, spec.batch_size)
+            if val_pool.size
+            else train_loss
+        )
+        monitoring = epoch >= spec.min_epochs - 1
+        if monitoring:
+            scheduler.step(val_loss)
+            if val_loss < best_val:
+                best_val, best_epoch = val_loss, epoch
+                best_state = copy.deepcopy(model.state_dict())
+        if progress is not None:
+            progress(
+                ProgressEvent(
+                    spec.model_name,
+                    spec.stage,
+                    epoch + 1,
+                    spec.epochs,
+                    train_loss,
+                    val_loss,
+                    optimiser.param_groups[0]["lr"],
+                )
+            )
+        if monitoring and epoch - best_epoch >= cfg.patience:
+            stopped_early = True
+            break
+    if best_epoch >= 0:
+        model.load_state_dict(best_state)
+    model.eval()
+    after = _eval_loss(model, spec.loss_fn, fit, fixed_train, last_epoch, spec.batch_size)
+    return StageReport(
+        model=spec.model_name,
+        stage=spec.stage,
+        epochs_run=epochs_run,
+        best_epoch=best_epoch + 1,
+        best_val_loss=best_val,
+        train_loss_before=before,
+        train_loss_after=after,
+        stopped_early=stopped_early,
+        cancelled=cancelled,
+        seconds=time.perf_counter() - started,
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# Curricula
+# ------------------------------------------------------------------------------------------------
+def split_validation(
+    series: Sequence[Series], n_validation: int, seed: int
+) -> tuple[list[Series], list[Series]]:
+    """Seeded choice of ``n_validation`` of the training subjects for early stopping (the rest fit)."""
+    if n_validation <= 0:
+        return list(series), []
+    if n_validation >= len(series):
+        raise ValueError(f"need more than {n_validation} training subjects, got {len(series)}")
+    rng = np.random.default_rng(seed + 7919)
+    chosen = set(rng.choice(len(series), size=n_validation, replace=False).tolist())
+    return [s for i, s in enumerate(series) if i not in chosen], [
+        s for i, s in enumerate(series) if i in chosen
+    ]
+
+
+def uvae_stage_specs(model: UVAESSM, cfg: TrainConfig) -> list[StageSpec]:
+    """The UVAE-SSM curriculum: VAE pretraining, transition consistency, 50-step rollout."""
+    enc_dec = list(model.encoder.parameters()) + list(model.decoder.parameters())
+    everything = list(model.parameters())
+
+    def vae(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
+        return uvae_vae_loss(model, data, idx, cfg, kl_beta(epoch, cfg.kl_anneal_epochs), gen)
+
+    def consistency(
+        data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None
+    ) -> torch.Tensor:
+        return uvae_vae_loss(model, data, idx, cfg, 1.0, gen) + uvae_rollout_loss(
+            model, data, idx, cfg, 1, gen
+        )
+
+    def rollout(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
+        return uvae_vae_loss(model, data, idx, cfg, 1.0, gen) + uvae_rollout_loss(
+            model, data, idx, cfg, cfg.rollout_steps, gen
+        )
+
+    return [
+        StageSpec(
+            "uvae_ssm",
+            "1-vae",
+            enc_dec,
+            vae,
+            0,
+            cfg.vae_epochs,
+            cfg.batch_size,
+            cfg.windows_per_epoch,
+            cfg.lr,
+            cfg.seed + 11,
+            min(cfg.kl_anneal_epochs, cfg.vae_epochs),
+        ),
+        StageSpec(
+            "uvae_ssm",
+            "2-transition",
+            everything,
+            consistency,
+            1,
+            cfg.transition_epochs,
+            cfg.batch_size,
+            cfg.windows_per_epoch,
+            cfg.lr,
+            cfg.seed + 12,
+        ),
+        StageSpec(
+            "uvae_ssm",
+            "3-rollout",
+            everything,
+            rollout,
+            cfg.rollout_steps,
+            cfg.rollout_epochs,
+            cfg.rollout_batch_size,
+            cfg.rollout_starts_per_epoch,
+            cfg.rollout_lr,
+            cfg.seed + 13,
+        ),
+    ]
+
+
+def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig) -> list[StageSpec]:
+    """The BNSSM curriculum: AE (MSE), Bayesian transition consistency, 50-step rollout."""
+    enc_dec = list(model.encoder.parameters()) + list(model.decoder.parameters())
+    everything = list(model.parameters())
+
+    def ae(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
+        return bnssm_ae_loss(model, data, idx)
+
+    def consistency(
+        data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None
+    ) -> torch.Tensor:
+        return bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(model, data, idx, cfg, 1, gen)
+
+    def rollout(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
+        return bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(
+            model, data, idx, cfg, cfg.rollout_steps, gen
+        )
+
+    return [
+        StageSpec(
+            "bnssm",
+            "1-ae",
+            enc_dec,
+            ae,
+            0,
+            cfg.vae_epochs,
+            cfg.batch_size,
+            cfg.windows_per_epoch,
+            cfg.lr,
+            cfg.seed + 21,
+        ),
+        StageSpec(
+            "bnssm",
+            "2-transition",
+            everything,
+            consistency,
+            1,
+            cfg.transition_epochs,
+            cfg.batch_size,
+            cfg.windows_per_epoch,
+            cfg.lr,
+            cfg.seed + 22,
+        ),
+        StageSpec(
+            "bnssm",
+            "3-rollout",
+            everything,
+            rollout,
+            cfg.rollout_steps,
+            cfg.rollout_epochs,
+            cfg.rollout_batch_size,
+            cfg.rollout_starts_per_epoch,
+            cfg.rollout_lr,
+            cfg.seed + 23,
+        ),
+    ]
+
+
+def _curriculum(
+    model: UVAESSM | BNSSM,
+    specs: list[StageSpec],
+    train_series: Sequence[Series],
+    cfg: TrainConfig,
+    progress: ProgressFn | None,
+    should_stop: StopFn | None,
+) -> TrainReport:
+    started = time.perf_counter()
+    model.set_normalisation(*normalisation_of(train_series))
+    fit_series, val_series = split_validation(train_series, cfg.n_validation_subjects, cfg.seed)
+    fit = build_windows(fit_series, cfg.window)
+    val = build_windows(val_series, cfg.window) if val_series else None
+    report = TrainReport()
+    for spec in specs:
+        stage_report = run_stage(model, spec, fit, val, cfg, progress=progress, should_stop=should_stop)
+        report.stages.append(stage_report)
+        if stage_report.cancelled:
+            report.cancelled = True
+            break
+    report.seconds = time.perf_counter() - started
+    return report
+
+
+def train_uvae_ssm(
+    train_series: Sequence[Series],
+    cfg: TrainConfig | None = None,
+    *,
+    progress: ProgressFn | None = None,
+    should_stop: StopFn | None = None,
+) -> tuple[UVAESSM, TrainReport]:
+    """Train a UVAE-SSM from scratch (normalisation from ``train_series`` only)."""
+    cfg = cfg or TrainConfig()
+    torch.manual_seed(cfg.seed)  # initial weights; training itself uses explicit generators
+    model = UVAESSM(
+        window=cfg.window, latent_dim=cfg.latent_dim, hidden=cfg.hidden, n_hidden_layers=cfg.n_hidden_layers
+    )
+    report = _curriculum(model, uvae_stage_specs(model, cfg), train_series, cfg, progress, should_stop)
+    return model, report
+
+
+def train_bnssm(
+    train_series: Sequence[Series],
+    cfg: TrainConfig | None = None,
+    *,
+    progress: ProgressFn | None = None,
+    should_stop: StopFn | None = None,
+) -> tuple[BNSSM, TrainReport]:
+    """Train a BNSSM from scratch (normalisation from ``train_series`` only)."""
+    cfg = cfg or TrainConfig()
+    torch.manual_seed(cfg.seed + 1)
+    model = BNSSM(
+        window=cfg.window,
+        latent_dim=cfg.latent_dim,
+        hidden=cfg.hidden,
+        n_hidden_layers=cfg.n_hidden_layers,
+        prior_sigma=cfg.prior_sigma,
+    )
+    report = _curriculum(model, bnssm_stage_specs(model, cfg), train_series, cfg, progress, should_stop)
+    return model, report
+
+
+# ------------------------------------------------------------------------------------------------
+# Online fine-tuning of the transition network (paper section II-B-2)
+# ------------------------------------------------------------------------------------------------
+FINE_TUNE_HORIZON = 20  # steps: the controller's prediction horizon
+
+
+@dataclass
+class FineTuneResult:
+    accepted: bool  # the fine-tuned network is not worse on the held-back slice
+    model: UVAESSM  # the fine-tuned copy if accepted, else an unchanged copy of the input
+    rmse_before_mmhg: float
+    rmse_after_mmhg: float
+    n_windows: int
+    epochs_run: int
+    reason: str
+    cancelled: bool
+
+
+def _holdback_rmse(model: UVAESSM, data: WindowSet, starts: np.ndarray, horizon: int) -> float:
+    """RMSE (mmHg) of the mean-latent ``horizon``-step predictions from ``starts`` over valid targets."""
+    with torch.no_grad():
+        idx = torch.as_tensor(starts)
+        x, _ = model.encode(data.map_win[idx], data.inf_win[idx])
+        sq, n = 0.0, 0.0
+        for j in range(1, horizon + 1):
+            x = model.transition(x, data.u_now[idx + j - 1])
+            mu_y, _ = model.decode(x)
+            w = data.valid[idx + j].float()
+            sq += float((((mu_y - data.y_now[idx + j]) ** 2) * w).sum())
+            n += float(w.sum())
+    return math.sqrt(sq / max(n, 1.0))
+
+
+def fine_tune_transition(
+    model: UVAESSM,
+    map_mmhg: np.ndarray,
+    infusion_ml_min: np.ndarray,
+    *,
+    epochs: int = 12,
+    lr: float = 2e-4,
+    holdback_fraction: float = 0.2,
+    seed: int = 0,
+    should_stop: StopFn | None = None,
+    artefact_mask: np.ndarray | None = None,
+    batch_size: int = 32,
+) -> FineTuneResult:
+    """Fine-tune a copy of ``model``'s transition network on recent data; keep it only if not worse.
+
+    ``map_mmhg[i]`` and ``infusion_ml_min[i]`` follow the cohort convention (the rate runs over the
+    interval after reading i), typically the latest 30 minutes (300 samples). The last
+    ``holdback_fraction`` of the readings are never trained on: the gate compares the 20-step-ahead
+    (mean-latent) prediction RMSE on them before and after. The loss is the stage-3 objective
+    (latent consistency + Gaussian NLL) over the controller's 20-step horizon; encoder and decoder are
+    frozen. ``model`` is never mutated and no global RNG is touched (safe beside inference threads).
+    """
+    if epochs < 0:
+        raise ValueError(f"epochs must be non-negative, got {epochs}")
+    if not 0.0 < holdback_fraction < 1.0:
+        raise ValueError(f"holdback_fraction must be in (0, 1), got {holdback_fraction}")
+    y = np.asarray(map_mmhg, dtype=np.float64)
+    u = np.asarray(infusion_ml_min, dtype=np.float64)
+    if y.shape != u.shape or y.ndim != 1:
+        raise ValueError("map_mmhg and infusion_ml_min must be 1-D arrays of equal length")
+    tuned = copy.deepcopy(model)
+    original = copy.deepcopy(model)
+    tuned.eval()
+    original.eval()
+    window = tuned.window
+    n_hold = round(holdback_fraction * y.size)
+    horizon = min(FINE_TUNE_HORIZON, max(1, n_hold // 2))
+    data_points = y.size - window  # windows k = N .. n-1
+    if n_hold < 2 or data_points - n_hold < horizon + 1:
+        return FineTuneResult(
+            False,
+            original,
+            math.nan,
+            math.nan,
+            max(data_points, 0),
+            0,
+            f"too little data: {y.size} samples",
+            False,
+        )
+    data = build_windows([Series("recent", y, u, artefact_mask)], window)
+    first_hold = y.size - n_hold  # sample index of the first held-back reading
+    # window i has newest reading k = i + N; training targets k+1..k+H stay before the held-back slice
+    k = np.arange(len(data)) + window
+    train_starts = np.flatnonzero(k + horizon < first_hold)
+    hold_starts = np.flatnonzero((k >= first_hold - 1) & (data.left.numpy() >= horizon))
+    if hold_starts.size == 0:
+        hold_starts = np.flatnonzero((k + horizon >= first_hold) & (data.left.numpy() >= horizon))
+    rmse_before = _holdback_rmse(original, data, hold_starts, horizon)
+    cfg = TrainConfig()
+    params = list(tuned.transition_net.parameters())
+    for p in tuned.encoder.parameters():
+        p.requires_grad_(False)
+    for p in tuned.decoder.parameters():
+        p.requires_grad_(False)
+    optimiser = torch.optim.Adam(params, lr=lr)
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    epochs_run, cancelled = 0, False
+    tuned.train()
+    for _ in range(epochs):
+        if should_stop is not None and should_stop():
+            cancelled = True
+            break
+        order = rng.permutation(train_starts)
+        for start in range(0, order.size, batch_size):
+            if should_stop is not None and should_stop():
+                cancelled = True
+                break
+            idx = torch.as_tensor(order[start : start + batch_size])
+            loss = uvae_rollout_loss(tuned, data, idx, cfg, horizon, gen)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            optimiser.step()
+        if cancelled:
+            break
+        epochs_run += 1
+    tuned.eval()
+    for p in tuned.parameters():
+        p.requires_grad_(True)
+    if cancelled:
+        return FineTuneResult(
+            False, original, rmse_before, math.nan, len(data), epochs_run, "cancelled", True
+        )
+    rmse_after = _holdback_rmse(tuned, data, hold_starts, horizon)
+    if not math.isfinite(rmse_after) or rmse_after > rmse_before:
+        reason = f"rejected: held-back RMSE {rmse_after:.3f} mmHg is worse than {rmse_before:.3f} mmHg"
+        return FineTuneResult(False, original, rmse_before, rmse_after, len(data), epochs_run, reason, False)
+    reason = f"accepted: held-back RMSE {rmse_before:.3f} -> {rmse_after:.3f} mmHg"
+    return FineTuneResult(True, tuned, rmse_before, rmse_after, len(data), epochs_run, reason, False)
+
+
+def series_from_records(records: Sequence[Any]) -> list[Series]:
+    """``Series`` from ``models.cohort.SubjectRecord``-like objects."""
+    return [
+        Series(r.subject_id, r.map_mmhg, r.infusion_ml_min, getattr(r, "artefact_mask", None))
+        for r in records
+    ]
