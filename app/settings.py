@@ -45,9 +45,8 @@ class Settings(BaseSettings):
     )
     max_batch_readings: int = Field(600, ge=1, le=10000, description="Most readings in one POST .../readings batch.")
     max_body_bytes: int = Field(1_000_000, ge=1024, description="Largest request body accepted (413 above it).")
-    max_page_limit: int = Field(500, ge=1, le=10000, description="Largest `limit` any list route accepts.")
     absolute_max_rate_ml_min: float = Field(
-        200.0, gt=0, le=1000, description="System-wide infusion cap (ml/min); no session u_max may exceed it."
+        100.0, gt=0, le=1000, description="System-wide infusion cap (ml/min, the paper's u_max); no session u_max may exceed it."
     )
     future_tolerance_s: float = Field(
         10.0, ge=0, le=3600, description="Reading timestamps further than this ahead of the server clock are flagged."
@@ -63,3 +62,15 @@ class Settings(BaseSettings):
     @property
     def admin_token_file(self) -> Path:
         return self.data_dir / "admin-token"
+
+
+def settings_table_markdown() -> str:
+    """The configuration table of docs/API.md, generated from the fields above."""
+    lines = ["| variable | default | description |", "|---|---|---|"]
+    for name, field in Settings.model_fields.items():
+        if field.default_factory is not None:
+            default = "CPU cores"
+        else:
+            default = "null" if field.default is None else str(field.default)
+        lines.append(f"| `RDSS_{name.upper()}` | `{default}` | {field.description} |")
+    return "\n".join(lines)

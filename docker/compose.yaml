@@ -9,7 +9,7 @@ services:
     image: resuscitation-dss:latest
     environment:
       RDSS_DATA_DIR: /data
-      RDSS_BOOTSTRAP_TOKEN: ${RDSS_BOOTSTRAP_TOKEN:-change-me-admin-token}
+      RDSS_LOG_LEVEL: ${RDSS_LOG_LEVEL:-info}
     ports:
       - "127.0.0.1:8000:8000"
     volumes:
@@ -27,10 +27,13 @@ services:
     network_mode: "service:api"
     # Sharing the PID namespace lets the load test read the server's CPU and memory.
     pid: "service:api"
+    # The service writes its first admin token to the shared volume; the load test reads it there.
+    volumes:
+      - rdss-data:/data:ro
     entrypoint: ["python", "-m", "clients.loadtest"]
     command:
       - "--url=http://127.0.0.1:8000"
-      - "--token=${RDSS_BOOTSTRAP_TOKEN:-change-me-admin-token}"
+      - "--token-file=/data/admin-token"
       - "--patients=${LOADTEST_PATIENTS:-100}"
       - "--duration=${LOADTEST_DURATION_S:-120}"
       - "--transport=${LOADTEST_TRANSPORT:-http}"

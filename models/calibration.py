@@ -7,6 +7,7 @@ published range.  The cohort value is the mean over subjects, as the papers repo
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -45,7 +46,9 @@ class Fact:
 
 
 def _fact(name: str, value: float, low: float, high: float, source: str) -> Fact:
-    return Fact(name, round(float(value), 4), low, high, bool(low <= value <= high), source)
+    return Fact(
+        name, round(float(value), 4), round(low, 4), round(high, 4), bool(low <= value <= high), source
+    )
 
 
 def _noiseless_patient(record: SubjectRecord) -> PhysiologyPatient:
@@ -115,14 +118,50 @@ def human_pressure_drop(cohort: Cohort, volunteer: str) -> float:
     return normo.params["map_baseline_mmhg"] - patient.map_true_mmhg
 
 
+def elimination_clearance(record: SubjectRecord) -> float:
+    """Effective elimination clearance (ml/min) of a human session: urine / integral of plasma dilution.
+
+    The same quantity as Drobin & Hahn's clearance k_r in urine = k_r (v1 - V1) / V1, over 0-180 min.
+    """
+    patient = _noiseless_patient(record)
+    prepare_human_session(patient, record.params["withdrawn_ml"])
+    urine_ml = dilution_min = 0.0
+    for rate in record.infusion_ml_min[:-1]:
+        dilution_min += patient.plasma_dilution * DT_MIN
+        patient.step(float(rate))
+        urine_ml += patient.urine_ml_min * DT_MIN
+    return urine_ml / dilution_min
+
+
 def validate(seed: int = DEFAULT_SEED) -> list[Fact]:
-    """Measure every calibration fact on the cohorts generated with ``seed``."""
+    """Measure every calibration fact on the cohorts generated with ``seed`` (cached per process)."""
+    return list(_validate(seed))
+
+
+@functools.lru_cache(maxsize=4)
+def _validate(seed: int) -> tuple[Fact, ...]:
     sheep = make_sheep_cohort(seed, noise=False, artefacts=False)
     human = make_human_cohort(seed, noise=False, artefacts=False)
     animals = sheep.subjects
     refills = np.array([refill_fractions(r) for r in animals])
     volunteers = sorted({s.subject_id.rsplit("-", 1)[0] for s in human.subjects})
-    return [
+    clearance = {
+        condition: float(
+            np.mean([elimination_clearance(s) for s in human.subjects if s.condition == condition])
+        )
+        for condition in ("normovolemic", "hypo450", "hypo900")
+    }
+    elimination_facts = [
+        _fact(
+            f"elimination clearance, ml/min (human, {condition})",
+            clearance[condition],
+            0.75 * published,
+            1.25 * published,
+            f"Drobin & Hahn 1999 Anesthesiology: {published:.0f} ml/min (range: +-25 %, a design choice)",
+        )
+        for condition, published in (("normovolemic", 133.0), ("hypo450", 100.0), ("hypo900", 34.0))
+    ]
+    return (
         _fact(
             "loss fraction at which MAP has fallen 30 mmHg (sheep)",
             float(np.mean([loss_fraction_at_fall(r) for r in animals])),
@@ -172,4 +211,5 @@ def validate(seed: int = DEFAULT_SEED) -> list[Fact]:
             15.0,
             "Drobin & Hahn 1999 Anesthesiology: hypovolemia lowered SBP and DBP by only ~10 mmHg",
         ),
-    ]
+        *elimination_facts,
+    )

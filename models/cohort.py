@@ -23,13 +23,15 @@ into independent streams for parameters, policy and sensor, so switching noise o
 
 from __future__ import annotations
 
+import copy
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-GENERATOR_VERSION = "cohort-1.2.0"
+GENERATOR_VERSION = "cohort-1.3.0"
 DEFAULT_SEED = 2004
 DT_MIN = 0.1
 DURATION_MIN = 180.0
@@ -149,7 +151,7 @@ HUMAN_DISTRIBUTIONS: dict[str, ParamSpec] = {
     "alpha_h": ("lognormal", 0.75, 0.12, 0.5, 1.2),
     "k_h_per_min": ("lognormal", 0.025, 0.15, 0.015, 0.035),
     "clearance_ml_min": ("lognormal", 130.0, 0.2, 80.0, 200.0),
-    "urine_b50": ("normal", 0.93, 0.01, 0.90, 0.96),
+    "urine_b50": ("normal", 0.925, 0.008, 0.905, 0.945),
     "map_distribution_coupling": ("normal", 0.75, 0.05, 0.6, 0.9),
     "map_baseline_mmhg": ("normal", 90.0, 5.0, 80.0, 102.0),
     "loss_half": ("normal", 0.30, 0.015, 0.26, 0.34),
@@ -161,6 +163,12 @@ HUMAN_DISTRIBUTIONS: dict[str, ParamSpec] = {
     "ar_tau_min": ("lognormal", 2.5, 0.35, 1.0, 5.0),
     "white_sd_mmhg": ("normal", 0.8, 0.15, 0.5, 1.1),
 }
+
+# Urine suppression remembers hypovolemia (hormonal response, slow to resolve): the suppression follows
+# b_memory, which drops with b at once and recovers towards b with this time constant.  Fixed per species [D]: humans after withdrawal
+# keep a low elimination (Drobin & Hahn: 133 / 100 / 34 ml/min); 0 means no memory (sheep).
+URINE_MEMORY_MIN = {"sheep": 0.0, "human": 150.0}
+URINE_WIDTH = {"sheep": 0.015, "human": 0.03}  # width of the suppression logistic in relative volume
 
 # Mild correlations between underlying standard normals (same for both species).
 PARAM_CORRELATIONS: tuple[tuple[str, str, float], ...] = (
@@ -201,6 +209,8 @@ def draw_subject_params(rng: np.random.Generator, species: str) -> dict[str, flo
         value = centre + spread * zi if kind == "normal" else centre * math.exp(spread * zi)
         params[name] = float(min(max(value, low), high))
     params["blood_volume_ml"] = params["weight_kg"] * params["blood_volume_ml_kg"]
+    params["urine_memory_min"] = URINE_MEMORY_MIN[species]
+    params["urine_width"] = URINE_WIDTH[species]
     return params
 
 
@@ -264,6 +274,7 @@ class PhysiologyPatient:
         self._vh = 0.0  # blood-volume change from the hemorrhage channel
         self._rh = 0.0
         self.urine_ml_min = 0.0
+        self._volume_memory = 1.0  # slow memory of the relative blood volume (urine suppression)
         self.map_true_mmhg = float(params["map_baseline_mmhg"])
         self._ar_mmhg = 0.0
         if noise:
@@ -278,6 +289,11 @@ class PhysiologyPatient:
     @property
     def blood_volume_ml(self) -> float:
         return self._v0 + self._vu + self._vh
+
+    @property
+    def plasma_dilution(self) -> float:
+        """Retained infusate per plasma volume: the dilution that drives urine (Hahn's (v1 - V1) / V1)."""
+        return max(self._vu, 0.0) / self._plasma_ml
 
     @property
     def relative_blood_volume(self) -> float:
@@ -308,8 +324,15 @@ class PhysiologyPatient:
         k_u = p["k_u_per_min"] * (1.0 - p["map_distribution_coupling"] * (1.0 - map_factor))
         a_u, bv_u, br_u = _zoh_coefficients(k_u, p["alpha_u"], dt_min)
         b = self.relative_blood_volume
-        dilution = max(self._vu, 0.0) / self._plasma_ml
-        suppression = _logistic((b - p["urine_b50"]) / 0.015)
+        memory_min = p.get("urine_memory_min", 0.0)
+        if memory_min > 0.0:
+            # Falls are remembered at once, recovery only slowly.
+            self._volume_memory = min(
+                b, self._volume_memory + (1.0 - math.exp(-dt_min / memory_min)) * (b - self._volume_memory)
+            )
+            b = self._volume_memory
+        dilution = self.plasma_dilution
+        suppression = _logistic((b - p["urine_b50"]) / p.get("urine_width", 0.015))
         self.urine_ml_min = p["clearance_ml_min"] * dilution * suppression
         w_u = infusion_ml_min - self.urine_ml_min
         self._vu, self._ru = a_u * self._vu + (1.0 - a_u) * self._ru + bv_u * w_u, self._ru + br_u * w_u
@@ -505,7 +528,15 @@ def _sensor_seed(sequence: np.random.SeedSequence) -> int:
 
 
 def make_sheep_cohort(seed: int = DEFAULT_SEED, *, noise: bool = True, artefacts: bool = True) -> Cohort:
-    """16 sheep under the Rafie protocol with clinician-like titration; 14 train / 2 held out (by seed)."""
+    """16 sheep under the Rafie protocol with clinician-like titration; 14 train / 2 held out (by seed).
+
+    Generated once per (seed, noise, artefacts) and process; every call returns an independent copy.
+    """
+    return copy.deepcopy(_sheep_cohort(seed, noise, artefacts))
+
+
+@functools.lru_cache(maxsize=8)
+def _sheep_cohort(seed: int, noise: bool, artefacts: bool) -> Cohort:
     streams = _subject_streams(seed, N_SHEEP, salt=1)
     split_rng = np.random.default_rng(streams[-1][0])
     targets = split_rng.permutation([65.0, 90.0] * (N_SHEEP // 2))
@@ -548,8 +579,13 @@ def make_human_cohort(seed: int = DEFAULT_SEED, *, noise: bool = True, artefacts
     """10 volunteers x 3 conditions; 25 ml/kg LR over 30 min from t = 0, followed to 180 min.
 
     Six evaluation sessions (two per condition, six different volunteers) are chosen by seed and are
-    never used for training; the other 24 are kept as "other".
+    never used for training; the other 24 are kept as "other".  Cached like ``make_sheep_cohort``.
     """
+    return copy.deepcopy(_human_cohort(seed, noise, artefacts))
+
+
+@functools.lru_cache(maxsize=8)
+def _human_cohort(seed: int, noise: bool, artefacts: bool) -> Cohort:
     streams = _subject_streams(seed, N_HUMANS, salt=2)
     time_min = np.round(np.arange(N_SAMPLES) * DT_MIN, 10)
     no_bleeding = np.zeros(N_SAMPLES)

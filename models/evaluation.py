@@ -13,7 +13,8 @@ B. ``free``: the free 180-min rollout from the first window (k = 20) under the m
    invisible to it: this shows long-horizon drift, not the controller's use.
 
 Scores are percent of the measured MAP (``models.metrics``) over the readings not flagged as
-artefacts; ``coverage_2sigma`` is the percent of those readings inside mean +- 2 sigma.
+artefacts (the encoder windows carry the last valid reading in their place, as a bedside
+signal-quality filter would); ``coverage_2sigma`` is the percent of those readings inside mean +- 2 sigma.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import torch
 from models.bnssm import BNSSM
 from models.cohort import Cohort, SubjectRecord, report_names
 from models.metrics import band_coverage_pct, prediction_scores
+from models.training import hold_last_valid
 from models.uvae_ssm import UVAESSM
 
 AHEAD_STEPS = 20
@@ -42,7 +44,8 @@ PROTOCOL = (
     "patients (one transition-weight draw each). 'free_rollout': protocol B, the free 180-min rollout "
     "from the first window under the measured infusion only (hemorrhage is not a model input). Lumped: "
     "models.lumped fitted to each subject's own record, open loop with the known infusion and hemorrhage "
-    "(no coverage). Percent of measured MAP; readings flagged as artefacts are excluded from scoring; "
+    "(no coverage). Percent of measured MAP; readings flagged as artefacts are excluded from scoring and replaced in "
+    "the encoder windows by the last valid reading; "
     "the same held-out subjects for every model (never used in training, nor in normalisation)."
 )
 
@@ -57,7 +60,7 @@ class Prediction:
 
 
 def _windows(record: SubjectRecord, ks: np.ndarray, window: int) -> tuple[torch.Tensor, torch.Tensor]:
-    y = np.asarray(record.map_mmhg, dtype=np.float64)
+    y = hold_last_valid(record.map_mmhg, record.artefact_mask)
     u = np.asarray(record.infusion_ml_min, dtype=np.float64)
     offsets = np.arange(window)
     map_win = y[ks[:, None] - window + 1 + offsets]

@@ -54,6 +54,8 @@ class Series:
 class WindowSet:
     """All encoder windows of a list of series, contiguous per subject (index i+j is step k+j).
 
+    Encoder windows hold the artefact-repaired readings (``hold_last_valid``); ``y_now`` the recorded ones.
+
     ``map_win[i] = y[k-N+1..k]``, ``inf_win[i] = u[k-N..k-1]``, ``y_now[i] = y[k]``, ``u_now[i] = u[k]``,
     ``valid[i]`` is False where ``y[k]`` is an artefact, ``left[i]`` is how many further steps of the same
     subject follow (so a rollout of H steps from i needs ``left[i] >= H``).
@@ -75,10 +77,32 @@ class WindowSet:
         return np.flatnonzero(self.left.numpy() >= horizon)
 
 
+def hold_last_valid(map_mmhg: np.ndarray, artefact_mask: np.ndarray | None) -> np.ndarray:
+    """MAP with each flagged artefact replaced by the last valid reading (the first valid one at the start).
+
+    This is what a bedside signal-quality filter feeds the encoder; targets flagged as artefacts are
+    excluded from every loss and score instead.
+    """
+    y = np.asarray(map_mmhg, dtype=np.float64).copy()
+    if artefact_mask is None:
+        return y
+    bad = np.asarray(artefact_mask, dtype=bool) | ~np.isfinite(y)
+    if not bad.any():
+        return y
+    if bad.all():
+        raise ValueError("every reading is flagged as an artefact")
+    idx = np.where(~bad, np.arange(y.size), -1)
+    np.maximum.accumulate(idx, out=idx)
+    first_valid = int(np.flatnonzero(~bad)[0])
+    idx[idx < 0] = first_valid
+    return y[idx]
+
+
 def build_windows(series: Sequence[Series], window: int) -> WindowSet:
     maps, infs, ys, us, valid, left, subj = [], [], [], [], [], [], []
     for s in series:
-        y = np.asarray(s.map_mmhg, dtype=np.float64)
+        raw = np.asarray(s.map_mmhg, dtype=np.float64)
+        y = hold_last_valid(raw, s.artefact_mask)
         u = np.asarray(s.infusion_ml_min, dtype=np.float64)
         if y.shape != u.shape or y.ndim != 1:
             raise ValueError(f"{s.subject_id}: MAP and infusion must be 1-D arrays of equal length")
@@ -137,18 +161,20 @@ class TrainConfig:
     n_hidden_layers: int = 2
     batch_size: int = 256
     rollout_batch_size: int = 128
-    lr: float = 2e-3
+    lr: float = 1e-3
     rollout_lr: float = 1e-3
     weight_decay: float = 1e-5
     grad_clip: float = 1.0
     scheduler_patience: int = 4
     scheduler_factor: float = 0.5
-    patience: int = 12  # early-stopping patience (epochs without a better validation loss)
+    patience: int = 15  # early-stopping patience (epochs without a better validation loss)
     # stage 1
     vae_epochs: int = 160
     w_nll: float = 10.0
     w_kl: float = 1.0
     kl_anneal_epochs: int = 120
+    # stages 2-3 keep the stage-1 (V)AE loss with this weight so the pair stays an autoencoder
+    dynamics_ae_weight: float = 0.1
     # stage 2
     transition_epochs: int = 40
     w_t: float = 1.0
@@ -164,6 +190,7 @@ class TrainConfig:
     prior_sigma: float = 0.1
     # validation: animals drawn (seeded) from the training subjects, never the held-out ones
     n_validation_subjects: int = 2
+    max_validation_samples: int = 1024  # fixed seeded subset of the validation windows, per stage
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -393,6 +420,8 @@ def run_stage(
     if train_pool.size == 0:
         raise ValueError(f"{spec.stage}: no training sample has {spec.horizon} future steps")
     val_pool = val.starts(spec.horizon) if val is not None else np.zeros(0, dtype=np.int64)
+    if val_pool.size > cfg.max_validation_samples:
+        val_pool = np.sort(rng.choice(val_pool, size=cfg.max_validation_samples, replace=False))
     fixed_train = np.sort(rng.choice(train_pool, size=min(train_pool.size, 1024), replace=False))
     last_epoch = max(spec.epochs - 1, 0)
     before = _eval_loss(model, spec.loss_fn, fit, fixed_train, last_epoch, spec.batch_size)
@@ -497,12 +526,12 @@ def uvae_stage_specs(model: UVAESSM, cfg: TrainConfig) -> list[StageSpec]:
     def consistency(
         data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None
     ) -> torch.Tensor:
-        return uvae_vae_loss(model, data, idx, cfg, 1.0, gen) + uvae_rollout_loss(
+        return cfg.dynamics_ae_weight * uvae_vae_loss(model, data, idx, cfg, 1.0, gen) + uvae_rollout_loss(
             model, data, idx, cfg, 1, gen
         )
 
     def rollout(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
-        return uvae_vae_loss(model, data, idx, cfg, 1.0, gen) + uvae_rollout_loss(
+        return cfg.dynamics_ae_weight * uvae_vae_loss(model, data, idx, cfg, 1.0, gen) + uvae_rollout_loss(
             model, data, idx, cfg, cfg.rollout_steps, gen
         )
 
@@ -558,10 +587,10 @@ def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig) -> list[StageSpec]:
     def consistency(
         data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None
     ) -> torch.Tensor:
-        return bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(model, data, idx, cfg, 1, gen)
+        return cfg.dynamics_ae_weight * bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(model, data, idx, cfg, 1, gen)
 
     def rollout(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
-        return bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(
+        return cfg.dynamics_ae_weight * bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(
             model, data, idx, cfg, cfg.rollout_steps, gen
         )
 

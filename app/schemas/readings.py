@@ -25,7 +25,9 @@ class ReadingIn(Strict):
 
 
 class ReadingBatch(Strict):
-    readings: list[ReadingIn] = Field(min_length=1, description="1..RDSS_MAX_BATCH_READINGS readings.")
+    readings: list[ReadingIn] = Field(
+        min_length=1, max_length=10_000, description="1..RDSS_MAX_BATCH_READINGS (default 600) readings."
+    )
 
     model_config = ConfigDict(
         json_schema_extra={

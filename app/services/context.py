@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 import uuid
 from dataclasses import dataclass
 
@@ -25,5 +27,14 @@ class ServiceContext:
     clock: Clock
 
 
+_id_lock = threading.Lock()
+_last_us = 0
+
+
 def new_id(prefix: str) -> str:
-    return f"{prefix}_{uuid.uuid4().hex[:20]}"
+    """Sortable ids: microseconds since the epoch (strictly increasing in this process) + randomness."""
+    global _last_us
+    with _id_lock:
+        _last_us = max(_last_us + 1, time.time_ns() // 1000)
+        stamp = _last_us
+    return f"{prefix}_{stamp:014x}{uuid.uuid4().hex[:8]}"

@@ -56,20 +56,26 @@ def _transport_error(call: Call[Any], exc: httpx.TransportError) -> TransportErr
 class BedsideClient:
     """Blocking client. Use as a context manager, or call ``close()``.
 
-    ``transport`` replaces the network (``httpx.MockTransport`` in tests, ``httpx.WSGITransport``...).
+    ``transport`` replaces the network (``httpx.MockTransport`` in tests); ``http_client`` uses an
+    existing ``httpx.Client`` instead (for example FastAPI's ``TestClient``), whose base URL is kept.
     """
 
     def __init__(
         self,
-        base_url: str,
+        base_url: str = "",
         token: str | None = None,
         *,
         timeout_s: float = DEFAULT_TIMEOUT_S,
         transport: httpx.BaseTransport | None = None,
+        http_client: httpx.Client | None = None,
     ) -> None:
-        self._http = httpx.Client(
-            base_url=base_url.rstrip("/"), headers=_headers(token), timeout=timeout_s, transport=transport
-        )
+        if http_client is not None:
+            http_client.headers.update(_headers(token))
+            self._http = http_client
+        else:
+            self._http = httpx.Client(
+                base_url=base_url.rstrip("/"), headers=_headers(token), timeout=timeout_s, transport=transport
+            )
 
     def close(self) -> None:
         self._http.close()

@@ -1,9 +1,15 @@
 """Readings from a CSV file or standard input, in the cohort export format.
 
-The header must name ``time_min`` and ``map_mmhg``; ``infusion_ml_min`` (the rate that was running
-during the interval that ended at the reading) is optional and taken as 0 when absent. Other
-columns (``hemorrhage_ml_min``, ``map_true_mmhg``, ...) are ignored, so a cohort export streams as it is.
-Blank lines and lines starting with ``#`` are skipped.
+The header must name ``time_min`` and ``map_mmhg``. The rate column is optional (0 when absent) and
+comes in one of two conventions:
+
+* ``infusion_ml_min``, as in the cohort export (``python -m models cohort export``): row k holds the
+  rate applied over ``[t_k, t_k+1)``, so the rate *delivered before* reading k is row k-1's (0 for the
+  first row). The service wants the latter, so the column is shifted by one row.
+* ``delivered_rate_ml_min``: already the rate delivered since the previous reading; taken as it is.
+
+Other columns (``hemorrhage_ml_min``, ``map_true_mmhg``, ...) are ignored, so a cohort export streams
+as it is. Blank lines and lines starting with ``#`` are skipped.
 """
 
 from __future__ import annotations
@@ -14,7 +20,8 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 REQUIRED_COLUMNS = ("time_min", "map_mmhg")
-RATE_COLUMNS = ("infusion_ml_min", "delivered_rate_ml_min")
+APPLIED_RATE_COLUMN = "infusion_ml_min"  # rate over [t_k, t_k+1)
+DELIVERED_RATE_COLUMN = "delivered_rate_ml_min"  # rate over (t_k-1, t_k]
 
 
 class CsvFormatError(ValueError):
@@ -43,12 +50,21 @@ def iter_csv_readings(lines: Iterable[str]) -> Iterator[CsvReading]:
         )
     i_time = header.index("time_min")
     i_map = header.index("map_mmhg")
-    i_rate = next((header.index(name) for name in RATE_COLUMNS if name in header), None)
+    shift = DELIVERED_RATE_COLUMN not in header
+    rate_column = APPLIED_RATE_COLUMN if shift else DELIVERED_RATE_COLUMN
+    i_rate = header.index(rate_column) if rate_column in header else None
     previous_time = -math.inf
+    applied_before = 0.0  # the applied-rate column's previous row
     for line_no, row in enumerate(rows, start=2):
         time_min = _number(row, i_time, "time_min", line_no)
         map_mmhg = _number(row, i_map, "map_mmhg", line_no)
-        rate = _number(row, i_rate, header[i_rate], line_no) if i_rate is not None else 0.0
+        value = _number(row, i_rate, rate_column, line_no) if i_rate is not None else 0.0
+        if value < 0:
+            raise CsvFormatError(f"line {line_no}: {rate_column} is negative: {value}")
+        if shift:
+            rate, applied_before = applied_before, value
+        else:
+            rate = value
         if time_min <= previous_time:
             raise CsvFormatError(
                 f"line {line_no}: time_min {time_min} does not increase (previous {previous_time})"

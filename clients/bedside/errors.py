@@ -7,7 +7,8 @@ The whole tree, in one place::
     │   └── RequestTimeout        no answer within the client's timeout
     ├── ProtocolError             the service answered, but not in the documented shape
     └── ServiceError              the service answered with its JSON error {error, detail, field}
-        ├── InvalidRequest        400 / 422: a field is missing or out of range (see ``.field``)
+        ├── InvalidRequest        400 / 413 / 422: malformed, too large, or a field out of range
+        │                              (see ``.field``)
         ├── AuthenticationFailed  401: missing or unknown bearer token
         ├── PermissionDenied      403: the token's role may not do this
         ├── NotFound              404: no such session, job, alarm or recommendation
@@ -55,7 +56,7 @@ class ServiceError(BedsideError):
 
 
 class InvalidRequest(ServiceError):
-    """400 or 422: the request is malformed or a value is out of range."""
+    """400, 413 or 422: the request is malformed, too large, or a value is out of range."""
 
 
 class AuthenticationFailed(ServiceError):
@@ -99,6 +100,7 @@ _BY_STATUS: dict[int, type[ServiceError]] = {
     403: PermissionDenied,
     404: NotFound,
     409: Conflict,
+    413: InvalidRequest,
     422: InvalidRequest,
     429: RateLimited,
 }

@@ -90,6 +90,15 @@ def _bool(data: Json, key: str, where: str, default: bool | None = None) -> bool
     return value
 
 
+def _opt_bool(data: Json, key: str, where: str) -> bool | None:
+    value = data.get(key) if isinstance(data, Mapping) else None
+    if value is None:
+        return None
+    if not isinstance(value, bool):
+        raise ProtocolError(f"{where}.{key}: expected true, false or null, got {value!r}")
+    return value
+
+
 def parse_time(value: str, where: str = "time") -> datetime:
     """An RFC 3339 timestamp as an aware ``datetime`` (``Z`` accepted)."""
     try:
@@ -163,6 +172,7 @@ class Session:
     created_at: datetime
     updated_at: datetime | None
     closed_at: datetime | None
+    first_reading_time: datetime | None = None
     fine_tune: dict[str, Any] = field(default_factory=dict)
     safety: dict[str, Any] = field(default_factory=dict)
 
@@ -187,6 +197,7 @@ class Session:
             created_at=_time(data, "created_at", w),
             updated_at=_opt_time(data, "updated_at", w),
             closed_at=_opt_time(data, "closed_at", w),
+            first_reading_time=_opt_time(data, "first_reading_time", w),
             fine_tune=_dict(data, "fine_tune", w),
             safety=_dict(data, "safety", w),
         )
@@ -353,20 +364,51 @@ class HorizonStep:
 
 @dataclass(frozen=True)
 class Reason:
+    """One limit or event that shaped the rate (controller bound, cap, fallback cause)."""
+
     code: str
     message: str
+    level: str = "info"
 
     @classmethod
     def from_json(cls, data: Any) -> Reason:
         if isinstance(data, str):  # tolerate a bare code
             return cls(code=data, message="")
         w = "Recommendation.reasons[]"
-        return cls(code=_str(data, "code", w), message=_opt_str(data, "message", w) or "")
+        return cls(
+            code=_str(data, "code", w),
+            message=_opt_str(data, "message", w) or "",
+            level=_opt_str(data, "level", w) or "info",
+        )
+
+
+@dataclass(frozen=True)
+class CapBound:
+    """A safety cap that lowered the controller's rate, from ``before_ml_min`` to ``after_ml_min``."""
+
+    code: str
+    limit_ml_min: float | None = None
+    before_ml_min: float | None = None
+    after_ml_min: float | None = None
+    message: str = ""
+
+    @classmethod
+    def from_json(cls, data: Any) -> CapBound:
+        if isinstance(data, str):  # tolerate a bare code
+            return cls(code=data)
+        w = "Recommendation.caps_bound[]"
+        return cls(
+            code=_str(data, "code", w),
+            limit_ml_min=_opt_float(data, "limit_ml_min", w),
+            before_ml_min=_opt_float(data, "before_ml_min", w),
+            after_ml_min=_opt_float(data, "after_ml_min", w),
+            message=_opt_str(data, "message", w) or "",
+        )
 
 
 @dataclass(frozen=True)
 class SolverInfo:
-    status: str
+    status: str | None
     message: str
     iterations: int | None
     solve_ms: float | None
@@ -374,10 +416,10 @@ class SolverInfo:
     @classmethod
     def from_json(cls, data: Any) -> SolverInfo:
         if data is None:
-            return cls(status="none", message="", iterations=None, solve_ms=None)
+            return cls(status=None, message="", iterations=None, solve_ms=None)
         w = "Recommendation.solver"
         return cls(
-            status=_str(data, "status", w),
+            status=_opt_str(data, "status", w),
             message=_opt_str(data, "message", w) or "",
             iterations=_opt_int(data, "iterations", w),
             solve_ms=_opt_float(data, "solve_ms", w),
@@ -404,11 +446,11 @@ class Recommendation:
     fallback_reason: str | None
     min_margin_mmhg: float | None
     constraint_enforced: bool
-    constraint_satisfied: bool
+    constraint_satisfied: bool | None  # None when no solve ran (a fallback)
     solver: SolverInfo
     horizon: list[HorizonStep]
     reasons: list[Reason]
-    caps_bound: list[str]
+    caps_bound: list[CapBound]
     quality_flags: list[str]
 
     @property
@@ -442,11 +484,11 @@ class Recommendation:
             fallback_reason=_opt_str(data, "fallback_reason", w),
             min_margin_mmhg=_opt_float(data, "min_margin_mmhg", w),
             constraint_enforced=_bool(data, "constraint_enforced", w, default=False),
-            constraint_satisfied=_bool(data, "constraint_satisfied", w, default=False),
+            constraint_satisfied=_opt_bool(data, "constraint_satisfied", w),
             solver=SolverInfo.from_json(data.get("solver")),
             horizon=_list(data, "horizon", w, HorizonStep.from_json, default_empty=True),
             reasons=_list(data, "reasons", w, Reason.from_json, default_empty=True),
-            caps_bound=_strings(data, "caps_bound", w),
+            caps_bound=_list(data, "caps_bound", w, CapBound.from_json, default_empty=True),
             quality_flags=_strings(data, "quality_flags", w),
         )
 

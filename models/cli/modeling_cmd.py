@@ -1,9 +1,150 @@
-"""Top-level `python -m models` commands for modeling."""
+"""`python -m models train` and `python -m models evaluate`: the UVAE-SSM / BNSSM curriculum and report."""
 
 from __future__ import annotations
 
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Annotated, Any
+
 import typer
+
+from models.cli.common import check_seed, fail, print_json, writable_dir
+
+
+def _progress_display(enabled: bool) -> tuple[Any, Any]:
+    """A rich progress bar (on stderr, so --json output stays clean) and its per-epoch callback."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    progress = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("loss {task.fields[train]:.4f} val {task.fields[val]:.4f} lr {task.fields[lr]:.1e}"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        disable=not enabled,
+    )
+    tasks: dict[tuple[str, str], Any] = {}
+
+    def on_epoch(event: Any) -> None:
+        key = (event.model, event.stage)
+        if key not in tasks:
+            tasks[key] = progress.add_task(f"{event.model} {event.stage}", total=event.epochs, train=0.0, val=0.0, lr=0.0)
+        progress.update(tasks[key], completed=event.epoch, train=event.train_loss, val=event.val_loss, lr=event.lr)
+
+    return progress, on_epoch
+
+
+def train(
+    out: Annotated[Path | None, typer.Option(help="Checkpoint folder (default: the shipped models/checkpoints).")] = None,
+    seed: Annotated[int, typer.Option(help="Training seed (weights init, batches, validation animals).")] = 0,
+    quick: Annotated[bool, typer.Option(help="A short curriculum for smoke runs (not the shipped weights).")] = False,
+    threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+    progress: Annotated[bool, typer.Option(help="Show a progress display on stderr.")] = True,
+) -> None:
+    """Run the three-stage curriculum for the UVAE-SSM and the BNSSM from scratch and write checkpoints."""
+    check_seed(seed)
+    if threads < 1:
+        fail(f"--threads must be at least 1, got {threads}")
+    import torch
+
+    from models.checkpoints import DEFAULT_DIR, save_model
+    from models.cohort import DEFAULT_SEED, make_sheep_cohort
+    from models.training import QUICK_OVERRIDES, TrainConfig, series_from_records, train_bnssm, train_uvae_ssm
+
+    directory = writable_dir(out or DEFAULT_DIR)
+    torch.set_num_threads(threads)
+    started = time.perf_counter()
+    cohort = make_sheep_cohort(DEFAULT_SEED)
+    series = series_from_records(cohort.in_split("train"))
+    cfg = TrainConfig(seed=seed)
+    if quick:
+        cfg = replace(cfg, **QUICK_OVERRIDES)
+    display, on_epoch = _progress_display(progress)
+    with display:
+        uvae, uvae_report = train_uvae_ssm(series, cfg, progress=on_epoch)
+        bnssm, bnssm_report = train_bnssm(series, cfg, progress=on_epoch)
+    wall = time.perf_counter() - started
+    provenance = {"name": cohort.name, "generator_version": cohort.version, "seed": cohort.seed}
+    split = {"train": cohort.split["train"], "held_out": cohort.split["held_out"], "human_evaluation": "human cohort 'evaluation' split (never trained on)"}
+    common: dict[str, Any] = {"cohort": provenance, "split": split, "hyperparameters": cfg.to_dict()}
+    machine = {"torch_threads": threads, "torch_version": torch.__version__, "total_wall_s": round(wall, 1), "quick": quick}
+    save_model(uvae, directory, training={**uvae_report.to_dict(), **machine}, **common)
+    save_model(bnssm, directory, training={**bnssm_report.to_dict(), **machine}, **common)
+    typer.echo(
+        f"trained UVAE-SSM in {uvae_report.seconds:.1f} s and BNSSM in {bnssm_report.seconds:.1f} s; "
+        f"total wall time {wall:.1f} s on {threads} torch thread(s); checkpoints in {directory}"
+    )
+
+
+def evaluate(
+    json_output: Annotated[bool, typer.Option("--json", help="Print the JSON report.")] = False,
+    figures: Annotated[Path | None, typer.Option(help="Write Figs. 4-7 analogues (PNG) into this folder.")] = None,
+    checkpoints: Annotated[Path | None, typer.Option(help="Checkpoint folder (default: the shipped one).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the Monte Carlo draws and virtual patients.")] = 0,
+    record: Annotated[bool, typer.Option(help="Store the figures in the model card (weights untouched).")] = False,
+) -> None:
+    """Evaluate the checkpoints on the 2 held-out sheep and the 6 human sessions (percent of measured MAP)."""
+    check_seed(seed)
+    import torch
+
+    from models.checkpoints import DEFAULT_DIR, CheckpointError, load_bnssm, load_uvae_ssm, update_metrics
+    from models.cohort import DEFAULT_SEED, make_human_cohort, make_sheep_cohort
+    from models.evaluation import evaluate as run_evaluation
+
+    torch.set_num_threads(1)
+    directory = checkpoints or DEFAULT_DIR
+    try:
+        uvae, uvae_card = load_uvae_ssm(directory)
+        bnssm, bnssm_card = load_bnssm(directory)
+    except CheckpointError as exc:
+        fail(str(exc))
+    if figures is not None:
+        writable_dir(figures)
+    started = time.perf_counter()
+    report = run_evaluation(uvae, bnssm, make_sheep_cohort(DEFAULT_SEED), make_human_cohort(DEFAULT_SEED), figures_dir=figures, seed=seed)
+    report["checkpoints"] = {"uvae_ssm": uvae_card.version, "bnssm": bnssm_card.version}
+    report["seconds"] = round(time.perf_counter() - started, 1)
+    if record:
+        update_metrics(directory, "uvae_ssm", {**report["uvae_ssm"], "free_rollout": report["free_rollout"]["uvae_ssm"], "protocol": report["protocol"]})
+        update_metrics(directory, "bnssm", {**report["vpg"], "free_rollout": report["free_rollout"]["vpg"], "protocol": report["protocol"]})
+    if json_output:
+        print_json(report)
+        return
+    _print_tables(report)
+
+
+def _print_tables(report: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from models.paper import paper_tables
+
+    paper = paper_tables()
+    paper_keys = {
+        ("uvae_ssm", "animal"): paper["uvae_ssm_prediction"]["animal"],
+        ("uvae_ssm", "human"): paper["uvae_ssm_prediction"]["human"],
+        ("lumped", "animal"): paper["uvae_ssm_prediction"]["lumped_model_animal"],
+        ("vpg", "animal"): paper["vpg_prediction"]["animal"],
+        ("vpg", "human"): paper["vpg_prediction"]["human"],
+    }
+    console = Console()
+    for (model, group), published in paper_keys.items():
+        table = Table(title=f"{model} / {group} (ours | paper), percent of measured MAP")
+        for column in ("subject", "RMSE", "MAE", "MDAPE", "cover 2s"):
+            table.add_column(column)
+        for name, ours in report.get(model, {}).get(group, {}).items():
+            ref = published.get(name, {})
+            cells = [f"{ours[m]:.2f} | {ref.get(m, float('nan')):.2f}" for m in ("rmse", "mae", "mdape")]
+            cover = ours.get("coverage_2sigma")
+            table.add_row(name, *cells, "" if cover is None else f"{cover:.1f}")
+        console.print(table)
+    console.print(report["protocol"])
 
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the top-level app."""
+    app.command("train")(train)
+    app.command("evaluate")(evaluate)

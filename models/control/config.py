@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
-from scipy.stats import norm
 
 CONTROLLER_NAMES: dict[str, str] = {"srbf": "sRBF-MPC", "sq": "sQ-MPC", "q": "Q-MPC"}
 
@@ -49,7 +49,7 @@ class ControllerConfig:
     @property
     def z(self) -> float:
         """``Phi^-1(confidence)``: 1.645 for 95 %."""
-        return float(norm.ppf(self.confidence))
+        return NormalDist().inv_cdf(self.confidence)  # scipy's ppf costs ~1 ms per call
 
 
 @dataclass

@@ -24,8 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
 
-from models.control.config import CONTROLLER_NAMES, ControlResult, ControllerConfig
+from models.control.config import CONTROLLER_NAMES, ControllerConfig, ControlResult
 from models.control.network import NumpyUVAESSM
 from models.control.problem import (
     Evaluation,
@@ -43,6 +44,23 @@ ACTIVE_TOL_MMHG = 0.1  # a margin this close to zero counts as binding
 SATISFIED_TOL_MMHG = 1e-3  # numerical tolerance on "margin >= 0"
 BOUND_TOL_ML_MIN = 1e-3
 SLSQP_STATUS = {0: "optimal", 9: "iteration_limit"}
+
+_blas_limited = False
+_blas_lock = threading.Lock()
+
+
+def limit_blas_threads() -> None:
+    """Run OpenBLAS single-threaded in this process (done once, at the first controller).
+
+    SLSQP's subproblem makes many tiny BLAS calls; with OpenBLAS waking its threads for each on a
+    shared 2-core machine one solve took 100-450 ms instead of ~5 ms.  A per-solve context manager
+    costs ~5 ms itself, so the limit is process-wide (the models' tensors run in torch, not here).
+    """
+    global _blas_limited
+    with _blas_lock:
+        if not _blas_limited:
+            threadpool_limits(limits=1, user_api="blas")
+            _blas_limited = True
 
 
 @dataclass
@@ -68,6 +86,7 @@ class MPCController:
         self._basis_pinv = np.linalg.pinv(self.basis)
         self._lock = threading.Lock()
         self._model = NumpyUVAESSM(model)
+        limit_blas_threads()
         self._warm_u: np.ndarray | None = None
 
     # --- public API ---------------------------------------------------------------------------------
@@ -98,7 +117,9 @@ class MPCController:
             try:
                 result = self._solve(model, y_win, u_win, previous_rate_ml_min, started)
             except Exception as exc:  # never no answer: a safe plan, and the reason
-                result = self._fallback(model, y_win, u_win, previous_rate_ml_min, started, f"{type(exc).__name__}: {exc}")
+                result = self._fallback(
+                    model, y_win, u_win, previous_rate_ml_min, started, f"{type(exc).__name__}: {exc}"
+                )
             self._warm_u = result.planned_ml_min.copy() if result.solver_status != "fallback" else None
             return result
 
@@ -120,14 +141,14 @@ class MPCController:
             u_ref = self.basis @ w_ref
             ref = unscented_moments(model, mu_x, std_x, u_ref, with_jacobian=True)
             lin = _linearise(u_ref, ref)
-            w_new, s_new, res_status, message, nit = self._slsqp(model, mu_x, w_ref, prev, lin)
+            w_new, res_status, message, nit = self._slsqp(model, mu_x, w_ref, prev, lin)
             iterations += nit
             status = SLSQP_STATUS.get(res_status, "solver_error")
             u_new = np.clip(self.basis @ w_new, 0.0, cfg.u_max_ml_min)
             verified = unscented_moments(model, mu_x, std_x, u_new, with_jacobian=False)
             if not (np.all(np.isfinite(verified.mean_mmhg)) and np.all(np.isfinite(verified.sigma_mmhg))):
                 raise FloatingPointError("the model's prediction along the plan is non-finite")
-            predicted = _predicted_by_linearisation(model, mu_x, u_new, lin)
+            predicted = _predicted_by_linearisation(verified.centre_mmhg, u_new, lin)
             lin_error = max(
                 float(np.max(np.abs(predicted[0] - verified.mean_mmhg))),
                 float(np.max(np.abs(predicted[1] - verified.sigma_mmhg))) * cfg.z,
@@ -142,16 +163,17 @@ class MPCController:
             # SLSQP stopped abnormally: keep its (projected) iterate only if it beats the safe plans
             safe = self._best_safe_plan(model, mu_x, std_x, prev)
             if self._merit(safe, prev) < self._merit(plan, prev):
-                return self._result(safe, prev, "fallback", f"SLSQP: {message}; used the best safe plan", iterations, started)
+                return self._result(
+                    safe, prev, "fallback", f"SLSQP: {message}; used the best safe plan", iterations, started
+                )
         return self._result(plan, prev, status, message, iterations, started)
 
     def _slsqp(
         self, model: NumpyUVAESSM, mu_x: np.ndarray, w_ref: np.ndarray, prev: float, lin: Linearisation
-    ) -> tuple[np.ndarray, float, int, str, int]:
+    ) -> tuple[np.ndarray, int, str, int]:
         cfg = self.config
         basis = self.basis
-        dmean_ref = lin.d_offset + _centre(model, mu_x, lin.u_ref)[1]
-        scaling = gauss_newton_scaling(cfg, basis, dmean_ref)
+        scaling = gauss_newton_scaling(cfg, basis, lin.d_mean_ref)
         n_w = basis.shape[1]
         cache: dict[str, object] = {"key": None, "eval": None}
 
@@ -215,7 +237,7 @@ class MPCController:
         if not np.all(np.isfinite(v)):
             raise FloatingPointError(f"SLSQP returned a non-finite iterate ({res.message})")
         w = w_ref + scaling @ v[:n_w]
-        return w, float(v[n_w]) if enforce else 0.0, int(res.status), str(res.message), int(res.nit)
+        return w, int(res.status), str(res.message), int(res.nit)
 
     # --- warm start, fallback, result -----------------------------------------------------------------
     def _warm_weights(self, prev: float) -> np.ndarray:
@@ -236,9 +258,15 @@ class MPCController:
 
     def _best_safe_plan(self, model: NumpyUVAESSM, mu_x: np.ndarray, std_x: np.ndarray, prev: float) -> _Plan:
         cfg = self.config
-        candidates = [np.full(cfg.horizon, prev), np.zeros(cfg.horizon), np.full(cfg.horizon, cfg.u_max_ml_min)]
+        candidates = [
+            np.full(cfg.horizon, prev),
+            np.zeros(cfg.horizon),
+            np.full(cfg.horizon, cfg.u_max_ml_min),
+        ]
         if self._warm_u is not None and np.all(np.isfinite(self._warm_u)):
-            candidates.insert(0, np.clip(np.append(self._warm_u[1:], self._warm_u[-1]), 0.0, cfg.u_max_ml_min))
+            candidates.insert(
+                0, np.clip(np.append(self._warm_u[1:], self._warm_u[-1]), 0.0, cfg.u_max_ml_min)
+            )
         plans = [_Plan(u, unscented_moments(model, mu_x, std_x, u, with_jacobian=False)) for u in candidates]
         return min(plans, key=lambda plan: self._merit(plan, prev))
 
@@ -278,7 +306,9 @@ class MPCController:
         satisfied = bool(np.isfinite(min_margin) and min_margin >= -SATISFIED_TOL_MMHG)
         if self.enforce_chance and not satisfied and status == "optimal":
             status = "constraint_unmet"
-            message = f"{message}; the {cfg.confidence:.0%} floor cannot be met (min margin {min_margin:.2f} mmHg)"
+            message = (
+                f"{message}; the {cfg.confidence:.0%} floor cannot be met (min margin {min_margin:.2f} mmHg)"
+            )
         rate = float(u[0])
         bound: list[str] = []
         if rate >= cfg.u_max_ml_min - BOUND_TOL_ML_MIN:
@@ -321,13 +351,14 @@ def _linearise(u_ref: np.ndarray, ref: PredictiveMoments) -> Linearisation:
         d_offset=ref.dmean_du - ref.dcentre_du,
         sigma_ref=ref.sigma_mmhg,
         d_sigma=ref.dsigma_du,
+        d_mean_ref=ref.dmean_du,
     )
 
 
 def _predicted_by_linearisation(
-    model: NumpyUVAESSM, mu_x: np.ndarray, u: np.ndarray, lin: Linearisation
+    centre: np.ndarray, u: np.ndarray, lin: Linearisation
 ) -> tuple[np.ndarray, np.ndarray]:
-    centre = model.rollout(mu_x, u, with_jacobian=False).mu_mmhg[0]
+    """What the solver believed the mean and sigma along ``u`` were (to check the linearisation)."""
     delta = u - lin.u_ref
     return centre + lin.offset_ref + lin.d_offset @ delta, lin.sigma_ref + lin.d_sigma @ delta
 

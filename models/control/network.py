@@ -80,19 +80,19 @@ def _tanh(v: float) -> float:
     return t if v >= 0.0 else -t
 
 
-@numba.njit(cache=True, fastmath=True, inline="always")
-def _layer_forward(w_t: np.ndarray, b: np.ndarray, h: np.ndarray, out: np.ndarray, squash: bool) -> None:
-    """``out = w @ h + b`` (optionally ``tanh``) from the transposed weights ``w_t = w.T``, no allocation."""
-    n_in, n_out = w_t.shape
-    for i in range(n_out):
-        out[i] = b[i]
-    for c in range(n_in):
-        hc = h[c]
+@numba.njit(cache=True, fastmath=True)
+def _dense(h: np.ndarray, w_t: np.ndarray, b: np.ndarray, squash: bool) -> np.ndarray:
+    """``tanh(h @ w_t + b)`` (or without ``tanh``) for a batch of rows; ``w_t`` is the transposed weight."""
+    z = np.dot(h, w_t)
+    n_rows, n_out = z.shape
+    for r in range(n_rows):
         for i in range(n_out):
-            out[i] += w_t[c, i] * hc
+            z[r, i] += b[i]
     if squash:
-        for i in range(n_out):
-            out[i] = _tanh(out[i])
+        for r in range(n_rows):
+            for i in range(n_out):
+                z[r, i] = _tanh(z[r, i])
+    return z
 
 
 @numba.njit(cache=True, fastmath=True)
@@ -121,116 +121,98 @@ def _rollout_kernel(
     dmu: np.ndarray,  # out (P, Nh, Nh): d mu[p, k] / d u[j]
     dsigma: np.ndarray,  # out (P, Nh, Nh)
 ) -> None:
+    # All P start states advance together, so each layer is one small matrix product (BLAS).
     n_points, n_latent = x0.shape
     horizon = u.shape[0]
     width = tw_in.shape[1]
     n_mid = tw_hid.shape[0]
     n_mid_d = dw_hid.shape[0]
     n_in = n_latent + 1
-    acts = np.empty((max(n_mid, n_mid_d) + 1, width))
-    inp = np.empty(n_in)
-    x = np.empty(n_latent)
-    dx = np.empty(n_latent)
-    out = np.empty(2)
-    # tangents are stored (direction, unit) so that every inner loop runs over contiguous memory
-    tan = np.empty((n_in, width))
-    tan_next = np.empty((n_in, width))
-    jout = np.empty((n_in, n_latent))  # jout[c, i] = d dx_i / d input_c
-    grad = np.empty((2, width))
-    grad_next = np.empty((2, width))
-    gx = np.empty((2, n_latent))
-    sens = np.zeros((horizon, n_latent))  # sens[j, i] = d x_i / d u_j
+    x = x0.copy()
+    inp = np.empty((n_points, n_in))
+    sens = np.zeros((n_points, horizon, n_latent))  # sens[p, j, i] = d x_i / d u_j
     sens_new = np.empty(n_latent)
-    for p in range(n_points):
-        for i in range(n_latent):
-            x[i] = x0[p, i]
-        sens[:, :] = 0.0
-        for k in range(horizon):
-            # ---- transition forward, keeping the activations for the derivatives
+    acts = np.empty((max(n_mid, n_mid_d) + 1, n_points, width))
+    tan = np.empty((n_points * n_in, width))  # row p * n_in + c: tangent of input c for point p
+    grad = np.empty((n_points * 2, width))  # row p * 2 + r: d out_r / d activation
+    dw_hid_T = np.empty_like(dw_hid)
+    for m in range(n_mid_d):
+        dw_hid_T[m] = dw_hid[m].T.copy()
+    dw_in_T = dw_in.T.copy()
+    if with_jacobian:
+        dmu[:, :, :] = 0.0
+        dsigma[:, :, :] = 0.0
+    for k in range(horizon):
+        # ---- transition forward, keeping the activations for the derivatives
+        for p in range(n_points):
             for i in range(n_latent):
-                inp[i] = x[i]
-            inp[n_latent] = u[k] / u_scale
-            _layer_forward(tw_in, tb_in, inp, acts[0], True)
-            for m in range(n_mid):
-                _layer_forward(tw_hid[m], tb_hid[m], acts[m], acts[m + 1], True)
-            _layer_forward(tw_out, tb_out, acts[n_mid], dx, False)
-            if with_jacobian:
-                # ---- forward mode through the transition MLP, one tangent per input (L + 1)
+                inp[p, i] = x[p, i]
+            inp[p, n_latent] = u[k] / u_scale
+        acts[0] = _dense(inp, tw_in, tb_in, True)
+        for m in range(n_mid):
+            acts[m + 1] = _dense(acts[m], tw_hid[m], tb_hid[m], True)
+        dx = _dense(acts[n_mid], tw_out, tb_out, False)
+        if with_jacobian:
+            # ---- forward mode through the transition MLP: one tangent per input (L + 1) and point
+            for p in range(n_points):
                 for c in range(n_in):
                     for i in range(width):
-                        tan[c, i] = (1.0 - acts[0, i] * acts[0, i]) * tw_in[c, i]
-                for m in range(n_mid):
-                    w_t = tw_hid[m]
+                        tan[p * n_in + c, i] = (1.0 - acts[0, p, i] ** 2) * tw_in[c, i]
+            t = tan
+            for m in range(n_mid):
+                t = np.dot(t, tw_hid[m])
+                for p in range(n_points):
                     for c in range(n_in):
                         for i in range(width):
-                            tan_next[c, i] = 0.0
-                        for q in range(width):
-                            tq = tan[c, q]
-                            for i in range(width):
-                                tan_next[c, i] += w_t[q, i] * tq
-                        for i in range(width):
-                            tan_next[c, i] *= 1.0 - acts[m + 1, i] * acts[m + 1, i]
-                    tan, tan_next = tan_next, tan
-                for c in range(n_in):
-                    for i in range(n_latent):
-                        jout[c, i] = 0.0
-                    for q in range(width):
-                        tq = tan[c, q]
-                        for i in range(n_latent):
-                            jout[c, i] += tw_out[q, i] * tq
-                # ---- S_{k+1} = (I + J_x) S_k, plus the direct effect of u_k
+                            t[p * n_in + c, i] *= 1.0 - acts[m + 1, p, i] ** 2
+            jout = np.dot(t, tw_out)  # row p * n_in + c, column i: d dx_i / d input_c
+            # ---- S_{k+1} = (I + J_x) S_k, plus the direct effect of u_k
+            for p in range(n_points):
+                base = p * n_in
                 for j in range(k):
                     for i in range(n_latent):
-                        sens_new[i] = sens[j, i]
+                        sens_new[i] = sens[p, j, i]
                     for c in range(n_latent):
-                        sc = sens[j, c]
+                        sc = sens[p, j, c]
                         for i in range(n_latent):
-                            sens_new[i] += jout[c, i] * sc
+                            sens_new[i] += jout[base + c, i] * sc
                     for i in range(n_latent):
-                        sens[j, i] = sens_new[i]
+                        sens[p, j, i] = sens_new[i]
                 for i in range(n_latent):
-                    sens[k, i] = jout[n_latent, i] / u_scale
-            for i in range(n_latent):
-                x[i] += dx[i]
-            # ---- decoder forward
-            _layer_forward(dw_in, db_in, x, acts[0], True)
-            for m in range(n_mid_d):
-                _layer_forward(dw_hid[m], db_hid[m], acts[m], acts[m + 1], True)
-            _layer_forward(dw_out, db_out, acts[n_mid_d], out, False)
-            mu[p, k] = y_mean + y_std * out[0]
-            sigma[p, k] = y_std * (_softplus(out[1]) + sigma_floor)
-            if with_jacobian:
-                # ---- reverse mode: gradients of both decoder outputs w.r.t. the latent state
+                    sens[p, k, i] = jout[base + n_latent, i] / u_scale
+        x += dx
+        # ---- decoder forward
+        acts[0] = _dense(x, dw_in, db_in, True)
+        for m in range(n_mid_d):
+            acts[m + 1] = _dense(acts[m], dw_hid[m], db_hid[m], True)
+        out = _dense(acts[n_mid_d], dw_out, db_out, False)
+        for p in range(n_points):
+            mu[p, k] = y_mean + y_std * out[p, 0]
+            sigma[p, k] = y_std * (_softplus(out[p, 1]) + sigma_floor)
+        if with_jacobian:
+            # ---- reverse mode: gradients of both decoder outputs w.r.t. the latent state
+            for p in range(n_points):
                 for r in range(2):
                     for i in range(width):
-                        grad[r, i] = dw_out[i, r] * (1.0 - acts[n_mid_d, i] * acts[n_mid_d, i])
-                for m in range(n_mid_d - 1, -1, -1):
-                    w_t = dw_hid[m]  # w_t[q, i] = w[i, q]
+                        grad[p * 2 + r, i] = dw_out[i, r] * (1.0 - acts[n_mid_d, p, i] ** 2)
+            g = grad
+            for m in range(n_mid_d - 1, -1, -1):
+                g = np.dot(g, dw_hid_T[m])
+                for p in range(n_points):
                     for r in range(2):
-                        for q in range(width):
-                            acc = 0.0
-                            for i in range(width):
-                                acc += w_t[q, i] * grad[r, i]
-                            grad_next[r, q] = acc * (1.0 - acts[m, q] * acts[m, q])
-                    grad, grad_next = grad_next, grad
-                for r in range(2):
-                    for c in range(n_latent):
-                        acc = 0.0
                         for i in range(width):
-                            acc += dw_in[c, i] * grad[r, i]
-                        gx[r, c] = acc
-                scale_sigma = y_std * _sigmoid(out[1])
+                            g[p * 2 + r, i] *= 1.0 - acts[m, p, i] ** 2
+            gx = np.dot(g, dw_in_T)
+            for p in range(n_points):
+                scale_sigma = y_std * _sigmoid(out[p, 1])
                 for j in range(k + 1):
                     a0 = 0.0
                     a1 = 0.0
                     for c in range(n_latent):
-                        a0 += gx[0, c] * sens[j, c]
-                        a1 += gx[1, c] * sens[j, c]
+                        a0 += gx[p * 2, c] * sens[p, j, c]
+                        a1 += gx[p * 2 + 1, c] * sens[p, j, c]
                     dmu[p, k, j] = y_std * a0
                     dsigma[p, k, j] = scale_sigma * a1
-                for j in range(k + 1, horizon):
-                    dmu[p, k, j] = 0.0
-                    dsigma[p, k, j] = 0.0
 
 
 @dataclass

@@ -50,6 +50,7 @@ class Linearisation:
     d_offset: np.ndarray
     sigma_ref: np.ndarray
     d_sigma: np.ndarray
+    d_mean_ref: np.ndarray  # the full d mean / d u at u_ref (for the Gauss-Newton scaling)
 
 
 @dataclass
@@ -68,7 +69,11 @@ class Evaluation:
 def tracking_cost(config: ControllerConfig, u: np.ndarray, mean: np.ndarray, previous_rate: float) -> float:
     """The normalised cost without the slack (used by the solver and by the fallback's ranking)."""
     du = np.diff(u, prepend=previous_rate)
-    raw = config.q * np.sum((mean - config.target_mmhg) ** 2) + config.r * np.sum(u**2) + config.s * np.sum(du**2)
+    raw = (
+        config.q * np.sum((mean - config.target_mmhg) ** 2)
+        + config.r * np.sum(u**2)
+        + config.s * np.sum(du**2)
+    )
     return float(raw / (config.q * config.horizon))
 
 
@@ -101,9 +106,7 @@ def evaluate(
     return Evaluation(u, mean, sigma, margin, float(cost), basis.T @ grad_u, dmargin_du @ basis)
 
 
-def gauss_newton_scaling(
-    config: ControllerConfig, basis: np.ndarray, dmean_du: np.ndarray
-) -> np.ndarray:
+def gauss_newton_scaling(config: ControllerConfig, basis: np.ndarray, dmean_du: np.ndarray) -> np.ndarray:
     """``T`` with ``w = w_ref + T y`` making the cost's Gauss-Newton Hessian the identity in ``y``.
 
     SLSQP starts its quasi-Newton model from the identity; handing it variables in which the

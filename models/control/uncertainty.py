@@ -24,7 +24,9 @@ from models.control.network import NumpyUVAESSM
 SIGMA_POINT_KAPPA = 1.0
 
 
-def sigma_points(mu_x: np.ndarray, std_x: np.ndarray, kappa: float = SIGMA_POINT_KAPPA) -> tuple[np.ndarray, np.ndarray]:
+def sigma_points(
+    mu_x: np.ndarray, std_x: np.ndarray, kappa: float = SIGMA_POINT_KAPPA
+) -> tuple[np.ndarray, np.ndarray]:
     """``(points (2L+1, L), weights (2L+1,))``; row 0 is the posterior mean itself."""
     n = mu_x.shape[0]
     spread = np.sqrt(n + kappa) * std_x

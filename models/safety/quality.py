@@ -265,7 +265,10 @@ class SignalQualityMonitor:
     def _handle_gap(self, time_s: float, rate: float) -> list[Reason]:
         if self.last_time_s is None:
             return []
-        missed = round((time_s - self.last_time_s) / self.cfg.sample_interval_s) - 1
+        intervals = (time_s - self.last_time_s) / self.cfg.sample_interval_s
+        if not math.isfinite(intervals):
+            intervals = math.inf
+        missed = round(intervals) - 1 if intervals < 1e9 else 10**9
         if missed <= 0:
             return []
         if missed > self.cfg.max_gap_fill_samples:

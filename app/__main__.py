@@ -1,0 +1,95 @@
+"""`python -m app serve | migrate | tokens create`: the service's command line (typer)."""
+
+from __future__ import annotations
+
+import logging
+from typing import Annotated
+
+import typer
+from pydantic import ValidationError
+
+from models.cli.common import fail
+
+cli = typer.Typer(name="app", help="The decision-support service.", no_args_is_help=True,
+                  pretty_exceptions_enable=False, add_completion=False)
+tokens = typer.Typer(help="Manage bearer tokens.", no_args_is_help=True)
+cli.add_typer(tokens, name="tokens")
+
+
+def _settings() -> object:
+    from app.settings import Settings
+
+    try:
+        return Settings()
+    except ValidationError as exc:
+        fail(f"bad RDSS_ setting: {exc.errors()[0]['loc'][0]}: {exc.errors()[0]['msg']}")
+
+
+def _migrate(settings: object) -> None:
+    from app.db.migrate import upgrade
+
+    settings.data_dir.mkdir(parents=True, exist_ok=True)  # type: ignore[attr-defined]
+    try:
+        upgrade(settings.resolved_database_url())  # type: ignore[attr-defined]
+    except Exception as exc:
+        fail(f"cannot migrate the database: {exc}")
+
+
+@cli.command()
+def migrate() -> None:
+    """Apply the database migrations (alembic upgrade head)."""
+    settings = _settings()
+    _migrate(settings)
+    typer.echo(f"database at {settings.resolved_database_url()} is at head")  # type: ignore[attr-defined]
+
+
+@cli.command()
+def serve(
+    host: Annotated[str | None, typer.Option(help="Override RDSS_HOST.")] = None,
+    port: Annotated[int | None, typer.Option(help="Override RDSS_PORT.")] = None,
+) -> None:
+    """Apply migrations, then serve with uvicorn (one process: sessions live in memory)."""
+    import uvicorn
+
+    from app.main import create_app
+
+    settings = _settings()
+    _migrate(settings)
+    level = settings.log_level.upper()  # type: ignore[attr-defined]
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    uvicorn.run(create_app(settings), host=host or settings.host, port=port or settings.port,  # type: ignore[attr-defined]
+                log_level=settings.log_level.lower(), workers=1)  # type: ignore[attr-defined]
+
+
+@tokens.command("create")
+def tokens_create(
+    role: Annotated[str, typer.Option(help="admin, clinician or device.")],
+    session: Annotated[str | None, typer.Option("--session", help="Session id (required for device).")] = None,
+    label: Annotated[str, typer.Option(help="A name for the token.")] = "cli",
+) -> None:
+    """Create a token and print it once (only its hash is stored)."""
+    from app.db.engine import Database, make_engine
+    from app.errors import ServiceError
+    from app.runtime.clock import SystemClock
+    from app.services.audit import record
+    from app.services.auth import ROLES, create_token
+
+    if role not in ROLES:
+        fail(f"--role must be one of {', '.join(ROLES)}, got {role!r}")
+    settings = _settings()
+    _migrate(settings)
+    db = Database(make_engine(settings.resolved_database_url()))  # type: ignore[attr-defined]
+    try:
+        with db.write() as s:
+            row, raw = create_token(s, role=role, label=label, session_id=session, now=SystemClock().now())
+            record(s, None, "token.create", at=row.created_at, session_id=session,
+                   details={"token_id": row.id, "role": role, "label": label, "via": "cli"})
+    except ServiceError as exc:
+        fail(exc.detail)
+    finally:
+        db.dispose()
+    typer.echo(raw)
+
+
+if __name__ == "__main__":
+    cli()

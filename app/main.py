@@ -1,0 +1,119 @@
+"""create_app(settings): the FastAPI application with a lifespan that builds engine, registry, job runner."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+
+from anyio import to_thread
+from fastapi import FastAPI
+
+from app.api import errors as api_errors
+from app.api import health, jobs, readings, sessions, stream
+from app.db.engine import Database, make_engine
+from app.db.migrate import upgrade
+from app.runtime.broker import EventBroker
+from app.runtime.clock import Clock, SystemClock
+from app.runtime.jobs import JobRunner
+from app.runtime.offload import ComputePool
+from app.runtime.registry import Registry
+from app.services import finetune, ingest, records
+from app.services import sessions as session_service
+from app.services.context import ServiceContext
+from app.settings import Settings
+
+log = logging.getLogger("app")
+WATCHDOG_PERIOD_S = 1.0
+
+DESCRIPTION = """Decision support for closed-loop fluid resuscitation: stream MAP readings, receive a
+recommended infusion rate from a chance-constrained sRBF-MPC on a per-patient UVAE-SSM, with the
+uncertainty margin, the reasons and the safety layer's caps and alarms. See docs/API.md."""
+
+
+def build_context(settings: Settings, clock: Clock) -> ServiceContext:
+    import torch
+
+    from models.checkpoints import load_uvae_ssm
+
+    torch.set_num_threads(settings.torch_threads)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    url = settings.resolved_database_url()
+    upgrade(url)  # idempotent; `serve` has already run it, tests and embedded use rely on this
+    db = Database(make_engine(url, busy_timeout_ms=settings.sqlite_busy_timeout_ms))
+    model, card = load_uvae_ssm(settings.checkpoint_path)
+    registry = Registry(model, card.version, absolute_u_max_ml_min=settings.absolute_max_rate_ml_min,
+                        future_tolerance_s=settings.future_tolerance_s)
+    return ServiceContext(
+        settings=settings,
+        db=db,
+        registry=registry,
+        compute=ComputePool(settings.compute_workers, settings.torch_threads),
+        jobs=JobRunner(settings.job_workers, settings.job_queue_max),
+        broker=EventBroker(),
+        clock=clock,
+    )
+
+
+def start(ctx: ServiceContext) -> None:
+    """Recover after a restart: fail interrupted jobs, restore open sessions, bootstrap the admin token."""
+    failed = finetune.fail_interrupted(ctx)
+    if failed:
+        log.warning("marked %d interrupted job(s) FAILED: %s", len(failed), ", ".join(failed))
+    session_service.ensure_base_version(ctx)
+    restored = session_service.restore_all(ctx)
+    log.info("serving %s; %d open session(s) restored", ctx.registry.base_version, restored)
+    if ctx.settings.bootstrap_admin_token:
+        path = records.bootstrap_admin(ctx)
+        if path:
+            log.warning("created the first admin token; it is in %s (mode 0600)", path)
+
+
+async def _watchdog(ctx: ServiceContext) -> None:
+    """Raise the stale-data alarm when a stream stops (checked every second)."""
+    while True:
+        await asyncio.sleep(WATCHDOG_PERIOD_S)
+        for runtime in ctx.registry.all():
+            try:
+                await to_thread.run_sync(ingest.stale_check, ctx, runtime)
+            except Exception:
+                log.exception("stale check failed for %s", runtime.session_id)
+
+
+def create_app(settings: Settings | None = None, *, clock: Clock | None = None) -> FastAPI:
+    settings = settings or Settings()
+    clock = clock or SystemClock()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        ctx = await to_thread.run_sync(build_context, settings, clock)
+        await to_thread.run_sync(start, ctx)
+        app.state.ctx = ctx
+        watchdog = asyncio.create_task(_watchdog(ctx))
+        try:
+            yield
+        finally:
+            watchdog.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await watchdog
+            await to_thread.run_sync(_stop, ctx)
+
+    app = FastAPI(
+        title="Resuscitation decision-support service",
+        version="0.1.0",
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    api_errors.install(app)
+    app.add_middleware(api_errors.BodySizeLimit, max_bytes=settings.max_body_bytes)
+    for router in (health.router, sessions.router, readings.router, jobs.router, jobs.admin_router, stream.router):
+        app.include_router(router)
+    return app
+
+
+def _stop(ctx: ServiceContext) -> None:
+    ctx.jobs.shutdown()
+    ctx.compute.shutdown()
+    ctx.db.dispose()

@@ -1,0 +1,20 @@
+"""WebSocket frames in (auth, reading). Outgoing frames are documented in docs/API.md."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from app.schemas.base import Strict
+from app.schemas.readings import MAX_SEQ, ReadingIn
+
+
+class AuthFrame(Strict):
+    type: Literal["auth"]
+    token: str = Field(min_length=1, max_length=200)
+    since_seq: int | None = Field(None, ge=-1, le=MAX_SEQ)
+
+
+class ReadingFrame(ReadingIn):
+    type: Literal["reading"]

@@ -1,0 +1,72 @@
+"""Shared fixtures for the service tests: an app on a fresh SQLite file with a manual clock."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.runtime.clock import ManualClock
+from app.settings import Settings
+
+T0 = datetime(2026, 12, 13, 9, 0, 0, tzinfo=UTC)
+
+
+def iso(moment: datetime) -> str:
+    return moment.isoformat().replace("+00:00", "Z")
+
+
+def reading(seq: int, map_mmhg: float = 70.0, rate: float | None = 0.0, *, t0: datetime = T0,
+            interval_s: float = 6.0) -> dict[str, Any]:
+    return {"seq": seq, "time": iso(t0 + timedelta(seconds=seq * interval_s)), "map_mmhg": map_mmhg,
+            "delivered_rate_ml_min": rate}
+
+
+def bearer(token: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
+
+
+@pytest.fixture
+def settings(tmp_path: Path) -> Settings:
+    return Settings(data_dir=tmp_path / "var", compute_workers=1, job_workers=1, fine_tune_epochs_cap=1)
+
+
+@pytest.fixture
+def clock() -> ManualClock:
+    return ManualClock(T0)
+
+
+@pytest.fixture
+def client(settings: Settings, clock: ManualClock) -> Iterator[TestClient]:
+    with TestClient(create_app(settings, clock=clock)) as test_client:
+        yield test_client
+
+
+@pytest.fixture
+def admin(client: TestClient, settings: Settings) -> dict[str, str]:
+    return bearer(settings.admin_token_file.read_text().strip())
+
+
+def new_session(client: TestClient, headers: dict[str, str], **overrides: Any) -> dict[str, Any]:
+    body = {"patient_label": "test bed", "weight_kg": 40.0, **overrides}
+    response = client.post("/v1/sessions", json=body, headers=headers)
+    assert response.status_code == 201, response.text
+    return response.json()
+
+
+def new_token(client: TestClient, admin: dict[str, str], role: str, session_id: str | None = None) -> dict[str, str]:
+    body: dict[str, Any] = {"role": role, "label": f"test {role}"}
+    if session_id is not None:
+        body["session_id"] = session_id
+    response = client.post("/v1/tokens", json=body, headers=admin)
+    assert response.status_code == 201, response.text
+    return bearer(response.json()["token"])
+
+
+def post(client: TestClient, session_id: str, headers: dict[str, str], readings: list[dict[str, Any]]) -> Any:
+    return client.post(f"/v1/sessions/{session_id}/readings", json={"readings": readings}, headers=headers)

@@ -1,0 +1,86 @@
+"""Checkpoint round trip, hash and configuration checks, and the shipped weights."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from models.bnssm import BNSSM
+from models.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm, save_model
+from models.uvae_ssm import UVAESSM
+
+
+def _small_models() -> tuple[UVAESSM, BNSSM]:
+    torch.manual_seed(0)
+    uvae = UVAESSM(window=5, latent_dim=3, hidden=8)
+    uvae.set_normalisation(71.0, 9.0)
+    bnssm = BNSSM(window=5, latent_dim=3, hidden=8)
+    bnssm.set_normalisation(72.0, 8.0)
+    return uvae, bnssm
+
+
+def test_round_trip_restores_weights_buffers_and_card(tmp_path: Path) -> None:
+    uvae, bnssm = _small_models()
+    card = save_model(uvae, tmp_path, cohort={"generator_version": "test", "seed": 1}, hyperparameters={"lr": 1e-3})
+    save_model(bnssm, tmp_path)
+    loaded, loaded_card = load_uvae_ssm(tmp_path)
+    loaded_b, _ = load_bnssm(tmp_path / "bnssm.pt")
+    for a, b in ((uvae, loaded), (bnssm, loaded_b)):
+        sa, sb = a.state_dict(), b.state_dict()
+        assert sa.keys() == sb.keys()
+        for key in sa:
+            assert torch.equal(sa[key], sb[key]), key
+    assert loaded_card.sha256 == card.sha256 and loaded_card.version.startswith("uvae-ssm-1.0.0+")
+    assert loaded_card.version.endswith(card.sha256[:12])
+    assert loaded_card.cohort == {"generator_version": "test", "seed": 1}
+    assert (tmp_path / "model_card.md").read_text().count("sha256") == 2
+    mean_a, _ = uvae.predict(np.full(5, 60.0), np.zeros(5), np.full(4, 50.0))
+    mean_b, _ = loaded.predict(np.full(5, 60.0), np.zeros(5), np.full(4, 50.0))
+    np.testing.assert_array_equal(mean_a, mean_b)
+
+
+def test_a_changed_weight_file_fails_the_hash_check(tmp_path: Path) -> None:
+    uvae, _ = _small_models()
+    save_model(uvae, tmp_path)
+    other = UVAESSM(window=5, latent_dim=3, hidden=8)  # same architecture, different weights
+    torch.save({"format": "rdss-checkpoint-1", "kind": "uvae_ssm", "config": other.config, "state_dict": other.state_dict()}, tmp_path / "uvae_ssm.pt")
+    with pytest.raises(CheckpointError, match="sha256 mismatch"):
+        load_uvae_ssm(tmp_path)
+
+
+def test_a_card_describing_another_architecture_fails_the_config_check(tmp_path: Path) -> None:
+    uvae, _ = _small_models()
+    save_model(uvae, tmp_path)
+    card_path = tmp_path / "model_card.json"
+    card = json.loads(card_path.read_text())
+    card["models"]["uvae_ssm"]["config"]["hidden"] = 64
+    card_path.write_text(json.dumps(card))
+    with pytest.raises(CheckpointError, match="configuration mismatch.*hidden"):
+        load_uvae_ssm(tmp_path)
+
+
+def test_missing_files_give_clear_errors(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="no uvae_ssm checkpoint"):
+        load_uvae_ssm(tmp_path)
+    uvae, _ = _small_models()
+    save_model(uvae, tmp_path)
+    with pytest.raises(CheckpointError, match="no bnssm checkpoint"):
+        load_bnssm(tmp_path)
+    (tmp_path / "model_card.json").unlink()
+    with pytest.raises(CheckpointError, match="no model card"):
+        load_uvae_ssm(tmp_path)
+
+
+def test_shipped_checkpoints_load_and_are_small() -> None:
+    uvae, card = load_uvae_ssm()
+    bnssm, bcard = load_bnssm()
+    assert card.cohort.get("generator_version") and "seed" in card.cohort
+    assert len(card.split.get("train", [])) == 14 and not set(card.split["train"]) & set(card.split["held_out"])
+    assert float(uvae.y_std) > 0 and float(bnssm.y_std) > 0
+    folder = Path(__file__).resolve().parents[1] / "models" / "checkpoints"
+    for name in ("uvae_ssm.pt", "bnssm.pt"):
+        assert (folder / name).stat().st_size < 5_000_000
