@@ -453,11 +453,10 @@ def run_stage(
             count += idx.numel()
         epochs_run = epoch + 1
         train_loss = running / max(count, 1)
-        val_loss = (
-            _eval_loss(model, spec.loss_fn, val, val_pool, epoch, spec.batch_size)
-            if val_pool.size
-            else train_loss
-        )
+        if val_pool.size:
+            val_loss = _eval_loss(model, spec.loss_fn, val, val_pool, epoch, spec.batch_size)
+        else:  # no validation animals: monitor the deterministic loss on the fixed training subset
+            val_loss = _eval_loss(model, spec.loss_fn, fit, fixed_train, epoch, spec.batch_size)
         monitoring = epoch >= spec.min_epochs - 1
         if monitoring:
             scheduler.step(val_loss)

@@ -33,7 +33,8 @@ def bearer(token: str) -> dict[str, str]:
 
 @pytest.fixture
 def settings(tmp_path: Path) -> Settings:
-    return Settings(data_dir=tmp_path / "var", compute_workers=1, job_workers=1, fine_tune_epochs_cap=1)
+    return Settings(data_dir=tmp_path / "var", compute_workers=1, job_workers=1, fine_tune_epochs_cap=1,
+                    solve_timeout_s=120.0)
 
 
 @pytest.fixture

@@ -8,6 +8,8 @@ import torch
 
 from models.bnssm import BNSSM, BayesianLinear, VirtualPatientGenerator
 
+torch.set_num_threads(1)  # tiny networks: threads only add contention on the shared 2-core machine
+
 
 @pytest.fixture
 def model() -> BNSSM:

@@ -13,6 +13,8 @@ from models.bnssm import BNSSM
 from models.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm, save_model
 from models.uvae_ssm import UVAESSM
 
+torch.set_num_threads(1)  # tiny networks: threads only add contention on the shared 2-core machine
+
 
 def _small_models() -> tuple[UVAESSM, BNSSM]:
     torch.manual_seed(0)

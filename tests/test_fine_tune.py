@@ -13,6 +13,8 @@ from models.training import fine_tune_transition
 from models.uvae_ssm import UVAESSM
 from tests.modeling_toy import toy_series
 
+torch.set_num_threads(1)  # tiny networks: threads only add contention on the shared 2-core machine
+
 
 @pytest.fixture(scope="module")
 def data() -> tuple[np.ndarray, np.ndarray]:
@@ -42,17 +44,19 @@ def test_only_transition_parameters_change_and_the_input_is_untouched(model: UVA
 
 
 def test_the_gate_rejects_a_worse_network(model: UVAESSM, data) -> None:
-    result = fine_tune_transition(model, *data, epochs=3, lr=5.0, seed=1)  # a destructive step size
+    good = fine_tune_transition(model, *data, epochs=30, lr=3e-3, seed=1)
+    assert good.accepted, good.reason
+    result = fine_tune_transition(good.model, *data, epochs=2, lr=1.0, seed=1)  # a destructive step size
     assert not result.accepted and "rejected" in result.reason
-    assert result.rmse_after_mmhg > result.rmse_before_mmhg
+    assert result.rmse_after_mmhg > result.rmse_before_mmhg == pytest.approx(good.rmse_after_mmhg)
     for key, value in result.model.state_dict().items():
-        assert torch.equal(value, model.state_dict()[key])
+        assert torch.equal(value, good.model.state_dict()[key])
 
 
 def test_cancellation_and_too_little_data(model: UVAESSM, data) -> None:
     result = fine_tune_transition(model, *data, should_stop=lambda: True)
     assert result.cancelled and not result.accepted and result.epochs_run == 0
-    short = fine_tune_transition(model, data[0][:30], data[1][:30])
+    short = fine_tune_transition(model, data[0][:25], data[1][:25])
     assert not short.accepted and "too little data" in short.reason
     with pytest.raises(ValueError):
         fine_tune_transition(model, data[0], data[1][:-1])

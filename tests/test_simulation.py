@@ -211,7 +211,9 @@ def test_no_infusion_before_activation_then_control_at_every_reading(bnssm, uvae
         np.testing.assert_array_equal(u_win, run.infusion_ml_min[k - 20 : k])
         assert prev == run.infusion_ml_min[k - 1]
     # The bleed is recorded where the scenario puts it.
-    assert np.all(run.hemorrhage_mmhg_per_min[:150] == 4.0) and np.all(run.hemorrhage_mmhg_per_min[150:] == 0.0)
+    assert np.all(run.hemorrhage_mmhg_per_min[:150] == 4.0) and np.all(
+        run.hemorrhage_mmhg_per_min[150:] == 0.0
+    )
     assert np.isnan(run.hemorrhage_ml_min).all()  # the VPG has no volume to bleed
     assert run.fine_tunes == [] and run.fine_tune_times_min == ()
 
@@ -257,7 +259,9 @@ def test_cohort_patient_run_records_the_bleed_in_ml_per_min(uvae) -> None:
     from models.simulation import run_closed_loop
 
     patient = make_scenario_patient(_short("4", 90.0), "cohort", seed=2)
-    run = run_closed_loop(patient, RecordingController(uvae), uvae, seed=0, fine_tuner=RecordingFineTuner([False]))
+    run = run_closed_loop(
+        patient, RecordingController(uvae), uvae, seed=0, fine_tuner=RecordingFineTuner([False])
+    )
     first, second = patient.bleeds
     assert np.all(run.hemorrhage_ml_min[:150] == first.rate_ml_min)
     assert np.all(run.hemorrhage_ml_min[800:870] == second.rate_ml_min)
@@ -306,3 +310,46 @@ def test_run_metrics_follow_the_definitions() -> None:
     assert m["solve_ms"] == [1.0, 0.0]
     assert m["time_to_target_min"] == pytest.approx((n_on // 4) * DT_MIN)
     assert m["overshoot_pct"] == 0.0
+
+
+# --- the real controller and the real fine-tune, on a miniature protocol ------------------------------
+
+# Same phases as the paper, compressed: bleed 0-2 min, control from 3 min, one fine-tune at 10 min on
+# the latest 6 min (so the test takes seconds, not the 25 minutes of simulated time before 30 min).
+MINI = Scenario(
+    "mini",
+    (HemorrhageEvent(0.0, 2.0, 3.0),),
+    duration_min=14.0,
+    control_start_min=3.0,
+    fine_tune_times_min=(10.0,),
+    fine_tune_window_min=6.0,
+)
+
+
+def _mini_run(bnssm, uvae, *, patient_seed: int, seed: int):
+    from models.control import make_controller
+    from models.simulation import run_closed_loop
+
+    patient = make_scenario_patient(MINI, "vpg", seed=patient_seed, bnssm=bnssm)
+    return run_closed_loop(patient, make_controller("srbf", uvae), uvae, seed=seed)
+
+
+def test_short_closed_loop_run_is_deterministic_by_seed(bnssm, uvae) -> None:
+    a = _mini_run(bnssm, uvae, patient_seed=1, seed=5)
+    b = _mini_run(bnssm, uvae, patient_seed=1, seed=5)
+    for name in ("map_measured_mmhg", "map_true_mmhg", "infusion_ml_min"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert [e.as_dict() | {"duration_s": 0} for e in a.fine_tunes] == [
+        e.as_dict() | {"duration_s": 0} for e in b.fine_tunes
+    ]
+    # Rates are the controller's, within bounds, zero before activation.
+    assert np.all(a.infusion_ml_min[:30] == 0.0)
+    assert np.all((a.infusion_ml_min >= 0.0) & (a.infusion_ml_min <= 100.0))
+    assert [r.controller for r in a.control_results[:1]] == ["sRBF-MPC"]
+    assert len(a.control_results) == 110
+    # The real fine-tune ran once at 10 min with the paper's 12 epochs, and was recorded either way.
+    (event,) = a.fine_tunes
+    assert event.time_min == 10.0 and event.epochs_run == 12 and event.n_windows > 0
+    assert np.isfinite(event.rmse_before_mmhg) and np.isfinite(event.rmse_after_mmhg)
+    c = _mini_run(bnssm, uvae, patient_seed=2, seed=5)
+    assert not np.allclose(a.map_measured_mmhg, c.map_measured_mmhg)

@@ -23,6 +23,8 @@ from models.training import (
 from models.uvae_ssm import UVAESSM
 from tests.modeling_toy import toy_series
 
+torch.set_num_threads(1)  # tiny networks: threads only add contention on the shared 2-core machine
+
 TINY = TrainConfig(
     seed=3,
     window=5,

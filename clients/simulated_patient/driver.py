@@ -18,9 +18,9 @@ so ``a`` <= 6 keeps its staleness rules exact); ``accelerate = inf`` sends each 
 previous answer arrived. The simulated time of a step is always ``k * 0.1`` min: the model takes one
 step per reading whatever the wall clock does.
 
-``start_min`` fast-forwards the scenario locally (no server) and then sends the last 20 readings as one
-batch, so the service recommends from the first live reading on (the load test uses this to measure
-steady state rather than warm-up).
+``start_min`` fast-forwards the scenario locally (no server); the patient's first request is then the
+last 20 readings as one batch (times ending now), so the service recommends from the first live
+reading on (the load test uses this to measure steady state rather than warm-up).
 
 Latency is measured from each reading's *scheduled* send time to its answer, so a server that makes a
 patient fall behind its cadence shows up in the figures instead of hiding (no coordinated omission).
@@ -182,6 +182,7 @@ class _LiveState:
     measured: float
     previous_rate: float
     k: int
+    history: list[tuple[float, float]] = field(default_factory=list)  # fast-forwarded (MAP, rate) to prime
 
 
 async def prepare_patient(
@@ -191,7 +192,7 @@ async def prepare_patient(
     config: DriveConfig,
     observer: DriveObserver,
 ) -> _LiveState:
-    """Open the session, fast-forward to ``start_min`` and prime the encoder window (not timed)."""
+    """Open the session and fast-forward the patient to ``start_min`` locally (not timed)."""
     run = PatientRun(sim)
     try:
         session = await client.create_session(sim.label, sim.weight_kg, **session_options(config, sim))
@@ -208,13 +209,7 @@ async def prepare_patient(
         history.append((measured, 0.0))
         measured = patient.step(0.0)
         k += 1
-    clock = _Clock()
-    if history:
-        try:
-            await _prime(client, session.id, history, k, clock, config.sample_interval_s)
-        except BedsideError as exc:
-            _count(run, observer, index, "prime:" + error_kind(exc))
-    return _LiveState(run, clock, float(measured), 0.0, k)
+    return _LiveState(run, _Clock(), float(measured), 0.0, k, history)
 
 
 def _count(run: PatientRun, observer: DriveObserver, index: int, kind: str) -> None:
@@ -252,10 +247,18 @@ async def run_live(
     try:
         if start_delay_s > 0:
             await asyncio.sleep(start_delay_s)
+        t0 = loop.time()
+        if state.history:
+            # The fast-forwarded window goes out as one batch, ending now; the live readings follow
+            # at the next tick, so the service sees one steady cadence from here on.
+            try:
+                await _prime(client, session_id, state.history, k, state.clock, config.sample_interval_s)
+            except BedsideError as exc:
+                _count(run, observer, index, "prime:" + error_kind(exc))
+            t0 += config.interval_s
         if config.transport == "ws":
             stream = StreamClient(base_url, session_id, token)
             await stream.start()
-        t0 = loop.time()
         last_reported: float | None = None
         live = 0
         while k <= n_steps:

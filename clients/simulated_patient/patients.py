@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from models.simulation.patients import ScenarioPatient, make_scenario_patient
-from models.simulation.scenarios import PAPER_SCENARIOS
+from models.simulation.scenarios import get_scenario
 
 PATIENT_KINDS = ("vpg", "cohort", "mixed")
 DEFAULT_VPG_WEIGHT_KG = 40.0  # the VPG has no body weight; a typical sheep of the training study
@@ -52,9 +52,13 @@ def make_patients(
         raise ValueError(f"need at least one patient, got {n}")
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
-    unknown = [s for s in scenarios if s not in PAPER_SCENARIOS]
-    if unknown or not scenarios:
-        raise ValueError(f"unknown scenario(s) {unknown or scenarios}; known: {', '.join(PAPER_SCENARIOS)}")
+    if not scenarios:
+        raise ValueError("need at least one scenario")
+    for name in scenarios:
+        try:
+            get_scenario(name)
+        except KeyError as exc:
+            raise ValueError(str(exc.args[0] if exc.args else exc)) from None
     kinds = [patient_kind(kind, i) for i in range(n)]
     bnssm = None
     if "vpg" in kinds:

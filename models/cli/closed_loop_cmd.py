@@ -72,7 +72,7 @@ def closed_loop(
     from models.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm
     from models.simulation.engine import FineTuneSettings
     from models.simulation.patients import DEFAULT_SENSOR_NOISE_SD_MMHG
-    from models.simulation.report import plot_fig8, rounded, run_metrics, run_scenarios
+    from models.simulation.report import observed_bleeds, plot_fig8, rounded, run_metrics, run_scenarios
 
     torch.set_num_threads(1)
     try:
@@ -123,6 +123,7 @@ def closed_loop(
         first = next(iter(res.runs.values()))
         details[res.scenario] = {
             "patient": first.patient,
+            "bleeds_observed": {name: observed_bleeds(run) for name, run in res.runs.items()},
             "fine_tunes": {name: [e.as_dict() for e in run.fine_tunes] for name, run in res.runs.items()},
             "constraint_unmet_steps": {
                 name: int(
@@ -134,7 +135,7 @@ def closed_loop(
             },
             "wall_s": {name: round(run.wall_s, 2) for name, run in res.runs.items()},
         }
-    cohort_info = uvae_card.cohort or {"generator_version": cohort.GENERATOR_VERSION}
+    cohort_info = uvae_card.cohort or {"note": "model card names no training cohort"}
     meta: dict[str, Any] = {
         "patient": patient,
         "seed": seed,
@@ -152,7 +153,8 @@ def closed_loop(
     provenance = (
         f"patient={patient} seed={seed}; UVAE-SSM {uvae_card.version}"
         + (f", BNSSM {bnssm_card.version}" if bnssm_card is not None else f", {cohort.GENERATOR_VERSION}")
-        + f"; training cohort {cohort_info}"
+        + "; trained on "
+        + " ".join(f"{k}={v}" for k, v in cohort_info.items())
     )
     if figures is not None:
         png = plot_fig8(results, figures / f"closed_loop_{patient}_seed{seed}.png", provenance=provenance)

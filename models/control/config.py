@@ -73,8 +73,13 @@ class ControlResult:
     bound: list[str] = field(default_factory=list)  # "u_max" | "u_min" | "chance_constraint"
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready copy (lists instead of arrays)."""
+        """JSON-ready copy: lists instead of arrays, ``None`` where a prediction was impossible (NaN)."""
         out: dict[str, Any] = {}
         for key, value in self.__dict__.items():
-            out[key] = value.tolist() if isinstance(value, np.ndarray) else value
+            if isinstance(value, np.ndarray):
+                out[key] = [float(v) if np.isfinite(v) else None for v in value]
+            elif isinstance(value, float) and not np.isfinite(value):
+                out[key] = None
+            else:
+                out[key] = value
         return out

@@ -41,7 +41,7 @@ from models.uvae_ssm import UVAESSM
 
 LINEARISATION_TOL_MMHG = 0.1  # re-linearise when the frozen uncertainty terms are off by more than this
 ACTIVE_TOL_MMHG = 0.1  # a margin this close to zero counts as binding
-SATISFIED_TOL_MMHG = 1e-3  # numerical tolerance on "margin >= 0"
+SATISFIED_TOL_MMHG = 0.01  # "margin >= 0" up to SLSQP's constraint tolerance (MAP is read to 1 mmHg)
 BOUND_TOL_ML_MIN = 1e-3
 SLSQP_STATUS = {0: "optimal", 9: "iteration_limit"}
 

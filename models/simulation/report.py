@@ -60,6 +60,29 @@ def run_metrics(
     }
 
 
+def observed_bleeds(run: ClosedLoopRun) -> list[dict[str, float]]:
+    """Per bleed: the requested rate and the net MAP fall rate the run actually showed (noiseless MAP).
+
+    The net rate includes the patient's own response (compensation, refill, any infusion running).
+    """
+    scenario = get_scenario(run.scenario)
+    out = []
+    for event in scenario.hemorrhage:
+        i0, i1 = round(event.start_min / DT_MIN), round(event.end_min / DT_MIN)
+        if i1 >= run.time_min.size:
+            continue
+        fall = float(run.map_true_mmhg[i0] - run.map_true_mmhg[i1])
+        out.append(
+            {
+                "start_min": event.start_min,
+                "end_min": event.end_min,
+                "requested_mmhg_per_min": event.rate_mmhg_per_min,
+                "net_observed_mmhg_per_min": round(fall / event.duration_min, 3),
+            }
+        )
+    return out
+
+
 def rounded(values: dict[str, Any], digits: int = 3) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in values.items():

@@ -1,0 +1,1 @@
+"""The simulated-patient load test (``python -m clients.loadtest --help``)."""

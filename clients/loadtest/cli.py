@@ -1,0 +1,333 @@
+"""``python -m clients.loadtest``: N simulated patients against one service, bounded, on loopback only.
+
+By default the load test starts its own service (``python -m app serve`` on a free loopback port with
+a temporary data dir) and stops it afterwards; ``--url`` points it at a running one instead (loopback
+only). Every patient first opens a session and, with ``--start-min`` (default 30, the controller
+start), has its encoder window filled in one batch, so the timed phase measures steady-state
+recommending, not warm-up. Then each patient sends one reading per interval (6 s, or 6/``--accelerate``
+s) and waits for its recommendation, for ``--duration`` seconds. The run is bounded in patients
+(<= 2000) and time (``--duration`` <= 3600 s, plus a hard stop 60 s later) and stops by itself.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+from urllib.parse import urlsplit
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from clients.loadtest.loopback import NotLoopbackError, require_loopback_url
+from clients.loadtest.monitor import ResourceMonitor
+from clients.loadtest.server import ServerStartError, find_listening_pid, start_server
+from clients.loadtest.stats import LatencyRecorder, summarize_latencies
+from clients.simulated_patient.driver import DriveConfig, PatientRun, StepRecord, drive_patients
+from clients.simulated_patient.patients import PATIENT_KINDS, make_patients, provenance
+from models.cli.common import fail, print_json
+
+MAX_PATIENTS = 2000
+MAX_DURATION_S = 3600.0
+HARD_STOP_GRACE_S = 60.0
+TARGET_P99_MS = 250.0
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+err = Console(stderr=True)
+
+
+class Transport(StrEnum):
+    http = "http"
+    ws = "ws"
+
+
+@dataclass
+class _Observer:
+    """Feeds every answered reading and every error into the recorder (the progress bar reads it)."""
+
+    recorder: LatencyRecorder
+
+    def on_step(self, index: int, record: StepRecord) -> None:
+        self.recorder.record(record.latency_ms, got_recommendation=record.recommendation is not None)
+
+    def on_error(self, index: int, kind: str) -> None:
+        self.recorder.record_error(kind)
+
+
+@app.command()
+def main(
+    patients: Annotated[int, typer.Option(help=f"Concurrent simulated patients (1..{MAX_PATIENTS}).")] = 100,
+    duration: Annotated[float, typer.Option(help=f"Seconds of timed load (1..{MAX_DURATION_S:.0f}).")] = 60.0,
+    transport: Annotated[
+        Transport, typer.Option(help="http: POST readings; ws: the session WebSocket.")
+    ] = Transport.http,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")] = False,
+    url: Annotated[
+        str | None, typer.Option(help="A running service on loopback (default: start one).")
+    ] = None,
+    token: Annotated[
+        str | None, typer.Option(envvar="RDSS_TOKEN", help="Admin or clinician token for --url.")
+    ] = None,
+    token_file: Annotated[Path | None, typer.Option(help="Read the token from this file.")] = None,
+    server_pid: Annotated[
+        int | None, typer.Option(help="Pid of the --url service (default: found by its port).")
+    ] = None,
+    accelerate: Annotated[
+        float, typer.Option(help="Readings every 6/ACCELERATE s (1 = the real cadence).")
+    ] = 1.0,
+    patient_kind: Annotated[
+        str, typer.Option(help=f"{' | '.join(PATIENT_KINDS)} (cohort is cheapest for the client).")
+    ] = "cohort",
+    scenarios: Annotated[
+        str, typer.Option(help="Comma-separated hemorrhage scenarios, assigned round-robin.")
+    ] = "1,2,3,4",
+    start_min: Annotated[
+        float, typer.Option(help="Simulated minute at which the timed phase starts.")
+    ] = 30.0,
+    controller: Annotated[str, typer.Option(help="srbf | sq | q")] = "srbf",
+    seed: Annotated[int, typer.Option(help="Patient seed (patient i uses SEED + i).")] = 0,
+    record_infusions: Annotated[
+        bool, typer.Option(help="Also POST each enacted rate change (more requests).")
+    ] = False,
+    max_connections: Annotated[int, typer.Option(help="HTTP connection pool size of the client.")] = 100,
+    compute_workers: Annotated[
+        int | None, typer.Option(help="RDSS_COMPUTE_WORKERS of the started service.")
+    ] = None,
+) -> None:
+    """Run a bounded load and report throughput, end-to-end latency, errors and the server's CPU and memory."""
+    if not 1 <= patients <= MAX_PATIENTS:
+        fail(f"--patients must be in 1..{MAX_PATIENTS}, got {patients}")
+    if not 1.0 <= duration <= MAX_DURATION_S:
+        fail(f"--duration must be in 1..{MAX_DURATION_S:.0f} s, got {duration}")
+    if not (accelerate > 0 and math.isfinite(accelerate)):
+        fail(f"--accelerate must be a positive number, got {accelerate}")
+    if patient_kind not in PATIENT_KINDS:
+        fail(f"--patient-kind must be one of {', '.join(PATIENT_KINDS)}, got {patient_kind!r}")
+    if controller not in ("srbf", "sq", "q"):
+        fail(f"--controller must be srbf, sq or q, got {controller!r}")
+    if seed < 0:
+        fail(f"--seed must be a non-negative integer, got {seed}")
+    if not 1 <= max_connections <= 1000:
+        fail(f"--max-connections must be in 1..1000, got {max_connections}")
+    scenario_list = [s.strip() for s in scenarios.split(",") if s.strip()]
+    try:
+        readings_per_patient = math.ceil(duration * accelerate / 6.0) + 1
+        config = DriveConfig(
+            # Long enough for the wall-clock duration, which is what stops the run.
+            duration_min=start_min + readings_per_patient * 0.1,
+            start_min=start_min,
+            accelerate=accelerate,
+            transport=transport.value,
+            controller=controller,
+            mode="closed_loop",
+            record_infusions=record_infusions,
+        )
+        sims = make_patients(patients, kind=patient_kind, scenarios=scenario_list, seed=seed)
+    except ValueError as exc:
+        fail(str(exc))
+    if token_file is not None:
+        try:
+            token = token_file.read_text().strip()
+        except OSError as exc:
+            fail(f"cannot read --token-file {str(token_file)!r}: {exc.strerror or exc}")
+
+    if url is not None:
+        try:
+            url = require_loopback_url(url)
+        except NotLoopbackError as exc:
+            fail(str(exc))
+        if not token:
+            fail("--url needs --token or --token-file (an admin or clinician token)")
+        pid = server_pid or find_listening_pid(urlsplit(url).port or 80)
+        result = _run(
+            sims, config, url, token, pid, duration, started_server=False, max_connections=max_connections
+        )
+    else:
+        env = {"RDSS_COMPUTE_WORKERS": str(compute_workers)} if compute_workers else None
+        err.print("starting the service on a free loopback port ...")
+        try:
+            with start_server(env=env) as server:
+                err.print(f"service pid {server.pid} at {server.url}")
+                result = _run(
+                    sims,
+                    config,
+                    server.url,
+                    server.token,
+                    server.pid,
+                    duration,
+                    started_server=True,
+                    max_connections=max_connections,
+                )
+        except ServerStartError as exc:
+            fail(str(exc))
+    result["patients_provenance"] = provenance(patient_kind, seed)
+    result["scenarios"] = scenario_list
+    if as_json:
+        print_json(result)
+    else:
+        _print_table(result)
+
+
+def _run(
+    sims: list[Any],
+    config: DriveConfig,
+    url: str,
+    token: str,
+    server_pid: int | None,
+    duration_s: float,
+    *,
+    started_server: bool,
+    max_connections: int,
+) -> dict[str, Any]:
+    recorder = LatencyRecorder()
+    monitor = ResourceMonitor(server_pid)
+    timing: dict[str, float] = {}
+
+    async def body() -> list[PatientRun]:
+        progress = Progress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.fields[stats]}"),
+            console=err,
+            transient=True,
+        )
+
+        def on_live() -> None:
+            timing["live_start"] = time.monotonic()
+            monitor.start()
+
+        async def ticker(task_id: Any) -> None:
+            while True:
+                await asyncio.sleep(0.5)
+                if "live_start" not in timing:
+                    progress.update(task_id, stats=f"opening sessions: {recorder.n_errors} errors")
+                    continue
+                elapsed = time.monotonic() - timing["live_start"]
+                recent = summarize_latencies(recorder.latencies_ms[-2000:])
+                progress.update(
+                    task_id,
+                    completed=min(elapsed, duration_s),
+                    description="load",
+                    stats=(
+                        f"{recorder.n_ok} answered · {recorder.n_errors} errors · "
+                        f"{recorder.n_ok / max(elapsed, 1e-9):.1f}/s · recent p99 {recent.p99_ms:.0f} ms"
+                    ),
+                )
+
+        with progress:
+            task_id = progress.add_task("setup", total=duration_s, stats="")
+            tick = asyncio.create_task(ticker(task_id))
+            try:
+                return await asyncio.wait_for(
+                    drive_patients(
+                        sims,
+                        config,
+                        base_url=url,
+                        token=token,
+                        observer=_Observer(recorder),
+                        duration_s=duration_s,
+                        max_connections=max_connections,
+                        on_live=on_live,
+                    ),
+                    # Setup (opening sessions) is bounded too: a generous second per patient.
+                    timeout=duration_s + HARD_STOP_GRACE_S + 1.0 * len(sims),
+                )
+            finally:
+                tick.cancel()
+
+    started = time.monotonic()
+    try:
+        runs = asyncio.run(body())
+    finally:
+        monitor.stop()
+    ended = time.monotonic()
+    live_s = ended - timing.get("live_start", started)
+    latency = summarize_latencies(recorder.latencies_ms)
+    setup_s = timing.get("live_start", ended) - started
+    late = sum(r.late_readings for r in runs)
+    resources = monitor.report()
+    met = latency.n > 0 and latency.p99_ms <= TARGET_P99_MS and recorder.n_errors == 0 and late == 0
+    return {
+        "started_utc": datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z"),
+        "url": url,
+        "service_started_by_loadtest": started_server,
+        "patients": len(sims),
+        "transport": config.transport,
+        "controller": config.controller,
+        "accelerate": config.accelerate,
+        "interval_s": config.interval_s,
+        "offered_readings_per_s": round(len(sims) / config.interval_s, 2) if config.interval_s else None,
+        "start_min": config.start_min,
+        "duration_s": round(live_s, 2),
+        "setup_s": round(setup_s, 2),
+        "readings_answered": recorder.n_ok,
+        "recommendations": recorder.recommendations,
+        "warming_up_answers": recorder.warming_up,
+        "throughput_readings_per_s": round(recorder.n_ok / live_s, 2) if live_s > 0 else 0.0,
+        "latency_ms": latency.as_dict(),
+        "errors": recorder.n_errors,
+        "errors_by_kind": dict(sorted(recorder.errors.items())),
+        "late_readings": late,
+        "stream_reconnects": sum(r.stream_reconnects for r in runs),
+        "resources": resources,
+        "target": {"p99_ms": TARGET_P99_MS, "errors": 0, "met": met},
+        "machine": {
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+        },
+    }
+
+
+def _print_table(result: dict[str, Any]) -> None:
+    lat = result["latency_ms"]
+    res = result["resources"]
+    server = res.get("server") or {}
+    table = Table(
+        title=f"load test: {result['patients']} patients over {result['transport']}", show_header=False
+    )
+    table.add_column("what", style="bold")
+    table.add_column("value")
+    rows = [
+        ("timed phase", f"{result['duration_s']} s (setup {result['setup_s']} s)"),
+        (
+            "offered load",
+            f"{result['offered_readings_per_s']} readings/s (one per {result['interval_s']:g} s each)",
+        ),
+        ("throughput", f"{result['throughput_readings_per_s']} readings/s"),
+        ("answered / recommendations", f"{result['readings_answered']} / {result['recommendations']}"),
+        (
+            "latency p50 / p95 / p99 / max",
+            f"{lat['p50_ms']} / {lat['p95_ms']} / {lat['p99_ms']} / {lat['max_ms']} ms",
+        ),
+        ("errors", f"{result['errors']} {result['errors_by_kind'] or ''}"),
+        ("late readings", str(result["late_readings"])),
+        (
+            "server CPU mean / max",
+            f"{server.get('cpu_pct_mean', '-')} / {server.get('cpu_pct_max', '-')} % of a core",
+        ),
+        ("server RSS mean / max", f"{server.get('rss_mb_mean', '-')} / {server.get('rss_mb_max', '-')} MB"),
+        ("client CPU mean", f"{res['client_cpu_pct_mean']} % of a core"),
+        ("other processes CPU mean", f"{res['other_processes_cpu_pct_mean']} % of a core"),
+        ("target p99 <= 250 ms, 0 errors", "met" if result["target"]["met"] else "NOT met"),
+    ]
+    for what, value in rows:
+        table.add_row(what, value)
+    Console().print(table)
+
+
+def run() -> None:
+    if sys.platform == "win32":  # pragma: no cover - getloadavg and signals assume POSIX
+        fail("the load test runs on Linux or macOS")
+    app()

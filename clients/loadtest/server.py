@@ -1,0 +1,151 @@
+"""A throw-away service for the load test: ``python -m app serve`` on a free loopback port, temp data dir.
+
+Only the process is started here (``app`` is never imported: ``clients`` talks to the service over
+the wire only). The service writes its first admin token to ``<data_dir>/admin-token``; the load test
+reads it from there.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Self
+
+import httpx
+import psutil
+
+from clients.loadtest.loopback import free_loopback_port
+
+
+class ServerStartError(RuntimeError):
+    """The service did not become ready; the message ends with the tail of its log."""
+
+
+@dataclass
+class ServerProcess:
+    """A running service child process; use as a context manager so it always stops."""
+
+    url: str
+    pid: int
+    token: str
+    data_dir: Path
+    log_path: Path
+    _popen: subprocess.Popen[bytes] | None = field(default=None, repr=False)
+    _owns_dir: bool = field(default=False, repr=False)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()
+
+    def stop(self, timeout_s: float = 15.0) -> None:
+        """SIGINT (uvicorn's graceful stop), then SIGKILL if it does not exit in time."""
+        popen = self._popen
+        if popen is not None and popen.poll() is None:
+            popen.send_signal(signal.SIGINT)
+            try:
+                popen.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                popen.kill()
+                popen.wait(5)
+        self._popen = None
+        if self._owns_dir:
+            shutil.rmtree(self.data_dir, ignore_errors=True)
+            self._owns_dir = False
+
+
+def log_tail(path: Path, lines: int = 20) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return "(no log)"
+
+
+def start_server(
+    *,
+    data_dir: Path | None = None,
+    port: int | None = None,
+    env: dict[str, str] | None = None,
+    ready_timeout_s: float = 180.0,
+    python: str = sys.executable,
+) -> ServerProcess:
+    """Start the service and wait until ``/readyz`` answers 200 and the admin token is written."""
+    owns_dir = data_dir is None
+    data_dir = Path(tempfile.mkdtemp(prefix="rdss-loadtest-")) if data_dir is None else data_dir
+    data_dir.mkdir(parents=True, exist_ok=True)
+    port = port or free_loopback_port()
+    log_path = data_dir / "server.log"
+    child_env = {
+        **os.environ,
+        "RDSS_DATA_DIR": str(data_dir),
+        "RDSS_HOST": "127.0.0.1",
+        "RDSS_PORT": str(port),
+        "RDSS_LOG_LEVEL": "warning",
+        **(env or {}),
+    }
+    with log_path.open("wb") as log:
+        popen = subprocess.Popen(
+            [python, "-m", "app", "serve", "--host", "127.0.0.1", "--port", str(port)],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=child_env,
+            cwd=Path(__file__).resolve().parents[2],
+        )
+    server = ServerProcess(
+        f"http://127.0.0.1:{port}", popen.pid, "", data_dir, log_path, _popen=popen, _owns_dir=owns_dir
+    )
+    try:
+        server.token = _wait_ready(server, popen, ready_timeout_s)
+    except BaseException:
+        server.stop()
+        raise
+    return server
+
+
+def _wait_ready(server: ServerProcess, popen: subprocess.Popen[bytes], timeout_s: float) -> str:
+    token_file = server.data_dir / "admin-token"
+    deadline = time.monotonic() + timeout_s
+    with httpx.Client(base_url=server.url, timeout=2.0) as http:
+        while time.monotonic() < deadline:
+            if popen.poll() is not None:
+                raise ServerStartError(
+                    f"the service exited with code {popen.returncode} while starting:\n{log_tail(server.log_path)}"
+                )
+            try:
+                ready = http.get("/readyz").status_code == 200
+            except httpx.TransportError:
+                ready = False
+            if ready and token_file.exists() and _listens(popen.pid, server.url):
+                return token_file.read_text().strip()
+            time.sleep(0.25)
+    raise ServerStartError(f"the service was not ready after {timeout_s:.0f} s:\n{log_tail(server.log_path)}")
+
+
+def _listens(pid: int, url: str) -> bool:
+    """True if our child (not some other process) is the one listening on the URL's port."""
+    port = int(url.rsplit(":", 1)[1])
+    return find_listening_pid(port) in (pid, None)
+
+
+def find_listening_pid(port: int) -> int | None:
+    """The pid listening on a loopback TCP port, if this user may see it."""
+    try:
+        connections = psutil.net_connections(kind="tcp")
+    except (psutil.AccessDenied, OSError):
+        return None
+    for conn in connections:
+        if conn.status == psutil.CONN_LISTEN and conn.laddr and conn.laddr.port == port and conn.pid:
+            return int(conn.pid)
+    return None

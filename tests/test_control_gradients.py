@@ -1,0 +1,137 @@
+"""Exact derivatives of the controller's numpy model and problem against finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from models.control.config import ControllerConfig
+from models.control.network import NumpyUVAESSM
+from models.control.problem import Linearisation, evaluate, gauss_newton_scaling, rbf_basis
+from models.control.uncertainty import unscented_moments
+from models.uvae_ssm import UVAESSM
+from tests.control_helpers import monotone_model, random_model
+
+HORIZON = 20
+FD_STEP = 1e-5  # ml/min; central differences, truncation error ~ step^2
+
+
+def _model(seed: int, hidden: int, layers: int) -> NumpyUVAESSM:
+    torch.manual_seed(seed)
+    model = UVAESSM(hidden=hidden, n_hidden_layers=layers)
+    with torch.no_grad():
+        model.transition_net.layers[-1].weight.mul_(8.0)  # strong, clearly nonlinear dynamics
+    return NumpyUVAESSM(model.eval())
+
+
+def _central_difference(f, u: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """d f(u) / d u by central differences, columns = u's entries."""
+    cols = []
+    for j in range(u.shape[0]):
+        up, um = u.copy(), u.copy()
+        up[j] += FD_STEP
+        um[j] -= FD_STEP
+        cols.append((f(up) - f(um)) / (2.0 * FD_STEP))
+    return np.stack(cols, axis=-1)
+
+
+def _assert_close(exact: np.ndarray, approx: np.ndarray) -> None:
+    scale = max(float(np.max(np.abs(approx))), 1e-6)
+    assert float(np.max(np.abs(exact - approx))) <= 1e-5 * scale + 1e-9
+
+
+windows = st.tuples(
+    st.integers(0, 10_000),  # data seed
+    st.floats(35.0, 110.0),  # MAP level
+    st.floats(0.0, 100.0),  # infusion level
+)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(windows, st.sampled_from([(4, 1), (8, 2), (12, 3)]), st.integers(0, 3))
+def test_rollout_jacobians_match_finite_differences(data, shape, model_seed) -> None:  # type: ignore[no-untyped-def]
+    seed, level, rate = data
+    hidden, layers = shape
+    model = _model(model_seed, hidden, layers)
+    rng = np.random.default_rng(seed)
+    mu_x, std_x = model.encode(level + rng.normal(0, 3, 20), np.full(20, rate))
+    x0 = mu_x[None, :] + std_x[None, :] * rng.standard_normal((3, mu_x.shape[0]))
+    u = rng.uniform(0.0, 100.0, HORIZON)
+    roll = model.rollout(x0, u, with_jacobian=True)
+    assert roll.dmu_du is not None and roll.dsigma_du is not None
+    _assert_close(roll.dmu_du, _central_difference(lambda v: model.rollout(x0, v, with_jacobian=False).mu_mmhg, u))
+    _assert_close(
+        roll.dsigma_du, _central_difference(lambda v: model.rollout(x0, v, with_jacobian=False).sigma_mmhg, u)
+    )
+    # causality: a rate cannot move earlier predictions
+    assert np.all(np.triu(roll.dmu_du[0], k=1) == 0.0)
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(windows, st.integers(0, 3))
+def test_unscented_moment_jacobians_match_finite_differences(data, model_seed) -> None:  # type: ignore[no-untyped-def]
+    seed, level, rate = data
+    model = _model(model_seed, 8, 2)
+    rng = np.random.default_rng(seed)
+    mu_x, std_x = model.encode(level + rng.normal(0, 3, 20), np.full(20, rate))
+    u = rng.uniform(0.0, 100.0, HORIZON)
+    m = unscented_moments(model, mu_x, std_x, u, with_jacobian=True)
+    assert m.dmean_du is not None and m.dsigma_du is not None
+
+    def moments(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        out = unscented_moments(model, mu_x, std_x, v, with_jacobian=False)
+        return out.mean_mmhg, out.sigma_mmhg
+
+    _assert_close(m.dmean_du, _central_difference(lambda v: moments(v)[0], u))
+    _assert_close(m.dsigma_du, _central_difference(lambda v: moments(v)[1], u))
+
+
+@pytest.mark.parametrize("kind", ["srbf", "sq"])
+def test_problem_cost_and_margin_gradients_match_finite_differences(kind: str) -> None:
+    cfg = ControllerConfig()
+    model = NumpyUVAESSM(monotone_model())
+    rng = np.random.default_rng(3)
+    mu_x, std_x = model.encode(55.0 + rng.normal(0, 2, 20), np.full(20, 30.0))
+    basis = rbf_basis(HORIZON, cfg.n_basis, cfg.epsilon) if kind == "srbf" else np.eye(HORIZON)
+    w_ref = np.linalg.pinv(basis) @ np.full(HORIZON, 40.0)
+    ref = unscented_moments(model, mu_x, std_x, basis @ w_ref, with_jacobian=True)
+    assert ref.dmean_du is not None and ref.dsigma_du is not None and ref.dcentre_du is not None
+    lin = Linearisation(
+        basis @ w_ref,
+        ref.mean_mmhg - ref.centre_mmhg,
+        ref.dmean_du - ref.dcentre_du,
+        ref.sigma_mmhg,
+        ref.dsigma_du,
+        ref.dmean_du,
+    )
+
+    def at(w: np.ndarray):  # type: ignore[no-untyped-def]
+        roll = model.rollout(mu_x, basis @ w, with_jacobian=True)
+        assert roll.dmu_du is not None
+        return evaluate(cfg, basis, w, 25.0, roll.mu_mmhg[0], roll.dmu_du[0], lin)
+
+    w = w_ref + rng.normal(0.0, 5.0, w_ref.shape)
+    ev = at(w)
+    _assert_close(ev.grad_w, _central_difference(lambda v: np.array(at(v).cost), w))
+    _assert_close(ev.dmargin_dw, _central_difference(lambda v: at(v).margin, w))
+    # at the reference the linearised uncertainty terms equal the full propagation
+    ev_ref = at(w_ref)
+    np.testing.assert_allclose(ev_ref.mean, ref.mean_mmhg, atol=1e-9)
+    np.testing.assert_allclose(ev_ref.sigma, ref.sigma_mmhg, atol=1e-9)
+
+
+def test_gauss_newton_scaling_whitens_the_cost_hessian() -> None:
+    cfg = ControllerConfig()
+    model = NumpyUVAESSM(random_model(seed=2))
+    mu_x, std_x = model.encode(np.full(20, 70.0), np.full(20, 10.0))
+    basis = rbf_basis(HORIZON, cfg.n_basis, cfg.epsilon)
+    m = unscented_moments(model, mu_x, std_x, np.full(HORIZON, 30.0), with_jacobian=True)
+    assert m.dmean_du is not None
+    scaling = gauss_newton_scaling(cfg, basis, m.dmean_du)
+    g = m.dmean_du @ basis
+    dm = (np.eye(HORIZON) - np.eye(HORIZON, k=-1)) @ basis
+    hessian = 2.0 / (cfg.q * HORIZON) * (cfg.q * g.T @ g + cfg.r * basis.T @ basis + cfg.s * dm.T @ dm)
+    np.testing.assert_allclose(scaling.T @ hessian @ scaling, np.eye(cfg.n_basis), atol=1e-6)
