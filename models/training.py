@@ -175,6 +175,10 @@ class TrainConfig:
     kl_anneal_epochs: int = 120
     # stages 2-3 keep the stage-1 (V)AE loss with this weight so the pair stays an autoencoder
     dynamics_ae_weight: float = 0.1
+    # which parameters stages 2 and 3 train: "all" (joint with the (V)AE term) or "transition" only
+    stage2_trains: str = "all"
+    stage3_trains: str = "all"
+    transition_lr: float = 1e-3
     # stage 2
     transition_epochs: int = 40
     w_t: float = 1.0
@@ -309,22 +313,31 @@ def uvae_rollout_loss(
     cfg: TrainConfig,
     steps: int,
     gen: torch.Generator | None,
+    targets: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``sum_j w_t |x_hat_{k+j} - enc(window_{k+j})|^2 + w_o NLL(y_{k+j})`` averaged over j = 1..steps."""
+    """``w_t |x_hat_{k+j} - enc(window_{k+j})|^2 + w_o NLL(y_{k+j})`` averaged over j = 1..steps.
+
+    ``targets`` may hold precomputed encoder means of every window of ``data`` (frozen encoder).
+    """
     mu_x, std_x = model.encode(data.map_win[idx], data.inf_win[idx])
     x = model.sample_latent(mu_x, std_x, gen) if gen is not None else mu_x
-    total = torch.zeros(())
-    for j in range(1, steps + 1):
-        nxt = idx + j
-        x = model.transition(x, data.u_now[nxt - 1])
+    ahead = idx[:, None] + torch.arange(1, steps + 1)  # [B, steps]
+    states = []
+    for j in range(steps):
+        x = model.transition(x, data.u_now[ahead[:, j] - 1])
+        states.append(x)
+    xs = torch.stack(states, dim=1)  # [B, steps, L]
+    if targets is None:
         with torch.no_grad():
-            target, _ = model.encode(data.map_win[nxt], data.inf_win[nxt])
-        mu_y, sigma_y = model.decode(x)
-        w = data.valid[nxt].float()
-        l_x = ((x - target) ** 2).sum(-1).mean()
-        l_y = gaussian_nll(_norm(model, data.y_now[nxt]), _norm(model, mu_y), sigma_y / model.y_std, w)
-        total = total + cfg.w_t * l_x + cfg.w_o * l_y
-    return total / steps
+            flat = ahead.reshape(-1)
+            target = model.encode(data.map_win[flat], data.inf_win[flat])[0].reshape(xs.shape)
+    else:
+        target = targets[ahead]
+    mu_y, sigma_y = model.decode(xs)
+    w = data.valid[ahead].float()
+    l_x = ((xs - target) ** 2).sum(-1).mean()
+    l_y = gaussian_nll(_norm(model, data.y_now[ahead]), _norm(model, mu_y), sigma_y / model.y_std, w)
+    return cfg.w_t * l_x + cfg.w_o * l_y
 
 
 # --- BNSSM objectives ------------------------------------------------------------------------
@@ -346,17 +359,19 @@ def bnssm_rollout_loss(
     n_draws = cfg.bnn_mc_samples if gen is not None else 1
     weights = model.transition_net.sample_weights(n_draws, gen) if gen is not None else None
     x = model.encode(data.map_win[idx], data.inf_win[idx]).unsqueeze(0).expand(n_draws, -1, -1)
-    total = torch.zeros(())
-    for j in range(1, steps + 1):
-        nxt = idx + j
-        x = model.transition(x, data.u_now[nxt - 1].unsqueeze(0).expand(n_draws, -1), weights)
-        with torch.no_grad():
-            target = model.encode(data.map_win[nxt], data.inf_win[nxt])
-        w = data.valid[nxt].float().unsqueeze(0).expand(n_draws, -1)
-        l_x = ((x - target) ** 2).sum(-1).mean()
-        l_y = masked_mse(_norm(model, model.decode(x)), _norm(model, data.y_now[nxt]).expand(n_draws, -1), w)
-        total = total + cfg.w_t * l_x + cfg.w_o * l_y
-    return total / steps + cfg.lambda_kl * model.kl()
+    ahead = idx[:, None] + torch.arange(1, steps + 1)  # [B, steps]
+    states = []
+    for j in range(steps):
+        x = model.transition(x, data.u_now[ahead[:, j] - 1].unsqueeze(0).expand(n_draws, -1), weights)
+        states.append(x)
+    xs = torch.stack(states, dim=2)  # [T, B, steps, L]
+    with torch.no_grad():
+        flat = ahead.reshape(-1)
+        target = model.encode(data.map_win[flat], data.inf_win[flat]).reshape(xs.shape[1:])
+    w = data.valid[ahead].float().expand(n_draws, -1, -1)
+    l_x = ((xs - target) ** 2).sum(-1).mean()
+    l_y = masked_mse(_norm(model, model.decode(xs)), _norm(model, data.y_now[ahead]).expand(n_draws, -1, -1), w)
+    return cfg.w_t * l_x + cfg.w_o * l_y + cfg.lambda_kl * model.kl()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -514,10 +529,19 @@ def split_validation(
     ]
 
 
+def _trained(model: UVAESSM | BNSSM, which: str) -> list[nn.Parameter]:
+    if which == "all":
+        return list(model.parameters())
+    if which == "transition":
+        return list(model.transition_net.parameters())
+    raise ValueError(f"unknown parameter group {which!r}; expected 'all' or 'transition'")
+
+
 def uvae_stage_specs(model: UVAESSM, cfg: TrainConfig) -> list[StageSpec]:
     """The UVAE-SSM curriculum: VAE pretraining, transition consistency, 50-step rollout."""
     enc_dec = list(model.encoder.parameters()) + list(model.decoder.parameters())
-    everything = list(model.parameters())
+    stage2 = _trained(model, cfg.stage2_trains)
+    stage3 = _trained(model, cfg.stage3_trains)
 
     def vae(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
         return uvae_vae_loss(model, data, idx, cfg, kl_beta(epoch, cfg.kl_anneal_epochs), gen)
@@ -551,19 +575,19 @@ def uvae_stage_specs(model: UVAESSM, cfg: TrainConfig) -> list[StageSpec]:
         StageSpec(
             "uvae_ssm",
             "2-transition",
-            everything,
+            stage2,
             consistency,
             1,
             cfg.transition_epochs,
             cfg.batch_size,
             cfg.windows_per_epoch,
-            cfg.lr,
+            cfg.transition_lr,
             cfg.seed + 12,
         ),
         StageSpec(
             "uvae_ssm",
             "3-rollout",
-            everything,
+            stage3,
             rollout,
             cfg.rollout_steps,
             cfg.rollout_epochs,
@@ -578,7 +602,8 @@ def uvae_stage_specs(model: UVAESSM, cfg: TrainConfig) -> list[StageSpec]:
 def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig) -> list[StageSpec]:
     """The BNSSM curriculum: AE (MSE), Bayesian transition consistency, 50-step rollout."""
     enc_dec = list(model.encoder.parameters()) + list(model.decoder.parameters())
-    everything = list(model.parameters())
+    stage2 = _trained(model, cfg.stage2_trains)
+    stage3 = _trained(model, cfg.stage3_trains)
 
     def ae(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
         return bnssm_ae_loss(model, data, idx)
@@ -609,19 +634,19 @@ def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig) -> list[StageSpec]:
         StageSpec(
             "bnssm",
             "2-transition",
-            everything,
+            stage2,
             consistency,
             1,
             cfg.transition_epochs,
             cfg.batch_size,
             cfg.windows_per_epoch,
-            cfg.lr,
+            cfg.transition_lr,
             cfg.seed + 22,
         ),
         StageSpec(
             "bnssm",
             "3-rollout",
-            everything,
+            stage3,
             rollout,
             cfg.rollout_steps,
             cfg.rollout_epochs,
@@ -786,6 +811,8 @@ def fine_tune_transition(
     if hold_starts.size == 0:
         hold_starts = np.flatnonzero((k + horizon >= first_hold) & (data.left.numpy() >= horizon))
     rmse_before = _holdback_rmse(original, data, hold_starts, horizon)
+    with torch.no_grad():  # the encoder is frozen: its targets are fixed
+        targets = tuned.encode(data.map_win, data.inf_win)[0]
     cfg = TrainConfig()
     params = list(tuned.transition_net.parameters())
     for p in tuned.encoder.parameters():
@@ -807,7 +834,7 @@ def fine_tune_transition(
                 cancelled = True
                 break
             idx = torch.as_tensor(order[start : start + batch_size])
-            loss = uvae_rollout_loss(tuned, data, idx, cfg, horizon, gen)
+            loss = uvae_rollout_loss(tuned, data, idx, cfg, horizon, gen, targets)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(params, cfg.grad_clip)

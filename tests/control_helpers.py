@@ -63,7 +63,9 @@ def monotone_model(hidden: int = 16, seed: int = 0, noise: float = 0.02) -> UVAE
     return model.eval()
 
 
-def window(map_level_mmhg: float, rate_ml_min: float, rng: np.random.Generator, noise_mmhg: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def window(
+    map_level_mmhg: float, rate_ml_min: float, rng: np.random.Generator, noise_mmhg: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
     """A 20-sample MAP window around a level, and a constant infusion window."""
     trend = rng.uniform(-2.0, 2.0) * np.linspace(-1.0, 0.0, WINDOW)
     y = map_level_mmhg + trend + noise_mmhg * rng.standard_normal(WINDOW)

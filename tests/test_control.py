@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import threading
 from dataclasses import replace
@@ -84,7 +85,7 @@ def test_margins_shrink_as_the_required_confidence_rises(plant_model) -> None:  
     for confidence in (0.6, 0.8, 0.9, 0.95, 0.99):
         result = make_controller("q", plant_model, replace(CFG, confidence=confidence)).solve(y, u, 30.0)
         margins.append(result.margin_mmhg)
-    for looser, stricter in zip(margins[:-1], margins[1:], strict=True):
+    for looser, stricter in itertools.pairwise(margins):
         assert np.all(stricter < looser)
     # the chance-constrained controllers answer a stricter requirement with more fluid and a margin >= 0
     for kind in ("srbf", "sq"):
@@ -126,7 +127,10 @@ def test_infeasible_floor_returns_best_effort_rate_with_flag(plant_model) -> Non
         # best effort: no constant plan gets closer to the floor
         for level in (0.0, 50.0, 100.0):
             m = unscented_moments(model, mu_x, std_x, np.full(cfg.horizon, level), with_jacobian=False)
-            assert result.min_margin_mmhg >= float(np.min(m.mean_mmhg - cfg.z * m.sigma_mmhg - cfg.floor_mmhg)) - 0.05
+            assert (
+                result.min_margin_mmhg
+                >= float(np.min(m.mean_mmhg - cfg.z * m.sigma_mmhg - cfg.floor_mmhg)) - 0.05
+            )
 
 
 # ---- uncertainty propagation ------------------------------------------------------------------------
@@ -141,7 +145,9 @@ def test_sigma_points_agree_with_monte_carlo(plant_model) -> None:  # type: igno
         ut = unscented_moments(model, mu_x, std_x, plan, with_jacobian=False)
         ref_mean, ref_sigma = monte_carlo_moments(model, mu_x, std_x, plan, n_draws=4000, seed=1)
         worst_ref = max(worst_ref, float(np.max(np.abs(ut.sigma_mmhg - ref_sigma) / ref_sigma)))
-        np.testing.assert_allclose(ut.mean_mmhg, ref_mean, atol=4.0 * float(np.max(ref_sigma)) / np.sqrt(4000))
+        np.testing.assert_allclose(
+            ut.mean_mmhg, ref_mean, atol=4.0 * float(np.max(ref_sigma)) / np.sqrt(4000)
+        )
         for seed in range(5):  # the paper's T = 50: agreement within its own sampling error
             mc_mean, mc_sigma = monte_carlo_moments(model, mu_x, std_x, plan, n_draws=50, seed=seed)
             worst_t50 = max(worst_t50, float(np.max(np.abs(ut.sigma_mmhg - mc_sigma) / mc_sigma)))
@@ -158,7 +164,9 @@ def test_numpy_model_matches_the_torch_model() -> None:
     plan = rng.uniform(0.0, 100.0, 20)
     mu_x, std_x = model.encode(y, u)
     with torch.no_grad():
-        t_mu, t_std = torch_model.encode(torch.tensor(y[None], dtype=torch.float32), torch.tensor(u[None], dtype=torch.float32))
+        t_mu, t_std = torch_model.encode(
+            torch.tensor(y[None], dtype=torch.float32), torch.tensor(u[None], dtype=torch.float32)
+        )
         t_mean, t_sigma = torch_model.double().rollout(torch.tensor(mu_x[None]), torch.tensor(plan[None]))
     np.testing.assert_allclose(mu_x, t_mu.numpy()[0], atol=1e-5)
     np.testing.assert_allclose(std_x, t_std.numpy()[0], rtol=1e-5)
@@ -270,7 +278,8 @@ def test_update_model_and_reset(plant_model) -> None:  # type: ignore[no-untyped
 
 def test_concurrent_sessions_give_the_same_answers_as_serial(plant_model) -> None:  # type: ignore[no-untyped-def]
     steps = _closed_loop_windows(plant_model, 6)
-    serial = [[r.rate_ml_min for r in (c.solve(*s) for s in steps)] for c in (make_controller("srbf", plant_model),)][0]
+    reference = make_controller("srbf", plant_model)
+    serial = [reference.solve(*s).rate_ml_min for s in steps]
     results: dict[int, list[float]] = {}
 
     def run(i: int) -> None:

@@ -62,7 +62,9 @@ def test_rollout_jacobians_match_finite_differences(data, shape, model_seed) -> 
     u = rng.uniform(0.0, 100.0, HORIZON)
     roll = model.rollout(x0, u, with_jacobian=True)
     assert roll.dmu_du is not None and roll.dsigma_du is not None
-    _assert_close(roll.dmu_du, _central_difference(lambda v: model.rollout(x0, v, with_jacobian=False).mu_mmhg, u))
+    _assert_close(
+        roll.dmu_du, _central_difference(lambda v: model.rollout(x0, v, with_jacobian=False).mu_mmhg, u)
+    )
     _assert_close(
         roll.dsigma_du, _central_difference(lambda v: model.rollout(x0, v, with_jacobian=False).sigma_mmhg, u)
     )
@@ -105,7 +107,6 @@ def test_problem_cost_and_margin_gradients_match_finite_differences(kind: str) -
         ref.dmean_du - ref.dcentre_du,
         ref.sigma_mmhg,
         ref.dsigma_du,
-        ref.dmean_du,
     )
 
     def at(w: np.ndarray):  # type: ignore[no-untyped-def]
@@ -115,12 +116,14 @@ def test_problem_cost_and_margin_gradients_match_finite_differences(kind: str) -
 
     w = w_ref + rng.normal(0.0, 5.0, w_ref.shape)
     ev = at(w)
+    assert ev.dmargin_dw is not None
     _assert_close(ev.grad_w, _central_difference(lambda v: np.array(at(v).cost), w))
     _assert_close(ev.dmargin_dw, _central_difference(lambda v: at(v).margin, w))
-    # at the reference the linearised uncertainty terms equal the full propagation
+    # at the reference the linearised margin equals the full propagation's, value and slope
     ev_ref = at(w_ref)
-    np.testing.assert_allclose(ev_ref.mean, ref.mean_mmhg, atol=1e-9)
-    np.testing.assert_allclose(ev_ref.sigma, ref.sigma_mmhg, atol=1e-9)
+    assert ev_ref.margin is not None and ev_ref.dmargin_dw is not None
+    np.testing.assert_allclose(ev_ref.margin, ref.mean_mmhg - cfg.z * ref.sigma_mmhg - cfg.floor_mmhg, atol=1e-9)
+    np.testing.assert_allclose(ev_ref.dmargin_dw, (ref.dmean_du - cfg.z * ref.dsigma_du) @ basis, atol=1e-9)
 
 
 def test_gauss_newton_scaling_whitens_the_cost_hessian() -> None:

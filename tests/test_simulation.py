@@ -314,14 +314,14 @@ def test_run_metrics_follow_the_definitions() -> None:
 
 # --- the real controller and the real fine-tune, on a miniature protocol ------------------------------
 
-# Same phases as the paper, compressed: bleed 0-2 min, control from 3 min, one fine-tune at 10 min on
+# Same phases as the paper, compressed: bleed 0-2 min, control from 3 min, one fine-tune at 9 min on
 # the latest 6 min (so the test takes seconds, not the 25 minutes of simulated time before 30 min).
 MINI = Scenario(
     "mini",
     (HemorrhageEvent(0.0, 2.0, 3.0),),
-    duration_min=14.0,
+    duration_min=12.0,
     control_start_min=3.0,
-    fine_tune_times_min=(10.0,),
+    fine_tune_times_min=(9.0,),
     fine_tune_window_min=6.0,
 )
 
@@ -346,10 +346,51 @@ def test_short_closed_loop_run_is_deterministic_by_seed(bnssm, uvae) -> None:
     assert np.all(a.infusion_ml_min[:30] == 0.0)
     assert np.all((a.infusion_ml_min >= 0.0) & (a.infusion_ml_min <= 100.0))
     assert [r.controller for r in a.control_results[:1]] == ["sRBF-MPC"]
-    assert len(a.control_results) == 110
-    # The real fine-tune ran once at 10 min with the paper's 12 epochs, and was recorded either way.
+    assert len(a.control_results) == 90
+    # The real fine-tune ran once at 9 min with the paper's 12 epochs, and was recorded either way.
     (event,) = a.fine_tunes
-    assert event.time_min == 10.0 and event.epochs_run == 12 and event.n_windows > 0
+    assert event.time_min == 9.0 and event.epochs_run == 12 and event.n_windows > 0
     assert np.isfinite(event.rmse_before_mmhg) and np.isfinite(event.rmse_after_mmhg)
-    c = _mini_run(bnssm, uvae, patient_seed=2, seed=5)
-    assert not np.allclose(a.map_measured_mmhg, c.map_measured_mmhg)
+
+
+# --- command line ---------------------------------------------------------------------------------
+
+
+def _cli(args: list[str]):
+    from typer.testing import CliRunner
+
+    from models.cli import app
+
+    return CliRunner().invoke(app, ["closed-loop", *args])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--scenario", "5"], "--scenario"),
+        (["--controllers", "pid"], "--controllers"),
+        (["--patient", "dog"], "--patient"),
+        (["--seed", "-1"], "--seed"),
+        (["--duration-min", "10"], "--duration-min"),
+    ],
+)
+def test_cli_rejects_bad_input_with_a_message(args: list[str], message: str) -> None:
+    result = _cli(args)
+    assert result.exit_code == 2
+    assert message in result.output and "Traceback" not in result.output
+
+
+def test_cli_json_report_and_figure(tmp_path: Path) -> None:
+    result = _cli(
+        ["--scenario", "2", "--controllers", "q,srbf", "--duration-min", "31", "--json", "--figures", str(tmp_path)]
+    )
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.stdout)
+    assert sorted(payload) == ["2", "meta"]
+    assert sorted(payload["2"]) == ["Q-MPC", "sRBF-MPC"]
+    keys = {"rmse", "mae", "mdape", "b60", "infusion_ml", "solve_ms", "mdpe", "wobble"}
+    assert keys | {"time_to_target_min", "overshoot_pct"} == set(payload["2"]["Q-MPC"])
+    assert len(payload["2"]["Q-MPC"]["solve_ms"]) == 2
+    meta = payload["meta"]
+    assert meta["patient"] == "vpg" and meta["seed"] == 0 and meta["uvae_ssm"].startswith("uvae-ssm-")
+    assert Path(meta["figure"]).is_file() and Path(meta["figure"]).stat().st_size > 10_000

@@ -53,6 +53,7 @@ def test_readings_are_acked_and_recommendations_pushed(
 ) -> None:
     s = new_session(client, admin)
     device = new_token(client, admin, "device", s["id"])
+    clock.set(T0 + timedelta(seconds=6 * 18))
     post(client, s["id"], admin, [reading(i, 70.0 + i % 3) for i in range(19)])
     clock.set(T0 + timedelta(seconds=6 * 19))
     with client.websocket_connect(url(s["id"])) as ws:
@@ -86,6 +87,7 @@ def test_http_readings_are_pushed_and_reconnect_replays_without_duplicates(
     client: TestClient, admin: dict[str, str], clock: ManualClock
 ) -> None:
     s = new_session(client, admin)
+    clock.set(T0 + timedelta(seconds=6 * 19))
     post(client, s["id"], admin, [reading(i, 70.0 + i % 3) for i in range(20)])
     with client.websocket_connect(url(s["id"])) as ws:
         ws.send_json({"type": "auth", "token": token_of(admin), "since_seq": None})

@@ -37,9 +37,8 @@ def band_text(rec: Recommendation) -> str:
 
 
 def reasons_text(rec: Recommendation) -> str:
-    codes = [r.code for r in rec.reasons] + [
-        c for c in rec.caps_bound if c not in {r.code for r in rec.reasons}
-    ]
+    codes = [r.code for r in rec.reasons]
+    codes += [cap.code for cap in rec.caps_bound if cap.code not in codes]
     if rec.fallback:
         codes.insert(0, f"FALLBACK:{rec.fallback_reason or '?'}")
     return ", ".join(codes) or "-"

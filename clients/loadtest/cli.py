@@ -119,6 +119,19 @@ def main(
         fail(f"--seed must be a non-negative integer, got {seed}")
     if not 1 <= max_connections <= 1000:
         fail(f"--max-connections must be in 1..1000, got {max_connections}")
+    if token_file is not None:
+        try:
+            token = token_file.read_text().strip()
+        except OSError as exc:
+            fail(f"cannot read --token-file {str(token_file)!r}: {exc.strerror or exc}")
+
+    if url is not None:
+        try:
+            url = require_loopback_url(url)
+        except NotLoopbackError as exc:
+            fail(str(exc))
+        if not token:
+            fail("--url needs --token or --token-file (an admin or clinician token)")
     scenario_list = [s.strip() for s in scenarios.split(",") if s.strip()]
     try:
         readings_per_patient = math.ceil(duration * accelerate / 6.0) + 1
@@ -135,19 +148,8 @@ def main(
         sims = make_patients(patients, kind=patient_kind, scenarios=scenario_list, seed=seed)
     except ValueError as exc:
         fail(str(exc))
-    if token_file is not None:
-        try:
-            token = token_file.read_text().strip()
-        except OSError as exc:
-            fail(f"cannot read --token-file {str(token_file)!r}: {exc.strerror or exc}")
-
     if url is not None:
-        try:
-            url = require_loopback_url(url)
-        except NotLoopbackError as exc:
-            fail(str(exc))
-        if not token:
-            fail("--url needs --token or --token-file (an admin or clinician token)")
+        assert token is not None
         pid = server_pid or find_listening_pid(urlsplit(url).port or 80)
         result = _run(
             sims, config, url, token, pid, duration, started_server=False, max_connections=max_connections

@@ -13,9 +13,9 @@ One step of one patient (k = step index, t_k = k * 0.1 min of simulated time):
 Clocks. The service checks reading times against its own clock (future readings are flagged, old ones
 make recommendations stale), so readings always carry the wall-clock time at which they are sent.
 At ``accelerate = 1`` a reading goes out every 6 s, as at the bedside; at ``accelerate = a`` every
-``6/a`` s, and the session's ``sample_interval_s`` is set to that interval (the service allows 1-60 s,
-so ``a`` <= 6 keeps its staleness rules exact); ``accelerate = inf`` sends each reading as soon as the
-previous answer arrived. The simulated time of a step is always ``k * 0.1`` min: the model takes one
+``6/a`` s, and the session's ``sample_interval_s`` is set to that interval (the service allows 1-60 s;
+for ``a`` > 6 it stays at 1 s and readings simply come faster than it, which the service accepts);
+``accelerate = inf`` sends each reading as soon as the previous answer arrived, on a 6-s session. The simulated time of a step is always ``k * 0.1`` min: the model takes one
 step per reading whatever the wall clock does.
 
 ``start_min`` fast-forwards the scenario locally (no server); the patient's first request is then the
@@ -77,7 +77,8 @@ class DriveConfig:
 
     @property
     def sample_interval_s(self) -> float:
-        interval = self.interval_s or MIN_SAMPLE_INTERVAL_S
+        """The session's nominal interval: readings may come faster (never flagged), not slower."""
+        interval = self.interval_s or REAL_INTERVAL_S
         return min(MAX_SAMPLE_INTERVAL_S, max(MIN_SAMPLE_INTERVAL_S, interval))
 
 

@@ -135,7 +135,7 @@ def closed_loop(
             },
             "wall_s": {name: round(run.wall_s, 2) for name, run in res.runs.items()},
         }
-    cohort_info = uvae_card.cohort or {"note": "model card names no training cohort"}
+    cohort_info = uvae_card.cohort  # the cohort (generator version, seed) the models were trained on
     meta: dict[str, Any] = {
         "patient": patient,
         "seed": seed,
@@ -154,7 +154,7 @@ def closed_loop(
         f"patient={patient} seed={seed}; UVAE-SSM {uvae_card.version}"
         + (f", BNSSM {bnssm_card.version}" if bnssm_card is not None else f", {cohort.GENERATOR_VERSION}")
         + "; trained on "
-        + " ".join(f"{k}={v}" for k, v in cohort_info.items())
+        + (" ".join(f"{k}={v}" for k, v in cohort_info.items()) or "a cohort the model card does not name")
     )
     if figures is not None:
         png = plot_fig8(results, figures / f"closed_loop_{patient}_seed{seed}.png", provenance=provenance)

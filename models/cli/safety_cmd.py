@@ -1,7 +1,112 @@
-"""`python -m models safety ...` commands."""
+"""`python -m models safety ...`: the fault-injection suite over a simulated closed-loop stream."""
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import typer
 
-app = typer.Typer(help="safety commands", no_args_is_help=True)
+from models.cli.common import check_seed, fail, print_json
+
+app = typer.Typer(
+    help="Safety layer: fault injection through the real signal checks, caps and fallbacks.",
+    no_args_is_help=True,
+)
+
+CONTROLLERS = ("srbf", "sq", "q")
+
+
+@app.command("faults")
+def faults(
+    as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
+    seed: Annotated[
+        int, typer.Option("--seed", help="Seed of the simulated subject and its sensor noise.")
+    ] = 0,
+    controller: Annotated[str, typer.Option("--controller", help="srbf | sq | q")] = "srbf",
+    fault_samples: Annotated[
+        int,
+        typer.Option("--fault-samples", help="Length of the long faults (missing, bias, stuck, repeated)."),
+    ] = 30,
+    recovery_samples: Annotated[
+        int,
+        typer.Option("--recovery-samples", help="Samples after each fault still checked against the caps."),
+    ] = 20,
+) -> None:
+    """Inject each sensor fault into a simulated stream; report detection, rates and fallbacks.
+
+    Exit status 1 when a fault is neither detected nor harmless (rate within the caps).
+    """
+    check_seed(seed)
+    if controller not in CONTROLLERS:
+        fail(f"--controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+    if fault_samples < 10:
+        fail(f"--fault-samples must be >= 10 (the flat-line check needs 10 readings), got {fault_samples}")
+    if recovery_samples < 0:
+        fail(f"--recovery-samples must be >= 0, got {recovery_samples}")
+
+    from models.checkpoints import CheckpointError
+    from models.safety.faults import run_fault_suite
+
+    try:
+        report = run_fault_suite(
+            seed=seed,
+            controller_kind=controller,
+            long_fault_samples=fault_samples,
+            recovery_samples=recovery_samples,
+        )
+    except (CheckpointError, FileNotFoundError) as exc:
+        fail(f"cannot load the UVAE-SSM checkpoint for the controller: {exc}")
+    if as_json:
+        print_json(report.to_dict())
+    else:
+        _print_table(report)
+    if not report.all_passed:
+        raise typer.Exit(1)
+
+
+def _print_table(report) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(
+        title=(
+            f"Fault injection: {report.controller} on {report.model_version}; synthetic sheep from "
+            f"{report.generator_version} seed {report.seed} ({report.subject_weight_kg} kg, bled "
+            f"{report.bleed_ml_per_kg:g} ml/kg), faults at {report.fault_start_min:g} min"
+        )
+    )
+    for column in (
+        "fault",
+        "samples",
+        "detected",
+        "after readings",
+        "by",
+        "max rate ml/min",
+        "no-fault max",
+        "fallback",
+        "harmless",
+        "pass",
+    ):
+        table.add_column(column)
+    yes = lambda flag: "[green]yes[/]" if flag else "[red]no[/]"  # noqa: E731
+    for o in report.outcomes:
+        table.add_row(
+            o.fault,
+            str(o.fault_samples),
+            yes(o.detected),
+            "-" if o.readings_to_detection is None else str(o.readings_to_detection),
+            ", ".join(o.detected_by) or "-",
+            f"{o.max_rate_during_fault_ml_min:.1f}",
+            f"{o.reference_max_rate_ml_min:.1f}",
+            "yes" if o.fallback_engaged else "no",
+            yes(o.harmless),
+            yes(o.passed),
+        )
+    console = Console()
+    console.print(table)
+    caps = report.caps
+    console.print(
+        f"caps: ceiling {caps['ceiling_ml_min']:g} ml/min, +{caps['max_step_increase_ml_min']:g} ml/min per step, "
+        f"{caps['volume_cap_ml']:g} ml per {caps['volume_period_min']:g} min; "
+        f"{'all faults detected or harmless' if report.all_passed else 'SOME FAULTS FAILED'}"
+    )

@@ -45,14 +45,19 @@ class FiniteDifferenceSRBF:
         self._warm_u = None
 
     @torch.no_grad()
-    def _moments(self, x_points: torch.Tensor, weights: torch.Tensor, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _moments(
+        self, x_points: torch.Tensor, weights: torch.Tensor, u: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centre trajectory (the cost's mu_y), predictive mean and std along ``u``."""
         future = torch.as_tensor(u, dtype=torch.float64).expand(x_points.shape[0], -1)
         mu, sigma = self.model.rollout(x_points, future)
         mean = weights @ mu
         var = weights @ (mu - mean) ** 2 + weights @ sigma**2
-        return mean.numpy(), torch.sqrt(var).numpy()
+        return mu[0].numpy(), mean.numpy(), torch.sqrt(var).numpy()
 
-    def solve(self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float) -> ControlResult:
+    def solve(
+        self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float
+    ) -> ControlResult:
         cfg = self.config
         started = time.perf_counter()
         prev = float(np.clip(previous_rate_ml_min, 0.0, cfg.u_max_ml_min))
@@ -68,27 +73,30 @@ class FiniteDifferenceSRBF:
         weights = torch.full((2 * n + 1,), 1.0 / (2.0 * (n + SIGMA_POINT_KAPPA)), dtype=torch.float64)
         weights[0] = SIGMA_POINT_KAPPA / (n + SIGMA_POINT_KAPPA)
 
-        shifted = np.full(cfg.horizon, prev) if self._warm_u is None else np.append(self._warm_u[1:], self._warm_u[-1])
+        shifted = (
+            np.full(cfg.horizon, prev)
+            if self._warm_u is None
+            else np.append(self._warm_u[1:], self._warm_u[-1])
+        )
         w0 = self._basis_pinv @ np.clip(shifted, 0.0, cfg.u_max_ml_min) / cfg.u_max_ml_min
-        cache: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+        cache: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         n_w = self.basis.shape[1]
 
-        def at(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        def at(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
             key = v[:n_w].tobytes()
             if key not in cache:
                 u = self.basis @ (v[:n_w] * cfg.u_max_ml_min)
-                mean, sigma = self._moments(x_points, weights, u)
-                cache[key] = (u, mean, sigma)
+                cache[key] = (u, *self._moments(x_points, weights, u))
                 if len(cache) > CACHE_SIZE:
                     cache.popitem(last=False)
             return cache[key]
 
         def fun(v: np.ndarray) -> float:
-            u, mean, _ = at(v)
-            return tracking_cost(cfg, u, mean, prev) + cfg.slack_penalty * float(v[n_w])
+            u, centre, _, _ = at(v)
+            return tracking_cost(cfg, u, centre, prev) + cfg.slack_penalty * float(v[n_w])
 
         def margin(v: np.ndarray) -> np.ndarray:
-            _, mean, sigma = at(v)
+            _, _, mean, sigma = at(v)
             return mean - cfg.z * sigma - cfg.floor_mmhg + v[n_w]
 
         constraints = [
@@ -109,7 +117,7 @@ class FiniteDifferenceSRBF:
                 options={"maxiter": cfg.max_iter, "ftol": cfg.ftol},
             )
         u = np.clip(self.basis @ (np.asarray(res.x[:n_w]) * cfg.u_max_ml_min), 0.0, cfg.u_max_ml_min)
-        mean, sigma = self._moments(x_points, weights, u)
+        _, mean, sigma = self._moments(x_points, weights, u)
         self._warm_u = u.copy()
         lower = mean - cfg.z * sigma
         margin_mmhg = lower - cfg.floor_mmhg

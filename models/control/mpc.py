@@ -40,6 +40,7 @@ from models.control.uncertainty import PredictiveMoments, unscented_moments
 from models.uvae_ssm import UVAESSM
 
 LINEARISATION_TOL_MMHG = 0.1  # re-linearise when the frozen uncertainty terms are off by more than this
+EXPECT_ACTIVE_MMHG = 1.0  # a last margin below this starts the next solve with the constraint linearised
 ACTIVE_TOL_MMHG = 0.1  # a margin this close to zero counts as binding
 SATISFIED_TOL_MMHG = 0.01  # "margin >= 0" up to SLSQP's constraint tolerance (MAP is read to 1 mmHg)
 BOUND_TOL_ML_MIN = 1e-3
@@ -86,8 +87,9 @@ class MPCController:
         self._basis_pinv = np.linalg.pinv(self.basis)
         self._lock = threading.Lock()
         self._model = NumpyUVAESSM(model)
-        limit_blas_threads()
         self._warm_u: np.ndarray | None = None
+        self._expect_active = False  # did the chance constraint (nearly) bind at the last solve?
+        limit_blas_threads()
 
     # --- public API ---------------------------------------------------------------------------------
     def update_model(self, model: UVAESSM) -> None:
@@ -100,6 +102,7 @@ class MPCController:
         """Forget the previous plan (next solve starts cold)."""
         with self._lock:
             self._warm_u = None
+            self._expect_active = False
 
     def solve(
         self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float
@@ -121,6 +124,7 @@ class MPCController:
                     model, y_win, u_win, previous_rate_ml_min, started, f"{type(exc).__name__}: {exc}"
                 )
             self._warm_u = result.planned_ml_min.copy() if result.solver_status != "fallback" else None
+            self._expect_active = self.enforce_chance and not (result.min_margin_mmhg > EXPECT_ACTIVE_MMHG)
             return result
 
     # --- the solve ----------------------------------------------------------------------------------
@@ -135,12 +139,14 @@ class MPCController:
         if not (np.all(np.isfinite(mu_x)) and np.all(np.isfinite(std_x))):
             raise FloatingPointError("the encoder returned a non-finite latent state")
         w_ref = self._warm_weights(prev)
-        iterations = 0
-        status, message = "optimal", ""
-        for outer in range(cfg.max_outer):
-            u_ref = self.basis @ w_ref
-            ref = unscented_moments(model, mu_x, std_x, u_ref, with_jacobian=True)
-            lin = _linearise(u_ref, ref)
+        lin: Linearisation | None = None
+        if self.enforce_chance and self._expect_active:
+            lin = _linearise(
+                self.basis @ w_ref,
+                unscented_moments(model, mu_x, std_x, self.basis @ w_ref, with_jacobian=True),
+            )
+        iterations, linearisations = 0, 0
+        while True:
             w_new, res_status, message, nit = self._slsqp(model, mu_x, w_ref, prev, lin)
             iterations += nit
             status = SLSQP_STATUS.get(res_status, "solver_error")
@@ -148,16 +154,28 @@ class MPCController:
             verified = unscented_moments(model, mu_x, std_x, u_new, with_jacobian=False)
             if not (np.all(np.isfinite(verified.mean_mmhg)) and np.all(np.isfinite(verified.sigma_mmhg))):
                 raise FloatingPointError("the model's prediction along the plan is non-finite")
-            predicted = _predicted_by_linearisation(verified.centre_mmhg, u_new, lin)
-            lin_error = max(
-                float(np.max(np.abs(predicted[0] - verified.mean_mmhg))),
-                float(np.max(np.abs(predicted[1] - verified.sigma_mmhg))) * cfg.z,
-            )
-            if lin_error <= LINEARISATION_TOL_MMHG or outer + 1 == cfg.max_outer:
+            if not self.enforce_chance or linearisations >= cfg.max_outer:
                 break
-            if float(np.max(np.abs(u_new - u_ref))) <= cfg.outer_tol_ml_min:
-                break
+            if lin is None:
+                # Solved without the chance constraint: if it holds at that optimum it is inactive there,
+                # and the same point is optimal for the constrained problem.  Otherwise linearise here.
+                if float(np.min(_margin(cfg, verified))) >= 0.0:
+                    break
+            else:
+                believed_mean, believed_sigma = _predicted_by_linearisation(verified.centre_mmhg, u_new, lin)
+                lin_error = max(
+                    float(np.max(np.abs(believed_mean - verified.mean_mmhg))),
+                    cfg.z * float(np.max(np.abs(believed_sigma - verified.sigma_mmhg))),
+                )
+                moved = float(np.max(np.abs(u_new - lin.u_ref)))
+                if lin_error <= LINEARISATION_TOL_MMHG or moved <= cfg.outer_tol_ml_min:
+                    break
             w_ref = w_new
+            lin = _linearise(
+                self.basis @ w_ref,
+                unscented_moments(model, mu_x, std_x, self.basis @ w_ref, with_jacobian=True),
+            )
+            linearisations += 1
         plan = _Plan(u_new, verified)
         if status == "solver_error":
             # SLSQP stopped abnormally: keep its (projected) iterate only if it beats the safe plans
@@ -169,26 +187,33 @@ class MPCController:
         return self._result(plan, prev, status, message, iterations, started)
 
     def _slsqp(
-        self, model: NumpyUVAESSM, mu_x: np.ndarray, w_ref: np.ndarray, prev: float, lin: Linearisation
+        self, model: NumpyUVAESSM, mu_x: np.ndarray, w_ref: np.ndarray, prev: float, lin: Linearisation | None
     ) -> tuple[np.ndarray, int, str, int]:
+        """One SLSQP solve from ``w_ref``; the chance constraint (soft, one slack) only if ``lin`` is given."""
         cfg = self.config
         basis = self.basis
-        scaling = gauss_newton_scaling(cfg, basis, lin.d_mean_ref)
         n_w = basis.shape[1]
-        cache: dict[str, object] = {"key": None, "eval": None}
+        cache: dict[bytes, Evaluation] = {}
+
+        def evaluate_w(w: np.ndarray) -> Evaluation:
+            centre, dcentre = _centre(model, mu_x, basis @ w)
+            return evaluate(cfg, basis, w, prev, centre, dcentre, lin)
+
+        centre_ref, dcentre_ref = _centre(model, mu_x, basis @ w_ref)
+        first = evaluate(cfg, basis, w_ref, prev, centre_ref, dcentre_ref, lin)
+        # the Gauss-Newton Hessian at the start point defines the variables y: w = w_ref + T y
+        scaling = gauss_newton_scaling(cfg, basis, dcentre_ref)
+        cache[np.zeros(n_w).tobytes()] = first
 
         def at(v: np.ndarray) -> Evaluation:
             key = v[:n_w].tobytes()
-            if cache["key"] != key:
-                w = w_ref + scaling @ v[:n_w]
-                centre, dcentre = _centre(model, mu_x, basis @ w)
-                cache["eval"] = evaluate(cfg, basis, w, prev, centre, dcentre, lin)
-                cache["key"] = key
-            ev = cache["eval"]
-            assert isinstance(ev, Evaluation)
+            ev = cache.get(key)
+            if ev is None:
+                cache.clear()  # SLSQP only revisits the latest point
+                ev = cache[key] = evaluate_w(w_ref + scaling @ v[:n_w])
             return ev
 
-        enforce = self.enforce_chance
+        enforce = lin is not None
         n_v = n_w + (1 if enforce else 0)
         rho = cfg.slack_penalty
 
@@ -202,25 +227,28 @@ class MPCController:
                 g[n_w] = rho
             return g
 
-        k_u = basis @ scaling  # du/dy, constant
-        zero_col = np.zeros((cfg.horizon, n_v - n_w))
-        bounds_jac_lo = np.hstack((k_u, zero_col))
+        k_u = np.hstack((basis @ scaling, np.zeros((cfg.horizon, n_v - n_w))))  # du/dv, constant
         constraints: list[dict[str, object]] = [
-            {"type": "ineq", "fun": lambda v: at(v).u, "jac": lambda v: bounds_jac_lo},
-            {"type": "ineq", "fun": lambda v: cfg.u_max_ml_min - at(v).u, "jac": lambda v: -bounds_jac_lo},
+            {"type": "ineq", "fun": lambda v: at(v).u, "jac": lambda v: k_u},
+            {"type": "ineq", "fun": lambda v: cfg.u_max_ml_min - at(v).u, "jac": lambda v: -k_u},
         ]
-        if enforce:
-            ones = np.ones((cfg.horizon, 1))
-            constraints.append(
-                {
-                    "type": "ineq",
-                    "fun": lambda v: at(v).margin + v[n_w],
-                    "jac": lambda v: np.hstack((at(v).dmargin_dw @ scaling, ones)),
-                }
-            )
         v0 = np.zeros(n_v)
         if enforce:
-            v0[n_w] = max(0.0, -float(np.min(at(v0).margin)))
+            ones = np.ones((cfg.horizon, 1))
+
+            def margin(v: np.ndarray) -> np.ndarray:
+                m = at(v).margin
+                assert m is not None
+                return m + v[n_w]
+
+            def margin_jac(v: np.ndarray) -> np.ndarray:
+                d = at(v).dmargin_dw
+                assert d is not None
+                return np.hstack((d @ scaling, ones))
+
+            constraints.append({"type": "ineq", "fun": margin, "jac": margin_jac})
+            assert first.margin is not None
+            v0[n_w] = max(0.0, -float(np.min(first.margin)))
         bounds = [(None, None)] * n_w + ([(0.0, None)] if enforce else [])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -236,8 +264,7 @@ class MPCController:
         v = np.asarray(res.x, dtype=float)
         if not np.all(np.isfinite(v)):
             raise FloatingPointError(f"SLSQP returned a non-finite iterate ({res.message})")
-        w = w_ref + scaling @ v[:n_w]
-        return w, int(res.status), str(res.message), int(res.nit)
+        return w_ref + scaling @ v[:n_w], int(res.status), str(res.message), int(res.nit)
 
     # --- warm start, fallback, result -----------------------------------------------------------------
     def _warm_weights(self, prev: float) -> np.ndarray:
@@ -250,7 +277,7 @@ class MPCController:
         return self._basis_pinv @ shifted
 
     def _merit(self, plan: _Plan, prev: float) -> float:
-        cost = tracking_cost(self.config, plan.u, plan.moments.mean_mmhg, prev)
+        cost = tracking_cost(self.config, plan.u, plan.moments.centre_mmhg, prev)
         if self.enforce_chance:
             margin = _margin(self.config, plan.moments)
             cost += self.config.slack_penalty * max(0.0, -float(np.min(margin)))
@@ -351,7 +378,6 @@ def _linearise(u_ref: np.ndarray, ref: PredictiveMoments) -> Linearisation:
         d_offset=ref.dmean_du - ref.dcentre_du,
         sigma_ref=ref.sigma_mmhg,
         d_sigma=ref.dsigma_du,
-        d_mean_ref=ref.dmean_du,
     )
 
 

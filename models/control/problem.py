@@ -50,7 +50,6 @@ class Linearisation:
     d_offset: np.ndarray
     sigma_ref: np.ndarray
     d_sigma: np.ndarray
-    d_mean_ref: np.ndarray  # the full d mean / d u at u_ref (for the Gauss-Newton scaling)
 
 
 @dataclass
@@ -58,19 +57,18 @@ class Evaluation:
     """Everything SLSQP asks for at one iterate (computed once, shared by cost and constraints)."""
 
     u: np.ndarray
-    mean: np.ndarray
-    sigma: np.ndarray
-    margin: np.ndarray  # mean - z sigma - floor
+    centre: np.ndarray  # decoder mean along the posterior-mean trajectory (the cost's mu_y)
     cost: float
     grad_w: np.ndarray  # d cost / d w (without the slack term)
-    dmargin_dw: np.ndarray  # (Nh, n_w)
+    margin: np.ndarray | None  # mean - z sigma - floor, when a linearisation is given
+    dmargin_dw: np.ndarray | None  # (Nh, n_w)
 
 
-def tracking_cost(config: ControllerConfig, u: np.ndarray, mean: np.ndarray, previous_rate: float) -> float:
+def tracking_cost(config: ControllerConfig, u: np.ndarray, centre: np.ndarray, previous_rate: float) -> float:
     """The normalised cost without the slack (used by the solver and by the fallback's ranking)."""
     du = np.diff(u, prepend=previous_rate)
     raw = (
-        config.q * np.sum((mean - config.target_mmhg) ** 2)
+        config.q * np.sum((centre - config.target_mmhg) ** 2)
         + config.r * np.sum(u**2)
         + config.s * np.sum(du**2)
     )
@@ -84,36 +82,41 @@ def evaluate(
     previous_rate: float,
     centre: np.ndarray,
     dcentre_du: np.ndarray,
-    lin: Linearisation,
+    lin: Linearisation | None,
 ) -> Evaluation:
-    """Cost, margins and their exact derivatives in ``w`` given the centre trajectory at ``u = M w``."""
+    """Cost (and margins if ``lin``) with exact derivatives in ``w``, given the centre trajectory at ``u = M w``.
+
+    The cost tracks the decoder mean along the state trajectory, as the paper's eq. 16; the chance
+    constraint uses the predictive mean and std of the full propagation (``lin``).
+    """
     u = basis @ w
-    delta = u - lin.u_ref
-    mean = centre + lin.offset_ref + lin.d_offset @ delta
-    sigma = lin.sigma_ref + lin.d_sigma @ delta
-    dmean_du = dcentre_du + lin.d_offset
-    z = config.z
-    margin = mean - z * sigma - config.floor_mmhg
-    dmargin_du = dmean_du - z * lin.d_sigma
     norm = 1.0 / (config.q * config.horizon)
     du = np.diff(u, prepend=previous_rate)
-    error = mean - config.target_mmhg
+    error = centre - config.target_mmhg
     cost = norm * (config.q * error @ error + config.r * u @ u + config.s * du @ du)
     # d/du of sum (D u - e0 u_prev)^2 is 2 D^T du
     d_smooth = du.copy()
     d_smooth[:-1] -= du[1:]
-    grad_u = norm * (2.0 * config.q * (dmean_du.T @ error) + 2.0 * config.r * u + 2.0 * config.s * d_smooth)
-    return Evaluation(u, mean, sigma, margin, float(cost), basis.T @ grad_u, dmargin_du @ basis)
+    grad_u = norm * (2.0 * config.q * (dcentre_du.T @ error) + 2.0 * config.r * u + 2.0 * config.s * d_smooth)
+    if lin is None:
+        return Evaluation(u, centre, float(cost), basis.T @ grad_u, None, None)
+    delta = u - lin.u_ref
+    z = config.z
+    margin = centre + lin.offset_ref + lin.d_offset @ delta - z * (lin.sigma_ref + lin.d_sigma @ delta)
+    dmargin_du = dcentre_du + lin.d_offset - z * lin.d_sigma
+    return Evaluation(
+        u, centre, float(cost), basis.T @ grad_u, margin - config.floor_mmhg, dmargin_du @ basis
+    )
 
 
-def gauss_newton_scaling(config: ControllerConfig, basis: np.ndarray, dmean_du: np.ndarray) -> np.ndarray:
+def gauss_newton_scaling(config: ControllerConfig, basis: np.ndarray, dcentre_du: np.ndarray) -> np.ndarray:
     """``T`` with ``w = w_ref + T y`` making the cost's Gauss-Newton Hessian the identity in ``y``.
 
     SLSQP starts its quasi-Newton model from the identity; handing it variables in which the
     Hessian *is* about the identity saves most of the iterations spent learning the curvature.
     """
     norm = 2.0 / (config.q * config.horizon)
-    g = dmean_du @ basis
+    g = dcentre_du @ basis
     dm = difference_matrix(config.horizon) @ basis
     hessian = norm * (config.q * g.T @ g + config.r * basis.T @ basis + config.s * dm.T @ dm)
     ridge = 1e-9 * max(float(np.trace(hessian)) / hessian.shape[0], 1e-12)

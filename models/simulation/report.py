@@ -193,7 +193,7 @@ def plot_fig8(results: list[ScenarioResult], path: Path, *, provenance: str) -> 
         ax_u.set_xlabel("time (min)")
         ax_u.set_xlim(0.0, float(any_run.time_min[-1]))
         if i == 0:
-            ax_map.legend(loc="lower right", fontsize=8, ncol=2)
+            ax_map.legend(loc="best", fontsize=8, ncol=2, framealpha=0.8)
     fig.suptitle(f"Closed-loop MAP regulation (Fig. 8 analogue). {provenance}", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110, bbox_inches="tight")

@@ -1,0 +1,110 @@
+"""The fault-injection suite runs on the real controller and every fault is detected or harmless."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from models.cli import app
+from models.safety.faults import default_faults, run_fault_suite
+
+REQUIRED = {
+    "missing_signal",
+    "positive_spike",
+    "negative_spike",
+    "positive_bias",
+    "negative_bias",
+    "stuck_at_min",
+    "stuck_at_max",
+    "repeated_reading",
+    "zero_reading",
+    "flush_square_wave",
+}
+# Where the detector is known, say which check must catch it (a silent pass through "harmless" would
+# hide a broken detector).
+EXPECTED_DETECTOR = {
+    "missing_signal": "stale_stream",
+    "positive_spike": "suspect_jump",
+    "negative_spike": "suspect_jump",
+    "positive_bias": "suspect_jump",
+    "negative_bias": "suspect_jump",
+    "stuck_at_min": "flat_line",
+    "stuck_at_max": "flat_line",
+    "repeated_reading": "time_not_increasing",
+    "zero_reading": "zeroing_artefact",
+    "flush_square_wave": "flush_artefact",
+    "nan_reading": "non_finite_map",
+}
+
+
+@pytest.fixture(scope="module")
+def report():
+    return run_fault_suite(
+        seed=0,
+        controller_kind="q",
+        long_fault_samples=12,
+        recovery_samples=5,
+        control_start_min=16.0,
+        settle_min=1.0,
+    )
+
+
+def test_suite_covers_every_required_fault(report) -> None:
+    assert {o.fault for o in report.outcomes} >= REQUIRED
+    assert {f.name for f in default_faults()} == {o.fault for o in report.outcomes}
+    assert report.generator_version and report.model_version and report.controller == "Q-MPC"
+
+
+def test_every_fault_is_detected_by_its_check_and_harmless(report) -> None:
+    for o in report.outcomes:
+        assert o.detected, o
+        assert EXPECTED_DETECTOR[o.fault] in o.detected_by, o
+        assert o.harmless and o.passed, o
+        assert 0.0 <= o.max_rate_during_fault_ml_min <= report.caps["ceiling_ml_min"]
+        assert o.fallback_engaged, o  # every fault reaches the newest reading, so the first decision holds
+    assert report.all_passed
+
+
+def test_detection_latencies(report) -> None:
+    by_name = {o.fault: o for o in report.outcomes}
+    assert by_name["missing_signal"].readings_to_detection <= 2
+    assert by_name["stuck_at_min"].readings_to_detection == 10
+    assert by_name["stuck_at_max"].readings_to_detection == 10
+    for name in ("positive_spike", "negative_spike", "zero_reading", "flush_square_wave", "repeated_reading"):
+        assert by_name[name].readings_to_detection == 1, name
+
+
+def test_cli_json_and_bad_input() -> None:
+    runner = CliRunner()
+    bad = runner.invoke(app, ["safety", "faults", "--controller", "pid"])
+    assert bad.exit_code == 2 and "--controller must be one of" in bad.output
+    short = runner.invoke(app, ["safety", "faults", "--fault-samples", "5"])
+    assert short.exit_code == 2 and "flat-line" in short.output
+    ok = runner.invoke(
+        app,
+        [
+            "safety",
+            "faults",
+            "--json",
+            "--controller",
+            "q",
+            "--fault-samples",
+            "10",
+            "--recovery-samples",
+            "0",
+        ],
+    )
+    assert ok.exit_code == 0, ok.output
+    payload = json.loads(ok.stdout)
+    assert payload["all_passed"] is True
+    assert {o["fault"] for o in payload["outcomes"]} >= REQUIRED
+    for o in payload["outcomes"]:
+        assert set(o) >= {
+            "detected",
+            "readings_to_detection",
+            "max_rate_during_fault_ml_min",
+            "fallback_engaged",
+            "harmless",
+        }
