@@ -74,7 +74,14 @@ def _future(record: SubjectRecord, ks: np.ndarray, steps: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def uvae_ahead(model: UVAESSM, record: SubjectRecord, *, steps: int = AHEAD_STEPS, n_samples: int = N_SAMPLES, seed: int = 0) -> Prediction:
+def uvae_ahead(
+    model: UVAESSM,
+    record: SubjectRecord,
+    *,
+    steps: int = AHEAD_STEPS,
+    n_samples: int = N_SAMPLES,
+    seed: int = 0,
+) -> Prediction:
     """Protocol A for the UVAE-SSM: the ``steps``-ahead prediction of every reading it can reach."""
     n = record.map_mmhg.size
     targets = np.arange(model.window + steps, n)
@@ -99,19 +106,30 @@ def uvae_ahead(model: UVAESSM, record: SubjectRecord, *, steps: int = AHEAD_STEP
 
 
 @torch.no_grad()
-def uvae_free(model: UVAESSM, record: SubjectRecord, *, n_samples: int = N_SAMPLES, seed: int = 0) -> Prediction:
+def uvae_free(
+    model: UVAESSM, record: SubjectRecord, *, n_samples: int = N_SAMPLES, seed: int = 0
+) -> Prediction:
     """Protocol B for the UVAE-SSM: free rollout from the first window to the end of the record."""
     n = record.map_mmhg.size
     k0 = model.window
     steps = n - 1 - k0
     map_win, inf_win = _windows(record, np.array([k0]), model.window)
     future = torch.tensor(record.infusion_ml_min[k0 : k0 + steps], dtype=torch.float32)
-    mean, std = model.predict(map_win[0].numpy(), inf_win[0].numpy(), future.numpy(), n_samples=n_samples, seed=seed)
+    mean, std = model.predict(
+        map_win[0].numpy(), inf_win[0].numpy(), future.numpy(), n_samples=n_samples, seed=seed
+    )
     return Prediction(np.arange(k0 + 1, n), mean[0], std[0])
 
 
 @torch.no_grad()
-def vpg_ahead(bnssm: BNSSM, record: SubjectRecord, *, steps: int = AHEAD_STEPS, n_patients: int = N_SAMPLES, seed: int = 0) -> Prediction:
+def vpg_ahead(
+    bnssm: BNSSM,
+    record: SubjectRecord,
+    *,
+    steps: int = AHEAD_STEPS,
+    n_patients: int = N_SAMPLES,
+    seed: int = 0,
+) -> Prediction:
     """Protocol A for the VPG: 50 virtual patients (weight draws) from every re-encoded window."""
     n = record.map_mmhg.size
     targets = np.arange(bnssm.window + steps, n)
@@ -131,7 +149,9 @@ def vpg_ahead(bnssm: BNSSM, record: SubjectRecord, *, steps: int = AHEAD_STEPS, 
 
 
 @torch.no_grad()
-def vpg_free(bnssm: BNSSM, record: SubjectRecord, *, n_patients: int = N_SAMPLES, seed: int = 0) -> tuple[Prediction, np.ndarray]:
+def vpg_free(
+    bnssm: BNSSM, record: SubjectRecord, *, n_patients: int = N_SAMPLES, seed: int = 0
+) -> tuple[Prediction, np.ndarray]:
     """Protocol B for the VPG; also returns every patient's trajectory ``[patients, steps]``."""
     n = record.map_mmhg.size
     k0 = bnssm.window
@@ -141,17 +161,25 @@ def vpg_free(bnssm: BNSSM, record: SubjectRecord, *, n_patients: int = N_SAMPLES
     x0 = bnssm.encode(map_win, inf_win).expand(n_patients, -1, -1)
     ys = bnssm.rollout(x0, future.expand(n_patients, -1).unsqueeze(1), weights)[:, 0, :]
     index = np.arange(k0 + 1, n)
-    return Prediction(index, ys.mean(0).double().numpy(), ys.std(0, unbiased=False).double().numpy()), ys.double().numpy()
+    return Prediction(
+        index, ys.mean(0).double().numpy(), ys.std(0, unbiased=False).double().numpy()
+    ), ys.double().numpy()
 
 
 def score(record: SubjectRecord, prediction: Prediction, *, with_coverage: bool = True) -> dict[str, float]:
     """RMSE / MAE / MDAPE (percent of measured MAP) and +-2 sigma coverage over non-artefact readings."""
     measured = np.asarray(record.map_mmhg, dtype=np.float64)[prediction.index]
     mask = record.artefact_mask
-    keep = np.ones(measured.size, dtype=bool) if mask is None else ~np.asarray(mask, dtype=bool)[prediction.index]
+    keep = (
+        np.ones(measured.size, dtype=bool)
+        if mask is None
+        else ~np.asarray(mask, dtype=bool)[prediction.index]
+    )
     scores = prediction_scores(prediction.mean[keep], measured[keep])
     if with_coverage:
-        scores["coverage_2sigma"] = band_coverage_pct(measured[keep], prediction.mean[keep], prediction.sigma[keep], k=2.0)
+        scores["coverage_2sigma"] = band_coverage_pct(
+            measured[keep], prediction.mean[keep], prediction.sigma[keep], k=2.0
+        )
     return {k: round(float(v), 3) for k, v in scores.items()}
 
 
@@ -167,7 +195,12 @@ def evaluate(
 ) -> dict[str, Any]:
     """The ``evaluate --json`` payload (and the figures when ``figures_dir`` is given)."""
     cohorts = {"animal": sheep, "human": human}
-    out: dict[str, Any] = {"uvae_ssm": {}, "vpg": {}, "lumped": {}, "free_rollout": {"uvae_ssm": {}, "vpg": {}}}
+    out: dict[str, Any] = {
+        "uvae_ssm": {},
+        "vpg": {},
+        "lumped": {},
+        "free_rollout": {"uvae_ssm": {}, "vpg": {}},
+    }
     curves: dict[str, dict[str, dict[str, Any]]] = {}
     for group, cohort in cohorts.items():
         names = report_names(cohort)
@@ -196,8 +229,18 @@ def evaluate(
     out["lumped"] = _lumped(sheep, human, curves) if include_lumped else {}
     out["protocol"] = PROTOCOL
     out["cohort"] = {
-        "animal": {"name": sheep.name, "generator_version": sheep.version, "seed": sheep.seed, "subjects": report_names(sheep)},
-        "human": {"name": human.name, "generator_version": human.version, "seed": human.seed, "subjects": report_names(human)},
+        "animal": {
+            "name": sheep.name,
+            "generator_version": sheep.version,
+            "seed": sheep.seed,
+            "subjects": report_names(sheep),
+        },
+        "human": {
+            "name": human.name,
+            "generator_version": human.version,
+            "seed": human.seed,
+            "subjects": report_names(human),
+        },
     }
     out["ratios"] = _ratios(out)
     if figures_dir is not None:
@@ -220,7 +263,9 @@ def _lumped(sheep: Cohort, human: Cohort, curves: dict[str, dict[str, dict[str, 
             record = cohort.subject(subject_id)
             scores, fit = lumped.evaluate_record(record)
             result[group][name] = {k: round(float(v), 3) for k, v in scores.items()}
-            predicted = lumped.simulate_lumped(fit.params, record.infusion_ml_min, record.hemorrhage_ml_min, record.weight_kg)
+            predicted = lumped.simulate_lumped(
+                fit.params, record.infusion_ml_min, record.hemorrhage_ml_min, record.weight_kg
+            )
             curves[group][name]["lumped"] = np.asarray(predicted, dtype=np.float64)
     return result
 

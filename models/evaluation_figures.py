@@ -15,8 +15,8 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 DT_MIN = 0.1
 
@@ -31,7 +31,15 @@ def _panel(ax: Any, entry: dict[str, Any], key: str, label: str, lumped: bool, e
         for trajectory in entry["vpg_free_all"]:
             ax.plot(tp, trajectory, color="tab:green", lw=0.3, alpha=0.15)
     colour = "tab:green" if key.startswith("vpg") else "tab:blue"
-    ax.fill_between(tp, pred.mean - 2 * pred.sigma, pred.mean + 2 * pred.sigma, color=colour, alpha=0.25, lw=0, label="+-2 sigma")
+    ax.fill_between(
+        tp,
+        pred.mean - 2 * pred.sigma,
+        pred.mean + 2 * pred.sigma,
+        color=colour,
+        alpha=0.25,
+        lw=0,
+        label="+-2 sigma",
+    )
     ax.plot(tp, pred.mean, color=colour, lw=1.0, ls="--" if ensemble else "-", label=label)
     if lumped and "lumped" in entry:
         ax.plot(t, entry["lumped"], color="tab:red", lw=0.9, label="lumped model")
@@ -39,7 +47,15 @@ def _panel(ax: Any, entry: dict[str, Any], key: str, label: str, lumped: bool, e
     ax.grid(alpha=0.3)
 
 
-def _figure(curves: dict[str, dict[str, Any]], key: str, label: str, title: str, path: Path, lumped: bool, ensemble: bool) -> Path:
+def _figure(
+    curves: dict[str, dict[str, Any]],
+    key: str,
+    label: str,
+    title: str,
+    path: Path,
+    lumped: bool,
+    ensemble: bool,
+) -> Path:
     names = list(curves)
     cols = 2 if len(names) <= 2 else 3
     rows = int(np.ceil(len(names) / cols))
@@ -60,7 +76,9 @@ def _figure(curves: dict[str, dict[str, Any]], key: str, label: str, title: str,
     return path
 
 
-def write_figures(curves: dict[str, dict[str, dict[str, Any]]], directory: Path, cohort: dict[str, Any]) -> list[Path]:
+def write_figures(
+    curves: dict[str, dict[str, dict[str, Any]]], directory: Path, cohort: dict[str, Any]
+) -> list[Path]:
     directory.mkdir(parents=True, exist_ok=True)
     written = []
     specs = [
@@ -74,7 +92,20 @@ def write_figures(curves: dict[str, dict[str, dict[str, Any]]], directory: Path,
             continue
         c = cohort[group]
         source = f"synthetic cohort {c['name']} ({c['generator_version']}, seed {c['seed']})"
-        for protocol, what in (("ahead", "20-step-ahead (2 min) from re-encoded measured windows"), ("free", "free rollout from the first window")):
+        for protocol, what in (
+            ("ahead", "20-step-ahead (2 min) from re-encoded measured windows"),
+            ("free", "free rollout from the first window"),
+        ):
             title = f"{label}: {what}\n{source}"
-            written.append(_figure(curves[group], f"{model}_{protocol}", label, title, directory / f"{stem}_{protocol}.png", lumped, ensemble))
+            written.append(
+                _figure(
+                    curves[group],
+                    f"{model}_{protocol}",
+                    label,
+                    title,
+                    directory / f"{stem}_{protocol}.png",
+                    lumped,
+                    ensemble,
+                )
+            )
     return written

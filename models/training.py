@@ -24,7 +24,7 @@ import copy
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -162,7 +162,7 @@ class TrainConfig:
     batch_size: int = 256
     rollout_batch_size: int = 128
     lr: float = 1e-3
-    rollout_lr: float = 1e-3
+    rollout_lr: float = 3e-4
     weight_decay: float = 1e-5
     grad_clip: float = 1.0
     scheduler_patience: int = 4
@@ -174,7 +174,7 @@ class TrainConfig:
     w_kl: float = 1.0
     kl_anneal_epochs: int = 120
     # stages 2-3 keep the stage-1 (V)AE loss with this weight so the pair stays an autoencoder
-    dynamics_ae_weight: float = 0.1
+    dynamics_ae_weight: float = 0.03
     # which parameters stages 2 and 3 train: "all" (joint with the (V)AE term) or "transition" only
     stage2_trains: str = "all"
     stage3_trains: str = "all"
@@ -184,10 +184,10 @@ class TrainConfig:
     w_t: float = 1.0
     w_o: float = 0.3
     # stage 3
-    rollout_epochs: int = 30
+    rollout_epochs: int = 40
     rollout_steps: int = 50
     rollout_starts_per_epoch: int = 2048
-    windows_per_epoch: int | None = 8192  # sampled each epoch (None: all windows)
+    windows_per_epoch: int | None = 4096  # sampled each epoch (None: all windows)
     # BNSSM
     bnn_mc_samples: int = 4
     lambda_kl: float = 1e-7
@@ -198,6 +198,25 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+# The BNSSM's stage 3 trains the Bayesian transition only (its deterministic AE is fixed after
+# stage 2): on the validation animals this gave a lower VPG error than joint training.
+BNSSM_OVERRIDES: dict[str, Any] = {
+    "stage3_trains": "transition",
+    "rollout_lr": 5e-4,
+    "dynamics_ae_weight": 0.1,
+}
+
+
+def default_config(model: str, seed: int = 0, *, quick: bool = False) -> TrainConfig:
+    """The shipped hyperparameters of ``model`` ("uvae_ssm" or "bnssm")."""
+    if model not in ("uvae_ssm", "bnssm"):
+        raise ValueError(f"unknown model {model!r}")
+    cfg = TrainConfig(seed=seed)
+    if model == "bnssm":
+        cfg = replace(cfg, **BNSSM_OVERRIDES)
+    return replace(cfg, **QUICK_OVERRIDES) if quick else cfg
 
 
 QUICK_OVERRIDES: dict[str, Any] = {
@@ -370,7 +389,9 @@ def bnssm_rollout_loss(
         target = model.encode(data.map_win[flat], data.inf_win[flat]).reshape(xs.shape[1:])
     w = data.valid[ahead].float().expand(n_draws, -1, -1)
     l_x = ((xs - target) ** 2).sum(-1).mean()
-    l_y = masked_mse(_norm(model, model.decode(xs)), _norm(model, data.y_now[ahead]).expand(n_draws, -1, -1), w)
+    l_y = masked_mse(
+        _norm(model, model.decode(xs)), _norm(model, data.y_now[ahead]).expand(n_draws, -1, -1), w
+    )
     return cfg.w_t * l_x + cfg.w_o * l_y + cfg.lambda_kl * model.kl()
 
 
@@ -611,7 +632,9 @@ def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig) -> list[StageSpec]:
     def consistency(
         data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None
     ) -> torch.Tensor:
-        return cfg.dynamics_ae_weight * bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(model, data, idx, cfg, 1, gen)
+        return cfg.dynamics_ae_weight * bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(
+            model, data, idx, cfg, 1, gen
+        )
 
     def rollout(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
         return cfg.dynamics_ae_weight * bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(
@@ -690,7 +713,7 @@ def train_uvae_ssm(
     should_stop: StopFn | None = None,
 ) -> tuple[UVAESSM, TrainReport]:
     """Train a UVAE-SSM from scratch (normalisation from ``train_series`` only)."""
-    cfg = cfg or TrainConfig()
+    cfg = cfg or default_config("uvae_ssm")
     torch.manual_seed(cfg.seed)  # initial weights; training itself uses explicit generators
     model = UVAESSM(
         window=cfg.window, latent_dim=cfg.latent_dim, hidden=cfg.hidden, n_hidden_layers=cfg.n_hidden_layers
@@ -707,7 +730,7 @@ def train_bnssm(
     should_stop: StopFn | None = None,
 ) -> tuple[BNSSM, TrainReport]:
     """Train a BNSSM from scratch (normalisation from ``train_series`` only)."""
-    cfg = cfg or TrainConfig()
+    cfg = cfg or default_config("bnssm")
     torch.manual_seed(cfg.seed + 1)
     model = BNSSM(
         window=cfg.window,

@@ -102,7 +102,10 @@ def test_state_is_settable_and_map_gradient_matches_finite_differences(model: BN
     state = patient.state
     grad = patient.map_gradient(state)
     eps = 1e-6
-    numeric = [(patient.map_of(state + eps * e) - patient.map_of(state - eps * e)) / (2 * eps) for e in np.eye(state.size)]
+    numeric = [
+        (patient.map_of(state + eps * e) - patient.map_of(state - eps * e)) / (2 * eps)
+        for e in np.eye(state.size)
+    ]
     np.testing.assert_allclose(grad, numeric, rtol=1e-5, atol=1e-8)
     shifted = state - 0.5 * grad / np.dot(grad, grad)  # first-order: lowers MAP by ~0.5 mmHg
     patient.state = shifted

@@ -27,7 +27,9 @@ def _small_models() -> tuple[UVAESSM, BNSSM]:
 
 def test_round_trip_restores_weights_buffers_and_card(tmp_path: Path) -> None:
     uvae, bnssm = _small_models()
-    card = save_model(uvae, tmp_path, cohort={"generator_version": "test", "seed": 1}, hyperparameters={"lr": 1e-3})
+    card = save_model(
+        uvae, tmp_path, cohort={"generator_version": "test", "seed": 1}, hyperparameters={"lr": 1e-3}
+    )
     save_model(bnssm, tmp_path)
     loaded, loaded_card = load_uvae_ssm(tmp_path)
     loaded_b, _ = load_bnssm(tmp_path / "bnssm.pt")
@@ -49,7 +51,15 @@ def test_a_changed_weight_file_fails_the_hash_check(tmp_path: Path) -> None:
     uvae, _ = _small_models()
     save_model(uvae, tmp_path)
     other = UVAESSM(window=5, latent_dim=3, hidden=8)  # same architecture, different weights
-    torch.save({"format": "rdss-checkpoint-1", "kind": "uvae_ssm", "config": other.config, "state_dict": other.state_dict()}, tmp_path / "uvae_ssm.pt")
+    torch.save(
+        {
+            "format": "rdss-checkpoint-1",
+            "kind": "uvae_ssm",
+            "config": other.config,
+            "state_dict": other.state_dict(),
+        },
+        tmp_path / "uvae_ssm.pt",
+    )
     with pytest.raises(CheckpointError, match="sha256 mismatch"):
         load_uvae_ssm(tmp_path)
 
@@ -81,7 +91,9 @@ def test_shipped_checkpoints_load_and_are_small() -> None:
     uvae, card = load_uvae_ssm()
     bnssm, bcard = load_bnssm()
     assert card.cohort.get("generator_version") and "seed" in card.cohort
-    assert len(card.split.get("train", [])) == 14 and not set(card.split["train"]) & set(card.split["held_out"])
+    assert len(card.split.get("train", [])) == 14 and not set(card.split["train"]) & set(
+        card.split["held_out"]
+    )
     assert float(uvae.y_std) > 0 and float(bnssm.y_std) > 0
     folder = Path(__file__).resolve().parents[1] / "models" / "checkpoints"
     for name in ("uvae_ssm.pt", "bnssm.pt"):

@@ -68,6 +68,44 @@ def test_rates_are_finite_and_within_bounds_for_random_windows(
             assert result.constraint_enforced is (kind != "q")
 
 
+@pytest.fixture(scope="module")
+def cohort_records():  # type: ignore[no-untyped-def]
+    from models.cohort import make_sheep_cohort
+
+    return make_sheep_cohort().subjects
+
+
+@pytest.fixture(scope="module")
+def shipped_model():  # type: ignore[no-untyped-def]
+    from models.checkpoints import load_uvae_ssm
+
+    return load_uvae_ssm()[0]
+
+
+@settings(
+    max_examples=8,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
+@given(
+    kind=st.sampled_from(KINDS),
+    subject=st.integers(0, 15),
+    step=st.integers(20, 1800),
+    steps=st.integers(1, 4),
+)
+def test_rates_are_finite_and_within_bounds_on_cohort_windows(
+    cohort_records, shipped_model, kind: str, subject: int, step: int, steps: int
+) -> None:  # type: ignore[no-untyped-def]
+    """Realistic windows (hemorrhage, artefacts, clinician infusions) through the shipped checkpoint."""
+    record = cohort_records[subject]
+    controller = make_controller(kind, shipped_model)
+    for k in range(step, min(step + steps, record.map_mmhg.shape[0])):
+        y, u = record.map_mmhg[k - 19 : k + 1], record.infusion_ml_min[k - 20 : k]
+        result = controller.solve(y, u, float(record.infusion_ml_min[k - 1]))
+        _check_result(result)
+        assert result.solver_status in ("optimal", "constraint_unmet", "iteration_limit", "solver_error")
+
+
 def test_the_controllers_infuse_when_map_is_low_and_stop_when_high(plant_model) -> None:  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(0)
     for kind in KINDS:

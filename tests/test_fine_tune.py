@@ -65,7 +65,9 @@ def test_cancellation_and_too_little_data(model: UVAESSM, data) -> None:
 def test_fine_tuning_in_a_thread_beside_inference_is_deterministic(model: UVAESSM, data) -> None:
     reference = fine_tune_transition(model, *data, epochs=2, seed=3)
     results = []
-    worker = threading.Thread(target=lambda: results.append(fine_tune_transition(model, *data, epochs=2, seed=3)))
+    worker = threading.Thread(
+        target=lambda: results.append(fine_tune_transition(model, *data, epochs=2, seed=3))
+    )
     worker.start()
     for _ in range(20):
         model.predict(np.full(20, 60.0), np.zeros(20), np.full(20, 40.0), n_samples=5)

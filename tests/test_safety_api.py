@@ -321,3 +321,24 @@ def test_silenced_alarm_type_is_stored_but_not_pushed(
     assert [f["type"] for f in frames] == ["recommendation"] * 3  # no alarm frame while silenced
     artefacts = of_type(alarms(client, s["id"], admin), "artefact")
     assert len(artefacts) == 2 and artefacts[0]["after_seq"] != artefacts[1]["after_seq"]  # stored anyway
+
+
+def test_volume_cap_survives_a_restart(settings, clock: ManualClock, monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.main import create_app
+    from tests.conftest import bearer
+
+    monkeypatch.setattr(PatientRuntime, "solve", lambda self, m, i, p: result_like(50.0, 70.0))
+    n = 100  # 99 intervals at 5 ml/min = 49.5 ml > the 40-ml cap (1 ml/kg x 40 kg per 60 min)
+    with TestClient(create_app(settings, clock=clock)) as first:
+        admin = bearer(settings.admin_token_file.read_text().strip())
+        s = new_session(first, admin, safety={"volume_cap_ml_kg": 1.0, "max_step_increase_ml_min": 100.0})
+        for seq in range(n):
+            clock.set(T0 + timedelta(seconds=DT_S * seq))
+            r = post(first, s["id"], admin, [reading(seq, 70.0 + 0.5 * (seq % 3), 5.0)])
+            assert r.status_code == 200, r.text
+        before = r.json()["recommendation"]
+    assert before["rate_ml_min"] == 0.0 and before["caps_bound"][-1]["code"] == "cap_volume_window"
+    with TestClient(create_app(settings, clock=clock)) as second:
+        after = send(second, clock, s["id"], admin, n, 70.0, rate=0.0)["recommendation"]
+    assert after["controller_rate_ml_min"] == 50.0
+    assert after["rate_ml_min"] == 0.0 and after["caps_bound"][-1]["code"] == "cap_volume_window"

@@ -108,3 +108,31 @@ def test_cli_json_and_bad_input() -> None:
             "fallback_engaged",
             "harmless",
         }
+
+
+def test_with_a_model_that_responds_the_caps_contain_a_biased_sensor() -> None:
+    """The hand-set monotone model infuses for real, so the faults move the rate (the shipped checkpoint
+    may recommend 0 throughout); the negative bias is accepted as a level shift after 5 readings and the
+    controller then asks for more fluid, which the caps keep within bounds."""
+    from tests.control_helpers import monotone_model
+
+    report = run_fault_suite(
+        seed=0,
+        controller_kind="q",
+        long_fault_samples=15,
+        recovery_samples=5,
+        control_start_min=16.0,
+        settle_min=1.0,
+        model=monotone_model(),
+        model_version="monotone (tests/control_helpers.py)",
+    )
+    by_name = {o.fault: o for o in report.outcomes}
+    assert report.all_passed and all(o.detected for o in report.outcomes)
+    assert by_name["missing_signal"].reference_max_rate_ml_min > 0.0  # the controller really infuses
+    bias = by_name["negative_bias"]
+    assert bias.detected_by == ["suspect_jump"] and bias.harmless
+    assert bias.max_rate_during_fault_ml_min > bias.reference_max_rate_ml_min
+    assert bias.max_rate_during_fault_ml_min <= report.caps["ceiling_ml_min"]
+    for name in ("positive_spike", "flush_square_wave", "zero_reading", "nan_reading", "missing_signal"):
+        held = by_name[name]  # held at the last enacted rate: never above the no-fault run's peak
+        assert held.max_rate_during_fault_ml_min <= held.reference_max_rate_ml_min + 1e-9, held

@@ -188,3 +188,28 @@ def test_bad_delivered_rate_is_sanitised() -> None:
     monitor.observe(Reading(20, 20 * DT, 70.0, -5.0), now_s=20 * DT)
     window = monitor.encoder_window()
     assert np.all(np.isfinite(window.infusion_window)) and window.infusion_window.min() >= 0.0
+
+
+def test_a_large_jump_must_persist_longer_before_it_is_believed() -> None:
+    monitor = SignalQualityMonitor(CFG)
+    feed(monitor, [80.0, 80.5, 79.5, 80.2, 79.8] * 4)
+    plateau = feed(monitor, [185.0, 184.0, 186.0, 185.5, 184.5, 185.2], start_seq=20)  # a 6-sample artefact
+    assert all(not v.usable for v in plateau)
+    back = feed(monitor, [80.3], start_seq=26)[0]
+    assert codes(back.flags) == {ReasonCode.SPIKE} and back.usable
+    monitor2 = SignalQualityMonitor(CFG)
+    feed(monitor2, [80.0, 80.5, 79.5, 80.2, 79.8] * 4)
+    real = feed(monitor2, [120.0 + 0.1 * i for i in range(10)], start_seq=20)
+    assert [v.usable for v in real] == [False] * 9 + [True]
+    assert codes(real[-1].flags) == {ReasonCode.LEVEL_SHIFT}
+
+
+def test_screening_against_the_generator_artefacts() -> None:
+    from models.cohort import DEFAULT_SEED
+    from models.safety.screening import screen_cohorts
+
+    result = screen_cohorts(DEFAULT_SEED, species=("sheep",))  # the human cohort: `models safety screen`
+    for row in result["cohorts"]:
+        assert row["artefact_samples"] > 0
+        assert row["sensitivity_pct"] >= 95.0, row
+        assert row["false_hold_pct"] <= 0.1, row

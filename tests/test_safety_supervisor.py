@@ -18,6 +18,7 @@ from models.safety import (
     SessionSafety,
     SolverTimeout,
     fine_tune_rejected_alarm,
+    readings_to_restore,
 )
 from tests.safety_helpers import DT_S, T0, FakeControlResult, config, warm_session
 
@@ -200,3 +201,22 @@ def test_restore_keeps_the_volume_and_the_last_rate() -> None:
         safety.state.volume_in_period_ml(t, 60.0)
     )
     assert restored.encoder_window().ready
+
+
+def test_restore_needs_the_whole_volume_period() -> None:
+    assert readings_to_restore(sample_interval_s=6.0, volume_period_min=60.0) == 601
+    assert (
+        readings_to_restore(sample_interval_s=6.0, volume_period_min=1.0) == 50
+    )  # window + flat-line history
+    assert readings_to_restore(sample_interval_s=math.nan, volume_period_min=60.0) == 50
+    # A restart from fewer readings forgets volume: the cap then allows more than it should.
+    cfg = config(volume_cap_ml_per_kg=1.0)  # 40 ml per 60 min
+    readings = [Reading(i, T0 + i * DT_S, 72.0 + 0.3 * (i % 3), 5.0) for i in range(100)]  # 49.5 ml given
+    t = T0 + 99 * DT_S
+    full = SessionSafety.restore(
+        config(volume_cap_ml_per_kg=1.0),
+        readings[-readings_to_restore(sample_interval_s=DT_S, volume_period_min=60.0) :],
+    )
+    short = SessionSafety.restore(cfg, readings[-60:])
+    assert full.state.volume_in_period_ml(t, 60.0) == pytest.approx(49.5)
+    assert short.state.volume_in_period_ml(t, 60.0) == pytest.approx(29.5)

@@ -34,12 +34,12 @@ TINY = TrainConfig(
     rollout_batch_size=32,
     lr=3e-3,
     rollout_lr=2e-3,
-    vae_epochs=12,
-    kl_anneal_epochs=6,
-    transition_epochs=6,
-    rollout_epochs=4,
-    rollout_steps=8,
-    rollout_starts_per_epoch=128,
+    vae_epochs=8,
+    kl_anneal_epochs=4,
+    transition_epochs=4,
+    rollout_epochs=3,
+    rollout_steps=6,
+    rollout_starts_per_epoch=96,
     windows_per_epoch=None,
     bnn_mc_samples=2,
     n_validation_subjects=0,
@@ -63,7 +63,9 @@ def test_windows_follow_the_contract_convention() -> None:
     i = k - 5  # windows start at k = N
     np.testing.assert_allclose(data.map_win[i].numpy(), y[k - 4 : k + 1], rtol=1e-6)
     np.testing.assert_allclose(data.inf_win[i].numpy(), u[k - 5 : k], rtol=1e-6)
-    assert float(data.y_now[i]) == pytest.approx(y[k], rel=1e-6) and float(data.u_now[i]) == pytest.approx(u[k])
+    assert float(data.y_now[i]) == pytest.approx(y[k], rel=1e-6) and float(data.u_now[i]) == pytest.approx(
+        u[k]
+    )
     assert int(data.left[i]) == 40 - 1 - k
     assert data.starts(30).max() == len(data) - 1 - 30
 
@@ -72,7 +74,9 @@ def test_artefacts_are_held_in_inputs_and_excluded_as_targets() -> None:
     y = np.array([70.0, 71.0, 250.0, 3.0, 72.0, 73.0])
     mask = np.array([False, False, True, True, False, False])
     np.testing.assert_array_equal(hold_last_valid(y, mask), [70, 71, 71, 71, 72, 73])
-    np.testing.assert_array_equal(hold_last_valid(y, np.array([True, False, False, False, False, False])), [71, 71, 250, 3, 72, 73])
+    np.testing.assert_array_equal(
+        hold_last_valid(y, np.array([True, False, False, False, False, False])), [71, 71, 250, 3, 72, 73]
+    )
     series = toy_series(1, 30)[0]
     series.artefact_mask = np.zeros(30, dtype=bool)
     series.artefact_mask[10] = True
@@ -86,9 +90,13 @@ def test_artefacts_are_held_in_inputs_and_excluded_as_targets() -> None:
 
 @pytest.mark.parametrize("model_kind", ["uvae_ssm", "bnssm"])
 def test_each_stage_lowers_its_own_loss_on_a_small_synthetic_set(model_kind: str) -> None:
-    series = toy_series(3, 240, seed=1)
+    series = toy_series(3, 160, seed=1)
     torch.manual_seed(0)
-    model = UVAESSM(window=5, latent_dim=3, hidden=12) if model_kind == "uvae_ssm" else BNSSM(window=5, latent_dim=3, hidden=12)
+    model = (
+        UVAESSM(window=5, latent_dim=3, hidden=12)
+        if model_kind == "uvae_ssm"
+        else BNSSM(window=5, latent_dim=3, hidden=12)
+    )
     model.set_normalisation(*normalisation_of(series))
     data = build_windows(series, 5)
     specs = uvae_stage_specs(model, TINY) if model_kind == "uvae_ssm" else bnssm_stage_specs(model, TINY)

@@ -51,7 +51,9 @@ def test_structure_matches_the_contract_used_by_numpy_code(model: UVAESSM) -> No
     map_w, inf_w, u = 70 + 5 * rng.standard_normal(5), 100 * rng.random(5), 42.0
     h = np.concatenate(((map_w - 75.0) / 12.0, inf_w / U_SCALE))
     enc = mlp_forward_numpy(export_layers(model.encoder), h)
-    mu_x, std_x = model.encode(torch.tensor(map_w[None], dtype=torch.float32), torch.tensor(inf_w[None], dtype=torch.float32))
+    mu_x, std_x = model.encode(
+        torch.tensor(map_w[None], dtype=torch.float32), torch.tensor(inf_w[None], dtype=torch.float32)
+    )
     np.testing.assert_allclose(enc[:3], mu_x[0].detach().numpy(), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.exp(enc[3:]), std_x[0].detach().numpy(), rtol=1e-4)
     x = enc[:3]
@@ -77,7 +79,10 @@ def test_predict_is_seeded_and_combines_both_uncertainties(model: UVAESSM) -> No
     mean2, std2 = model.predict(*args, n_samples=20, seed=4)
     np.testing.assert_array_equal(mean1, mean2)
     assert mean1.shape == std1.shape == (1, 6)
-    _, sigma_y = model.rollout(model.encode(torch.tensor(args[0][None]).float(), torch.tensor(args[1][None]).float())[0], torch.tensor(args[2][None]).float())
+    _, sigma_y = model.rollout(
+        model.encode(torch.tensor(args[0][None]).float(), torch.tensor(args[1][None]).float())[0],
+        torch.tensor(args[2][None]).float(),
+    )
     assert np.all(std1 >= 0.9 * sigma_y.detach().numpy().min())
     with pytest.raises(ValueError, match="map_window"):
         model.predict(np.zeros(4), np.zeros(5), np.zeros(3))

@@ -239,6 +239,8 @@ def open_runtime_checked(ctx: ServiceContext, principal: Principal, session_id: 
 
 def restore_all(ctx: ServiceContext) -> int:
     """Start-up: every open session comes back with its current model version and recent window."""
+    from models.safety import readings_to_restore
+
     with ctx.db.read() as db:
         rows = repo.open_sessions(db)
         loaded = []
@@ -246,7 +248,11 @@ def restore_all(ctx: ServiceContext) -> int:
             mv = repo.get_model_version(db, row.model_version_id)
             if mv is None:
                 raise RuntimeError(f"session {row.id} points at a missing model version {row.model_version_id}")
-            recent = repo.recent_readings(db, row.id, RESTORE_READINGS)
+            # The whole volume-cap period too, so a restart does not forget the volume already given.
+            count = max(RESTORE_READINGS, readings_to_restore(
+                sample_interval_s=row.sample_interval_s,
+                volume_period_min=float(dict(row.safety).get("volume_period_min", 60.0))))
+            recent = repo.recent_readings(db, row.id, count)
             infusion = repo.last_infusion(db, row.id)
             last_enacted = None
             if infusion is not None and (not recent or infusion.started_at >= recent[-1].time):

@@ -257,9 +257,9 @@ def _run(
     live_s = ended - timing.get("live_start", started)
     latency = summarize_latencies(recorder.latencies_ms)
     setup_s = timing.get("live_start", ended) - started
-    late = sum(r.late_readings for r in runs)
+    missed = sum(r.missed_readings for r in runs)
     resources = monitor.report()
-    met = latency.n > 0 and latency.p99_ms <= TARGET_P99_MS and recorder.n_errors == 0 and late == 0
+    met = latency.n > 0 and latency.p99_ms <= TARGET_P99_MS and recorder.n_errors == 0 and missed == 0
     return {
         "started_utc": datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z"),
         "url": url,
@@ -280,7 +280,7 @@ def _run(
         "latency_ms": latency.as_dict(),
         "errors": recorder.n_errors,
         "errors_by_kind": dict(sorted(recorder.errors.items())),
-        "late_readings": late,
+        "missed_readings": missed,
         "stream_reconnects": sum(r.stream_reconnects for r in runs),
         "resources": resources,
         "target": {"p99_ms": TARGET_P99_MS, "errors": 0, "met": met},
@@ -314,7 +314,7 @@ def _print_table(result: dict[str, Any]) -> None:
             f"{lat['p50_ms']} / {lat['p95_ms']} / {lat['p99_ms']} / {lat['max_ms']} ms",
         ),
         ("errors", f"{result['errors']} {result['errors_by_kind'] or ''}"),
-        ("late readings", str(result["late_readings"])),
+        ("missed readings (answer > 1 interval late)", str(result["missed_readings"])),
         (
             "server CPU mean / max",
             f"{server.get('cpu_pct_mean', '-')} / {server.get('cpu_pct_max', '-')} % of a core",

@@ -102,7 +102,7 @@ class PatientRun:
     steps: list[StepRecord] = field(default_factory=list)
     errors: dict[str, int] = field(default_factory=dict)
     infusions_recorded: int = 0
-    late_readings: int = 0  # sent more than one interval behind schedule
+    missed_readings: int = 0  # ticks that passed while waiting for an answer: not sent (see run_live)
     stream_reconnects: int = 0
 
     @property
@@ -118,7 +118,7 @@ class PatientRun:
             "recommendations": len(recs),
             "errors": dict(self.errors),
             "infusions_recorded": self.infusions_recorded,
-            "late_readings": self.late_readings,
+            "missed_readings": self.missed_readings,
             "final_time_min": self.steps[-1].time_min if self.steps else None,
             "final_map_true_mmhg": round(self.steps[-1].map_true_mmhg, 2) if self.steps else None,
             "model_versions": sorted({r.model_version for r in recs}),
@@ -269,8 +269,6 @@ async def run_live(
             delay = scheduled - loop.time()
             if delay > 0:
                 await asyncio.sleep(delay)
-            elif config.interval_s > 0 and -delay > config.interval_s:
-                run.late_readings += 1
             sent_at = scheduled if config.interval_s > 0 else loop.time()
             reading = ReadingIn(k, state.clock.now(), float(measured), float(previous_rate))
             try:
@@ -319,6 +317,16 @@ async def run_live(
             previous_rate = rate
             k += 1
             live += 1
+            # Like a monitor with one request in flight, a patient whose answer came more than an
+            # interval late does not send the backlog: it lives through the missed ticks at the
+            # running rate and sends its current reading at the next tick (seq jumps accordingly).
+            while (
+                config.interval_s > 0 and k < n_steps and t0 + (live + 1) * config.interval_s <= loop.time()
+            ):
+                measured = patient.step(rate)
+                k += 1
+                live += 1
+                run.missed_readings += 1
     except BedsideError as exc:  # the stream could not be opened, or stopped for good
         _count(run, observer, index, error_kind(exc))
     except ConnectionError:

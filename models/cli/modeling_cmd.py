@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -31,60 +31,137 @@ def _progress_display(enabled: bool) -> tuple[Any, Any]:
     def on_epoch(event: Any) -> None:
         key = (event.model, event.stage)
         if key not in tasks:
-            tasks[key] = progress.add_task(f"{event.model} {event.stage}", total=event.epochs, train=0.0, val=0.0, lr=0.0)
-        progress.update(tasks[key], completed=event.epoch, train=event.train_loss, val=event.val_loss, lr=event.lr)
+            tasks[key] = progress.add_task(
+                f"{event.model} {event.stage}", total=event.epochs, train=0.0, val=0.0, lr=0.0
+            )
+        progress.update(
+            tasks[key], completed=event.epoch, train=event.train_loss, val=event.val_loss, lr=event.lr
+        )
 
     return progress, on_epoch
 
 
+def _train_one(
+    kind: str, seed: int, quick: bool, threads: int, events: Any
+) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+    """Train one model from scratch (runs in a worker process when --jobs 2)."""
+    import torch
+
+    from models.cohort import DEFAULT_SEED, make_sheep_cohort
+    from models.training import default_config, series_from_records, train_bnssm, train_uvae_ssm
+
+    torch.set_num_threads(threads)
+    series = series_from_records(make_sheep_cohort(DEFAULT_SEED).in_split("train"))
+    cfg = default_config(kind, seed, quick=quick)
+    trainer = train_uvae_ssm if kind == "uvae_ssm" else train_bnssm
+    model, report = trainer(series, cfg, progress=None if events is None else events.put)
+    return model, report.to_dict(), cfg.to_dict()
+
+
+def _train_both(
+    seed: int, quick: bool, threads: int, jobs: int, on_epoch: Any
+) -> dict[str, tuple[Any, dict[str, Any], dict[str, Any]]]:
+    kinds = ("uvae_ssm", "bnssm")
+    if jobs == 1:
+        queue: Any = type("Direct", (), {"put": staticmethod(on_epoch)})()
+        return {kind: _train_one(kind, seed, quick, threads, queue) for kind in kinds}
+    import multiprocessing as mp
+    import queue as queue_module
+    from concurrent.futures import ProcessPoolExecutor
+
+    context = mp.get_context("spawn")
+    with context.Manager() as manager, ProcessPoolExecutor(max_workers=2, mp_context=context) as pool:
+        events = manager.Queue()
+        futures = {kind: pool.submit(_train_one, kind, seed, quick, threads, events) for kind in kinds}
+        while not all(f.done() for f in futures.values()):
+            with contextlib.suppress(queue_module.Empty):
+                on_epoch(events.get(timeout=0.2))
+        while not events.empty():
+            on_epoch(events.get())
+        return {kind: f.result() for kind, f in futures.items()}
+
+
 def train(
-    out: Annotated[Path | None, typer.Option(help="Checkpoint folder (default: the shipped models/checkpoints).")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Checkpoint folder (default: the shipped models/checkpoints).")
+    ] = None,
     seed: Annotated[int, typer.Option(help="Training seed (weights init, batches, validation animals).")] = 0,
-    quick: Annotated[bool, typer.Option(help="A short curriculum for smoke runs (not the shipped weights).")] = False,
-    threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+    quick: Annotated[
+        bool, typer.Option(help="A short curriculum for smoke runs (not the shipped weights).")
+    ] = False,
+    jobs: Annotated[
+        int, typer.Option(help="1: train the two models one after the other; 2: in two processes.")
+    ] = 2,
+    threads: Annotated[int, typer.Option(help="torch threads per training process.")] = 1,
     progress: Annotated[bool, typer.Option(help="Show a progress display on stderr.")] = True,
 ) -> None:
     """Run the three-stage curriculum for the UVAE-SSM and the BNSSM from scratch and write checkpoints."""
     check_seed(seed)
     if threads < 1:
         fail(f"--threads must be at least 1, got {threads}")
+    if jobs not in (1, 2):
+        fail(f"--jobs must be 1 or 2, got {jobs}")
     import torch
 
     from models.checkpoints import DEFAULT_DIR, save_model
     from models.cohort import DEFAULT_SEED, make_sheep_cohort
-    from models.training import QUICK_OVERRIDES, TrainConfig, series_from_records, train_bnssm, train_uvae_ssm
 
     directory = writable_dir(out or DEFAULT_DIR)
-    torch.set_num_threads(threads)
     started = time.perf_counter()
     cohort = make_sheep_cohort(DEFAULT_SEED)
-    series = series_from_records(cohort.in_split("train"))
-    cfg = TrainConfig(seed=seed)
-    if quick:
-        cfg = replace(cfg, **QUICK_OVERRIDES)
     display, on_epoch = _progress_display(progress)
     with display:
-        uvae, uvae_report = train_uvae_ssm(series, cfg, progress=on_epoch)
-        bnssm, bnssm_report = train_bnssm(series, cfg, progress=on_epoch)
+        trained = _train_both(seed, quick, threads, jobs, on_epoch)
     wall = time.perf_counter() - started
     provenance = {"name": cohort.name, "generator_version": cohort.version, "seed": cohort.seed}
-    split = {"train": cohort.split["train"], "held_out": cohort.split["held_out"], "human_evaluation": "human cohort 'evaluation' split (never trained on)"}
-    common: dict[str, Any] = {"cohort": provenance, "split": split, "hyperparameters": cfg.to_dict()}
-    machine = {"torch_threads": threads, "torch_version": torch.__version__, "total_wall_s": round(wall, 1), "quick": quick}
-    save_model(uvae, directory, training={**uvae_report.to_dict(), **machine}, **common)
-    save_model(bnssm, directory, training={**bnssm_report.to_dict(), **machine}, **common)
+    split = {
+        "train": cohort.split["train"],
+        "held_out": cohort.split["held_out"],
+        "human_evaluation": make_human_split(),
+    }
+    machine = {
+        "torch_threads": threads,
+        "jobs": jobs,
+        "torch_version": torch.__version__,
+        "total_wall_s": round(wall, 1),
+        "quick": quick,
+    }
+    seconds = {}
+    for kind, (model, report, cfg) in trained.items():
+        save_model(
+            model,
+            directory,
+            cohort=provenance,
+            split=split,
+            hyperparameters=cfg,
+            training={**report, **machine},
+        )
+        seconds[kind] = report["seconds"]
     typer.echo(
-        f"trained UVAE-SSM in {uvae_report.seconds:.1f} s and BNSSM in {bnssm_report.seconds:.1f} s; "
-        f"total wall time {wall:.1f} s on {threads} torch thread(s); checkpoints in {directory}"
+        f"trained UVAE-SSM in {seconds['uvae_ssm']:.1f} s and BNSSM in {seconds['bnssm']:.1f} s "
+        f"({'in parallel' if jobs == 2 else 'one after the other'}); total wall time {wall:.1f} s; "
+        f"checkpoints in {directory}"
     )
+
+
+def make_human_split() -> list[str]:
+    from models.cohort import DEFAULT_SEED, make_human_cohort
+
+    return make_human_cohort(DEFAULT_SEED).split["evaluation"]
 
 
 def evaluate(
     json_output: Annotated[bool, typer.Option("--json", help="Print the JSON report.")] = False,
-    figures: Annotated[Path | None, typer.Option(help="Write Figs. 4-7 analogues (PNG) into this folder.")] = None,
-    checkpoints: Annotated[Path | None, typer.Option(help="Checkpoint folder (default: the shipped one).")] = None,
+    figures: Annotated[
+        Path | None, typer.Option(help="Write Figs. 4-7 analogues (PNG) into this folder.")
+    ] = None,
+    checkpoints: Annotated[
+        Path | None, typer.Option(help="Checkpoint folder (default: the shipped one).")
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the Monte Carlo draws and virtual patients.")] = 0,
-    record: Annotated[bool, typer.Option(help="Store the figures in the model card (weights untouched).")] = False,
+    record: Annotated[
+        bool, typer.Option(help="Store the figures in the model card (weights untouched).")
+    ] = False,
 ) -> None:
     """Evaluate the checkpoints on the 2 held-out sheep and the 6 human sessions (percent of measured MAP)."""
     check_seed(seed)
@@ -104,12 +181,31 @@ def evaluate(
     if figures is not None:
         writable_dir(figures)
     started = time.perf_counter()
-    report = run_evaluation(uvae, bnssm, make_sheep_cohort(DEFAULT_SEED), make_human_cohort(DEFAULT_SEED), figures_dir=figures, seed=seed)
+    report = run_evaluation(
+        uvae,
+        bnssm,
+        make_sheep_cohort(DEFAULT_SEED),
+        make_human_cohort(DEFAULT_SEED),
+        figures_dir=figures,
+        seed=seed,
+    )
     report["checkpoints"] = {"uvae_ssm": uvae_card.version, "bnssm": bnssm_card.version}
     report["seconds"] = round(time.perf_counter() - started, 1)
     if record:
-        update_metrics(directory, "uvae_ssm", {**report["uvae_ssm"], "free_rollout": report["free_rollout"]["uvae_ssm"], "protocol": report["protocol"]})
-        update_metrics(directory, "bnssm", {**report["vpg"], "free_rollout": report["free_rollout"]["vpg"], "protocol": report["protocol"]})
+        update_metrics(
+            directory,
+            "uvae_ssm",
+            {
+                **report["uvae_ssm"],
+                "free_rollout": report["free_rollout"]["uvae_ssm"],
+                "protocol": report["protocol"],
+            },
+        )
+        update_metrics(
+            directory,
+            "bnssm",
+            {**report["vpg"], "free_rollout": report["free_rollout"]["vpg"], "protocol": report["protocol"]},
+        )
     if json_output:
         print_json(report)
         return

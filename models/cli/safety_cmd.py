@@ -64,6 +64,52 @@ def faults(
         raise typer.Exit(1)
 
 
+@app.command("screen")
+def screen(
+    as_json: Annotated[bool, typer.Option("--json", help="Print the scores as JSON.")] = False,
+    seed: Annotated[
+        int | None, typer.Option("--seed", help="Cohort seed (default: the shipped cohorts').")
+    ] = None,
+) -> None:
+    """Run the signal-quality checks over the synthetic cohorts; score them against the injected artefacts."""
+    from models.cohort import DEFAULT_SEED
+    from models.safety.screening import screen_cohorts
+
+    result = screen_cohorts(check_seed(DEFAULT_SEED if seed is None else seed))
+    if as_json:
+        print_json(result)
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"Signal quality on {result['generator_version']} seed {result['seed']}")
+    for column in (
+        "cohort",
+        "subjects",
+        "artefact samples",
+        "held out",
+        "sensitivity %",
+        "clean samples",
+        "held out",
+        "false hold %",
+        "codes on clean",
+    ):
+        table.add_column(column)
+    for r in result["cohorts"]:
+        table.add_row(
+            r["cohort"],
+            str(r["subjects"]),
+            str(r["artefact_samples"]),
+            str(r["artefact_held_out"]),
+            f"{r['sensitivity_pct']:.1f}",
+            str(r["clean_samples"]),
+            str(r["clean_held_out"]),
+            f"{r['false_hold_pct']:.3f}",
+            ", ".join(f"{k} {v}" for k, v in r["held_out_codes"].items()),
+        )
+    Console().print(table)
+
+
 def _print_table(report) -> None:
     from rich.console import Console
     from rich.table import Table

@@ -2,5 +2,13 @@
 
 from models.control.config import CONTROLLER_NAMES, ControllerConfig, ControlResult
 from models.control.mpc import MPCController, make_controller
+from models.control.network import warm_up
 
-__all__ = ["CONTROLLER_NAMES", "ControlResult", "ControllerConfig", "MPCController", "make_controller"]
+__all__ = [
+    "CONTROLLER_NAMES",
+    "ControlResult",
+    "ControllerConfig",
+    "MPCController",
+    "make_controller",
+    "warm_up",
+]

@@ -40,6 +40,7 @@ from models.control.uncertainty import PredictiveMoments, unscented_moments
 from models.uvae_ssm import UVAESSM
 
 LINEARISATION_TOL_MMHG = 0.1  # re-linearise when the frozen uncertainty terms are off by more than this
+SLACK_CURVATURE = 100.0  # normalised cost per mmHg^2 of slack, beside the exact linear penalty
 EXPECT_ACTIVE_MMHG = 1.0  # a last margin below this starts the next solve with the constraint linearised
 ACTIVE_TOL_MMHG = 0.1  # a margin this close to zero counts as binding
 SATISFIED_TOL_MMHG = 0.01  # "margin >= 0" up to SLSQP's constraint tolerance (MAP is read to 1 mmHg)
@@ -214,17 +215,23 @@ class MPCController:
             return ev
 
         enforce = lin is not None
-        n_v = n_w + (1 if enforce else 0)
+        # per-step slacks (the default): a step the plan cannot rescue does not relax the others
+        n_s = (cfg.horizon if cfg.per_step_slack else 1) if enforce else 0
+        slack_map = np.eye(cfg.horizon) if cfg.per_step_slack else np.ones((cfg.horizon, 1))
+        n_v = n_w + n_s
         rho = cfg.slack_penalty
+        # slack variables t = sqrt(kappa) s: the small quadratic term gives SLSQP curvature to work with
+        # (a purely linear penalty on 20 slacks made its line search fail) and makes their Hessian I
+        root_kappa = np.sqrt(SLACK_CURVATURE)
 
         def fun(v: np.ndarray) -> float:
-            return at(v).cost + (rho * float(v[n_w]) if enforce else 0.0)
+            t = v[n_w:]
+            return at(v).cost + (rho / root_kappa) * float(np.sum(t)) + 0.5 * float(t @ t)
 
         def jac(v: np.ndarray) -> np.ndarray:
             g = np.zeros(n_v)
             g[:n_w] = scaling.T @ at(v).grad_w
-            if enforce:
-                g[n_w] = rho
+            g[n_w:] = rho / root_kappa + v[n_w:]
             return g
 
         k_u = np.hstack((basis @ scaling, np.zeros((cfg.horizon, n_v - n_w))))  # du/dv, constant
@@ -234,22 +241,22 @@ class MPCController:
         ]
         v0 = np.zeros(n_v)
         if enforce:
-            ones = np.ones((cfg.horizon, 1))
 
             def margin(v: np.ndarray) -> np.ndarray:
                 m = at(v).margin
                 assert m is not None
-                return m + v[n_w]
+                return m + slack_map @ v[n_w:] / root_kappa
 
             def margin_jac(v: np.ndarray) -> np.ndarray:
                 d = at(v).dmargin_dw
                 assert d is not None
-                return np.hstack((d @ scaling, ones))
+                return np.hstack((d @ scaling, slack_map / root_kappa))
 
             constraints.append({"type": "ineq", "fun": margin, "jac": margin_jac})
             assert first.margin is not None
-            v0[n_w] = max(0.0, -float(np.min(first.margin)))
-        bounds = [(None, None)] * n_w + ([(0.0, None)] if enforce else [])
+            shortfall = np.maximum(0.0, -first.margin)
+            v0[n_w:] = root_kappa * (shortfall if cfg.per_step_slack else float(np.max(shortfall)))
+        bounds = [(None, None)] * n_w + [(0.0, None)] * n_s
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             res = minimize(

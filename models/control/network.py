@@ -95,7 +95,7 @@ def _dense(h: np.ndarray, w_t: np.ndarray, b: np.ndarray, squash: bool) -> np.nd
     return z
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True, nogil=True)  # nogil: sessions on worker threads solve in parallel
 def _rollout_kernel(
     x0: np.ndarray,  # (P, L)
     u: np.ndarray,  # (Nh,) ml/min
@@ -235,8 +235,8 @@ class NumpyUVAESSM:
         self.u_scale = float(config["u_scale"])
         self.sigma_floor = float(config["sigma_floor"])
         self.log_std_min, self.log_std_max = (float(v) for v in config["log_std_bounds"])
-        self.y_mean = float(model.y_mean)
-        self.y_std = float(model.y_std)
+        self.y_mean = float(model.get_buffer("y_mean"))
+        self.y_std = float(model.get_buffer("y_std"))
         self.encoder_layers = export_layers(model.encoder)
         self.transition = PackedMLP.from_mlp(model.transition_net)
         self.decoder = PackedMLP.from_mlp(model.decoder)
@@ -276,3 +276,30 @@ class NumpyUVAESSM:
         if not with_jacobian:
             return Rollout(mu, sigma, None, None)
         return Rollout(mu, sigma, dmu, dsigma)
+
+
+def warm_up() -> None:
+    """Load (or, on a fresh install, compile) the numba kernel now rather than in the first solve."""
+    layers = 1
+    rng = np.random.default_rng(0)
+    width, latent = 4, 2
+
+    def packed(n_in: int, n_out: int) -> PackedMLP:
+        return PackedMLP(
+            rng.standard_normal((n_in, width)),
+            np.zeros(width),
+            np.zeros((layers, width, width)),
+            np.zeros((layers, width)),
+            rng.standard_normal((width, n_out)),
+            np.zeros(n_out),
+        )
+
+    t, d = packed(latent + 1, latent), packed(latent, 2)
+    for with_jacobian in (True, False):
+        out = [np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 3, 3)), np.empty((1, 3, 3))]
+        _rollout_kernel(
+            np.zeros((1, latent)), np.zeros(3),
+            t.w_in, t.b_in, t.w_hidden, t.b_hidden, t.w_out, t.b_out,
+            d.w_in, d.b_in, d.w_hidden, d.b_hidden, d.w_out, d.b_out,
+            80.0, 15.0, 100.0, 0.01, with_jacobian, *out,
+        )  # fmt: skip

@@ -27,7 +27,7 @@ from models.safety.quality import (
     is_stale,
     valid_until,
 )
-from models.safety.session import SessionSafety
+from models.safety.session import SessionSafety, readings_to_restore
 from models.safety.supervisor import (
     ControlResultLike,
     SafetyDecision,
@@ -70,6 +70,7 @@ __all__ = [
     "effective_ceiling_ml_min",
     "fine_tune_rejected_alarm",
     "is_stale",
+    "readings_to_restore",
     "stale_decision",
     "supervise",
     "valid_until",

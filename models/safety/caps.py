@@ -49,7 +49,7 @@ class VolumeLedger:
     _starts: list[float] = field(default_factory=list)
     _ends: list[float] = field(default_factory=list)
     _rates: list[float] = field(default_factory=list)
-    horizon_s: float = 6 * 3600.0  # older intervals are dropped: no cap period is this long
+    horizon_s: float = 25 * 3600.0  # older intervals are dropped: longer than any cap period (max 24 h)
 
     def add(self, start_s: float, end_s: float, rate_ml_min: float) -> None:
         if not (math.isfinite(start_s) and math.isfinite(end_s) and end_s > start_s):
@@ -73,10 +73,14 @@ class VolumeLedger:
 
     def volume_ml(self, since_s: float, until_s: float) -> float:
         total = 0.0
-        for start, end, rate in zip(self._starts, self._ends, self._rates, strict=True):
+        first = bisect.bisect_right(self._ends, since_s)  # intervals are sorted and disjoint
+        for i in range(first, len(self._ends)):
+            start, end = self._starts[i], self._ends[i]
+            if start >= until_s:
+                break
             overlap = min(end, until_s) - max(start, since_s)
             if overlap > 0:
-                total += rate * overlap / 60.0
+                total += self._rates[i] * overlap / 60.0
         return total
 
 

@@ -31,6 +31,8 @@ class QualityConfig:
     jump_threshold_mmhg: float = 15.0
     baseline_count: int = 5
     level_shift_confirm_count: int = 5
+    large_jump_mmhg: float = 30.0  # a jump this big is only accepted as a level after ...
+    large_shift_confirm_count: int = 10  # ... this many readings (flush/sampling episodes last 2-6)
     stale_after_intervals: float = 2.0
     window: int = 20
     max_gap_fill_samples: int = 3
@@ -48,6 +50,11 @@ class QualityConfig:
         _finite_positive(self.jump_threshold_mmhg, "jump_threshold_mmhg")
         _require(self.baseline_count >= 1, "baseline_count", "must be >= 1")
         _require(self.level_shift_confirm_count >= 1, "level_shift_confirm_count", "must be >= 1")
+        _require(
+            self.large_shift_confirm_count >= self.level_shift_confirm_count,
+            "large_shift_confirm_count",
+            "must be >= level_shift_confirm_count",
+        )
         _finite_positive(self.stale_after_intervals, "stale_after_intervals")
         _require(self.window >= 1, "window", "must be >= 1")
         _require(self.max_gap_fill_samples >= 0, "max_gap_fill_samples", "must be >= 0")

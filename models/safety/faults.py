@@ -229,8 +229,13 @@ def run_fault_suite(
     bleed_ml_per_kg: float = 16.0,
     long_fault_samples: int = 30,
     config_overrides: dict[str, Any] | None = None,
+    model: Any = None,
+    model_version: str | None = None,
 ) -> SuiteReport:
-    """Run every fault from one shared pre-fault state; deterministic for a given seed."""
+    """Run every fault from one shared pre-fault state; deterministic for a given seed.
+
+    ``model`` replaces the shipped UVAE-SSM checkpoint (tests use a hand-set model with known behaviour).
+    """
     import torch
 
     from models.checkpoints import load_uvae_ssm
@@ -248,7 +253,9 @@ def run_fault_suite(
     def hemorrhage(t_min: float) -> float:
         return bleed_ml_min if t_min < 15.0 - 1e-9 else 0.0
 
-    model, card = load_uvae_ssm()
+    if model is None:  # the shipped checkpoint, as the service uses it
+        model, card = load_uvae_ssm()
+        model_version = card.version
     cfg = SafetyConfig.for_session(weight_kg=weight, **(config_overrides or {}))
     loop = _Loop(
         patient=patient,
@@ -264,7 +271,7 @@ def run_fault_suite(
 
     report = SuiteReport(
         controller=loop.controller.name,
-        model_version=card.version,
+        model_version=model_version or "unnamed model",
         generator_version=GENERATOR_VERSION,
         seed=seed,
         subject_weight_kg=round(weight, 2),

@@ -330,17 +330,22 @@ class SignalQualityMonitor:
                 )
             return None, True
         self._pending.append(value)
-        self._pending = self._pending[-cfg.level_shift_confirm_count :]
-        same_side = all((v > baseline) == (value > baseline) for v in self._pending)
-        steady = max(self._pending) - min(self._pending) <= cfg.jump_threshold_mmhg
-        if len(self._pending) >= cfg.level_shift_confirm_count and same_side and steady:
+        # A jump too big to be physiology within seconds must persist longer before it is believed.
+        big = any(abs(v - baseline) > cfg.large_jump_mmhg for v in self._pending)
+        needed = cfg.large_shift_confirm_count if big else cfg.level_shift_confirm_count
+        self._pending = self._pending[-cfg.large_shift_confirm_count :]
+        recent = self._pending[-needed:]
+        same_side = all((v > baseline) == (value > baseline) for v in recent)
+        steady = max(recent) - min(recent) <= cfg.jump_threshold_mmhg
+        if len(self._pending) >= needed and same_side and steady:
+            self._pending = recent
             self._accept_level_shift()
             return (
                 Reason(
                     ReasonCode.LEVEL_SHIFT,
                     Level.WARNING,
                     f"MAP moved from {baseline:.1f} to {value:.1f} mmHg and stayed for "
-                    f"{cfg.level_shift_confirm_count} readings: accepted; check transducer zero and height",
+                    f"{needed} readings: accepted; check transducer zero and height",
                 ),
                 True,
             )

@@ -20,6 +20,16 @@ from models.safety.supervisor import (
 )
 
 
+def readings_to_restore(*, sample_interval_s: float, volume_period_min: float, window: int = 20) -> int:
+    """How many of the latest stored readings ``SessionSafety.restore`` needs: the encoder window, the
+    flat-line run and the jump baseline, and every reading of the volume-cap period (with fewer, a restart
+    would forget volume already given and the cap would allow it again)."""
+    history = 2 * window + 10
+    if not (math.isfinite(sample_interval_s) and sample_interval_s > 0 and math.isfinite(volume_period_min)):
+        return history
+    return max(history, math.ceil(volume_period_min * 60.0 / sample_interval_s) + 1)
+
+
 class SessionSafety:
     def __init__(
         self,
@@ -45,7 +55,7 @@ class SessionSafety:
         mode: Mode = Mode.ADVISORY,
         last_enacted_rate_ml_min: float | None = None,
     ) -> SessionSafety:
-        """Rebuild after a restart from the stored recent readings (the last hour covers the volume cap)."""
+        """Rebuild after a restart from the latest ``readings_to_restore(...)`` stored readings (oldest first)."""
         safety = cls(cfg, mode=mode)
         for reading in sorted(readings, key=lambda r: r.seq):
             now = reading.received_s if reading.received_s is not None else reading.time_s
