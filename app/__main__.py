@@ -8,29 +8,33 @@ from typing import Annotated
 import typer
 from pydantic import ValidationError
 
+from app.settings import Settings
 from models.cli.common import fail
 
-cli = typer.Typer(name="app", help="The decision-support service.", no_args_is_help=True,
-                  pretty_exceptions_enable=False, add_completion=False)
+cli = typer.Typer(
+    name="app",
+    help="The decision-support service.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
 tokens = typer.Typer(help="Manage bearer tokens.", no_args_is_help=True)
 cli.add_typer(tokens, name="tokens")
 
 
-def _settings() -> object:
-    from app.settings import Settings
-
+def _settings() -> Settings:
     try:
         return Settings()
     except ValidationError as exc:
         fail(f"bad RDSS_ setting: {exc.errors()[0]['loc'][0]}: {exc.errors()[0]['msg']}")
 
 
-def _migrate(settings: object) -> None:
+def _migrate(settings: Settings) -> None:
     from app.db.migrate import upgrade
 
-    settings.data_dir.mkdir(parents=True, exist_ok=True)  # type: ignore[attr-defined]
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
     try:
-        upgrade(settings.resolved_database_url())  # type: ignore[attr-defined]
+        upgrade(settings.resolved_database_url())
     except Exception as exc:
         fail(f"cannot migrate the database: {exc}")
 
@@ -40,7 +44,7 @@ def migrate() -> None:
     """Apply the database migrations (alembic upgrade head)."""
     settings = _settings()
     _migrate(settings)
-    typer.echo(f"database at {settings.resolved_database_url()} is at head")  # type: ignore[attr-defined]
+    typer.echo(f"database at {settings.resolved_database_url()} is at head")
 
 
 @cli.command()
@@ -55,16 +59,23 @@ def serve(
 
     settings = _settings()
     _migrate(settings)
-    level = settings.log_level.upper()  # type: ignore[attr-defined]
+    level = settings.log_level.upper()
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    uvicorn.run(create_app(settings), host=host or settings.host, port=port or settings.port,  # type: ignore[attr-defined]
-                log_level=settings.log_level.lower(), workers=1)  # type: ignore[attr-defined]
+    uvicorn.run(
+        create_app(settings),
+        host=host or settings.host,
+        port=port or settings.port,
+        log_level=settings.log_level.lower(),
+        workers=1,
+    )
 
 
 @tokens.command("create")
 def tokens_create(
     role: Annotated[str, typer.Option(help="admin, clinician or device.")],
-    session: Annotated[str | None, typer.Option("--session", help="Session id (required for device).")] = None,
+    session: Annotated[
+        str | None, typer.Option("--session", help="Session id (required for device).")
+    ] = None,
     label: Annotated[str, typer.Option(help="A name for the token.")] = "cli",
 ) -> None:
     """Create a token and print it once (only its hash is stored)."""
@@ -78,12 +89,18 @@ def tokens_create(
         fail(f"--role must be one of {', '.join(ROLES)}, got {role!r}")
     settings = _settings()
     _migrate(settings)
-    db = Database(make_engine(settings.resolved_database_url()))  # type: ignore[attr-defined]
+    db = Database(make_engine(settings.resolved_database_url()))
     try:
         with db.write() as s:
             row, raw = create_token(s, role=role, label=label, session_id=session, now=SystemClock().now())
-            record(s, None, "token.create", at=row.created_at, session_id=session,
-                   details={"token_id": row.id, "role": role, "label": label, "via": "cli"})
+            record(
+                s,
+                None,
+                "token.create",
+                at=row.created_at,
+                session_id=session,
+                details={"token_id": row.id, "role": role, "label": label, "via": "cli"},
+            )
     except ServiceError as exc:
         fail(exc.detail)
     finally:

@@ -43,8 +43,12 @@ def build_context(settings: Settings, clock: Clock) -> ServiceContext:
     upgrade(url)  # idempotent; `serve` has already run it, tests and embedded use rely on this
     db = Database(make_engine(url, busy_timeout_ms=settings.sqlite_busy_timeout_ms))
     model, card = load_uvae_ssm(settings.checkpoint_path)
-    registry = Registry(model, card.version, absolute_u_max_ml_min=settings.absolute_max_rate_ml_min,
-                        future_tolerance_s=settings.future_tolerance_s)
+    registry = Registry(
+        model,
+        card.version,
+        absolute_u_max_ml_min=settings.absolute_max_rate_ml_min,
+        future_tolerance_s=settings.future_tolerance_s,
+    )
     return ServiceContext(
         settings=settings,
         db=db,
@@ -108,7 +112,14 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     app.state.settings = settings
     api_errors.install(app)
     app.add_middleware(api_errors.BodySizeLimit, max_bytes=settings.max_body_bytes)
-    for router in (health.router, sessions.router, readings.router, jobs.router, jobs.admin_router, stream.router):
+    for router in (
+        health.router,
+        sessions.router,
+        readings.router,
+        jobs.router,
+        jobs.admin_router,
+        stream.router,
+    ):
         app.include_router(router)
     return app
 

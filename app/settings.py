@@ -18,41 +18,77 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="RDSS_", extra="forbid", validate_default=True)
 
-    data_dir: Path = Field(Path("var"), description="Folder for the SQLite file and the bootstrap admin token.")
-    database_url: str | None = Field(
-        None, description="SQLAlchemy URL; default sqlite:///<data_dir>/rdss.db (the embedded default)."
+    data_dir: Path = Field(
+        default=Path("var"), description="Folder for the SQLite file and the bootstrap admin token."
     )
-    host: str = Field("127.0.0.1", description="Interface `python -m app serve` binds to.")
-    port: int = Field(8000, ge=1, le=65535, description="TCP port `python -m app serve` listens on.")
-    log_level: str = Field("info", description="Log level for the app and uvicorn (debug, info, warning, error).")
+    database_url: str | None = Field(
+        default=None,
+        description="SQLAlchemy URL; default sqlite:///<data_dir>/rdss.db (the embedded default).",
+    )
+    host: str = Field(default="127.0.0.1", description="Interface `python -m app serve` binds to.")
+    port: int = Field(default=8000, ge=1, le=65535, description="TCP port `python -m app serve` listens on.")
+    log_level: str = Field(
+        default="info", description="Log level for the app and uvicorn (debug, info, warning, error)."
+    )
     checkpoint_path: Path | None = Field(
-        None, description="UVAE-SSM checkpoint to serve; default the shipped weights in models/checkpoints/."
+        default=None,
+        description="UVAE-SSM checkpoint to serve; default the shipped weights in models/checkpoints/.",
     )
     bootstrap_admin_token: bool = Field(
-        True, description="On start with no admin token, create one and write it to <data_dir>/admin-token (0600)."
+        default=True,
+        description="On start with no admin token, create one and write it to <data_dir>/admin-token (0600).",
     )
     compute_workers: int = Field(
-        default_factory=_cores, ge=1, le=64, description="Threads for model and solver work (default: CPU cores)."
+        default_factory=_cores,
+        ge=1,
+        le=64,
+        description="Threads for model and solver work (default: CPU cores).",
     )
-    torch_threads: int = Field(1, ge=1, le=64, description="torch intra-op threads per worker (torch.set_num_threads).")
+    torch_threads: int = Field(
+        default=1, ge=1, le=64, description="torch intra-op threads per worker (torch.set_num_threads)."
+    )
     solve_timeout_s: float = Field(
-        10.0, gt=0, le=300, description="A controller solve slower than this is abandoned and the fallback is used."
+        default=10.0,
+        gt=0,
+        le=300,
+        description="A controller solve slower than this is abandoned and the fallback is used.",
     )
-    job_workers: int = Field(1, ge=1, le=16, description="Threads running fine-tune jobs (bounded background worker).")
-    job_queue_max: int = Field(8, ge=1, le=1000, description="Most PENDING jobs at once; more get 429 job_queue_full.")
+    job_workers: int = Field(
+        default=1, ge=1, le=16, description="Threads running fine-tune jobs (bounded background worker)."
+    )
+    job_queue_max: int = Field(
+        default=8, ge=1, le=1000, description="Most PENDING jobs at once; more get 429 job_queue_full."
+    )
     fine_tune_epochs_cap: int | None = Field(
-        None, ge=1, le=1000, description="Upper bound on fine-tune epochs for every job (tests and small machines)."
+        default=None,
+        ge=1,
+        le=1000,
+        description="Upper bound on fine-tune epochs for every job (tests and small machines).",
     )
-    max_batch_readings: int = Field(600, ge=1, le=10000, description="Most readings in one POST .../readings batch.")
-    max_body_bytes: int = Field(1_000_000, ge=1024, description="Largest request body accepted (413 above it).")
+    max_batch_readings: int = Field(
+        default=600, ge=1, le=10000, description="Most readings in one POST .../readings batch."
+    )
+    max_body_bytes: int = Field(
+        default=1_000_000, ge=1024, description="Largest request body accepted (413 above it)."
+    )
     absolute_max_rate_ml_min: float = Field(
-        100.0, gt=0, le=1000, description="System-wide infusion cap (ml/min, the paper's u_max); no session u_max may exceed it."
+        default=100.0,
+        gt=0,
+        le=1000,
+        description="System-wide infusion cap (ml/min, the paper's u_max); no session u_max may exceed it.",
     )
     future_tolerance_s: float = Field(
-        10.0, ge=0, le=3600, description="Reading timestamps further than this ahead of the server clock are flagged."
+        default=10.0,
+        ge=0,
+        le=3600,
+        description="Reading timestamps further than this ahead of the server clock are flagged.",
     )
-    ws_auth_timeout_s: float = Field(5.0, gt=0, le=60, description="Seconds a WebSocket has to send its auth frame.")
-    sqlite_busy_timeout_ms: int = Field(5000, ge=0, le=600000, description="SQLite busy_timeout for every connection.")
+    ws_auth_timeout_s: float = Field(
+        default=5.0, gt=0, le=60, description="Seconds a WebSocket has to send its auth frame."
+    )
+    sqlite_busy_timeout_ms: int = Field(
+        default=5000, ge=0, le=600000, description="SQLite busy_timeout for every connection."
+    )
 
     def resolved_database_url(self) -> str:
         if self.database_url:

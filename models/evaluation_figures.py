@@ -24,7 +24,10 @@ DT_MIN = 0.1
 def _panel(ax: Any, entry: dict[str, Any], key: str, label: str, lumped: bool, ensemble: bool) -> None:
     record = entry["record"]
     t = np.asarray(record.time_min)
-    ax.plot(t, record.map_mmhg, color="0.45", lw=0.6, label="measured MAP")
+    measured = np.asarray(record.map_mmhg, dtype=np.float64).copy()
+    if record.artefact_mask is not None:  # artefacts are not scored; drawn as gaps
+        measured[np.asarray(record.artefact_mask, dtype=bool)] = np.nan
+    ax.plot(t, measured, color="0.45", lw=0.6, label="measured MAP (artefacts blanked)")
     pred = entry[key]
     tp = t[pred.index]
     if ensemble and key == "vpg_free":

@@ -21,10 +21,15 @@ def iso(moment: datetime) -> str:
     return moment.isoformat().replace("+00:00", "Z")
 
 
-def reading(seq: int, map_mmhg: float = 70.0, rate: float | None = 0.0, *, t0: datetime = T0,
-            interval_s: float = 6.0) -> dict[str, Any]:
-    return {"seq": seq, "time": iso(t0 + timedelta(seconds=seq * interval_s)), "map_mmhg": map_mmhg,
-            "delivered_rate_ml_min": rate}
+def reading(
+    seq: int, map_mmhg: float = 70.0, rate: float | None = 0.0, *, t0: datetime = T0, interval_s: float = 6.0
+) -> dict[str, Any]:
+    return {
+        "seq": seq,
+        "time": iso(t0 + timedelta(seconds=seq * interval_s)),
+        "map_mmhg": map_mmhg,
+        "delivered_rate_ml_min": rate,
+    }
 
 
 def bearer(token: str) -> dict[str, str]:
@@ -33,8 +38,13 @@ def bearer(token: str) -> dict[str, str]:
 
 @pytest.fixture
 def settings(tmp_path: Path) -> Settings:
-    return Settings(data_dir=tmp_path / "var", compute_workers=1, job_workers=1, fine_tune_epochs_cap=1,
-                    solve_timeout_s=120.0)
+    return Settings(
+        data_dir=tmp_path / "var",
+        compute_workers=1,
+        job_workers=1,
+        fine_tune_epochs_cap=1,
+        solve_timeout_s=120.0,
+    )
 
 
 @pytest.fixture
@@ -60,7 +70,9 @@ def new_session(client: TestClient, headers: dict[str, str], **overrides: Any) -
     return response.json()
 
 
-def new_token(client: TestClient, admin: dict[str, str], role: str, session_id: str | None = None) -> dict[str, str]:
+def new_token(
+    client: TestClient, admin: dict[str, str], role: str, session_id: str | None = None
+) -> dict[str, str]:
     body: dict[str, Any] = {"role": role, "label": f"test {role}"}
     if session_id is not None:
         body["session_id"] = session_id

@@ -27,7 +27,9 @@ def test_bootstrap_admin_token_file_is_private(client: TestClient, settings: Set
     assert mode == 0o600
 
 
-def test_tokens_are_created_listed_revoked_and_stored_hashed(client: TestClient, admin: dict[str, str]) -> None:
+def test_tokens_are_created_listed_revoked_and_stored_hashed(
+    client: TestClient, admin: dict[str, str]
+) -> None:
     r = client.post("/v1/tokens", json={"role": "clinician", "label": "ward"}, headers=admin)
     assert r.status_code == 201
     created = r.json()
@@ -76,11 +78,27 @@ def test_the_settings_table_in_docs_is_current() -> None:
 
 
 def test_cli_creates_tokens_and_fails_cleanly(tmp_path: Path) -> None:
-    env = {**os.environ, "RDSS_DATA_DIR": str(tmp_path / "var")}
-    run = [sys.executable, "-m", "app", "tokens", "create"]
-    ok = subprocess.run([*run, "--role", "clinician"], capture_output=True, text=True, env=env, cwd=REPO, timeout=120)
-    assert ok.returncode == 0 and len(ok.stdout.strip()) >= 40, ok.stderr
-    bad = subprocess.run([*run, "--role", "root"], capture_output=True, text=True, env=env, cwd=REPO, timeout=120)
-    assert bad.returncode == 2 and "error: --role must be one of" in bad.stderr and "Traceback" not in bad.stderr
-    unbound = subprocess.run([*run, "--role", "device"], capture_output=True, text=True, env=env, cwd=REPO, timeout=120)
-    assert unbound.returncode == 2 and "session" in unbound.stderr and "Traceback" not in unbound.stderr
+    from typer.testing import CliRunner
+
+    from app.__main__ import cli
+
+    runner, env = CliRunner(), {"RDSS_DATA_DIR": str(tmp_path / "var")}
+    ok = runner.invoke(cli, ["tokens", "create", "--role", "clinician"], env=env)
+    assert ok.exit_code == 0 and len(ok.stdout.strip()) >= 40, ok.output
+    bad = runner.invoke(cli, ["tokens", "create", "--role", "root"], env=env)
+    assert bad.exit_code == 2 and "error: --role must be one of" in bad.output
+    unbound = runner.invoke(cli, ["tokens", "create", "--role", "device"], env=env)
+    assert unbound.exit_code == 2 and "session" in unbound.output and unbound.exception is not None
+    assert isinstance(unbound.exception, SystemExit)  # a clean exit, not a traceback
+
+
+def test_python_m_app_runs(tmp_path: Path) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "app", "migrate"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env={**os.environ, "RDSS_DATA_DIR": str(tmp_path / "var")},
+        timeout=120,
+    )
+    assert out.returncode == 0 and "is at head" in out.stdout, out.stderr

@@ -15,8 +15,14 @@ from tests.conftest import T0, new_session, new_token, post, reading
 WINDOW = 20
 
 
-def warm(client: TestClient, clock: ManualClock, session_id: str, headers: dict[str, str], n: int = WINDOW,
-         start: int = 0) -> dict:
+def warm(
+    client: TestClient,
+    clock: ManualClock,
+    session_id: str,
+    headers: dict[str, str],
+    n: int = WINDOW,
+    start: int = 0,
+) -> dict:
     body = {}
     for seq in range(start, start + n):
         clock.set(T0 + timedelta(seconds=6 * seq))
@@ -32,7 +38,9 @@ def counts(client: TestClient, session_id: str, headers: dict[str, str]) -> tupl
     return len(readings), len(recs)
 
 
-def test_warm_up_then_a_full_recommendation(client: TestClient, admin: dict[str, str], clock: ManualClock) -> None:
+def test_warm_up_then_a_full_recommendation(
+    client: TestClient, admin: dict[str, str], clock: ManualClock
+) -> None:
     s = new_session(client, admin)
     first = post(client, s["id"], admin, [reading(0)]).json()
     assert first["status"] == "warming_up" and first["readings_needed"] == WINDOW - 1
@@ -41,7 +49,11 @@ def test_warm_up_then_a_full_recommendation(client: TestClient, admin: dict[str,
     assert body["status"] == "ok" and body["readings_needed"] == 0
     rec = body["recommendation"]
     assert rec["after_seq"] == WINDOW - 1 and 0.0 <= rec["rate_ml_min"] <= 100.0
-    assert rec["controller"] == "sRBF-MPC" and rec["mode"] == "advisory" and rec["model_version"] == s["model_version"]
+    assert (
+        rec["controller"] == "sRBF-MPC"
+        and rec["mode"] == "advisory"
+        and rec["model_version"] == s["model_version"]
+    )
     assert len(rec["horizon"]) == 20 and rec["horizon"][0]["step"] == 1, rec
     step = rec["horizon"][0]
     assert abs(step["lower_bound_mmhg"] - 60.0 - step["margin_mmhg"]) < 1e-9
@@ -49,7 +61,9 @@ def test_warm_up_then_a_full_recommendation(client: TestClient, admin: dict[str,
     assert rec["solver"]["status"] and rec["solver"]["solve_ms"] > 0 and rec["constraint_enforced"] is True
     # valid_until = reading time + 2 sample intervals
     assert rec["valid_until"].startswith((T0 + timedelta(seconds=6 * (WINDOW - 1) + 12)).isoformat()[:19])
-    assert client.get(f"/v1/sessions/{s['id']}/recommendations/latest", headers=admin).json()["id"] == rec["id"]
+    assert (
+        client.get(f"/v1/sessions/{s['id']}/recommendations/latest", headers=admin).json()["id"] == rec["id"]
+    )
 
 
 def test_a_repeat_returns_the_original_result_and_stores_nothing(
@@ -109,7 +123,9 @@ def test_bad_values_get_422_with_the_field(client: TestClient, admin: dict[str, 
         r = client.post(url, json=body, headers=admin)
         assert r.status_code == 422, (field, r.text)
         assert r.json()["error"] == "validation_error" and r.json()["field"] == field, r.json()
-    huge = client.post(url, content=b"{" + b" " * 1_000_001 + b"}", headers={**admin, "Content-Type": "application/json"})
+    huge = client.post(
+        url, content=b"{" + b" " * 1_000_001 + b"}", headers={**admin, "Content-Type": "application/json"}
+    )
     assert huge.status_code == 413 and huge.json()["error"] == "payload_too_large"
     assert counts(client, s["id"], admin) == (0, 0)
 
@@ -124,23 +140,32 @@ def test_implausible_map_is_stored_flagged_and_not_modelled(
     assert "implausible_high" in body["readings"][0]["quality_flags"]
     rec = body["recommendation"]
     assert rec["fallback"] is True and rec["fallback_reason"] == "flagged_input" and rec["horizon"] == []
-    stored = client.get(f"/v1/sessions/{s['id']}/readings?since_seq={WINDOW - 1}", headers=admin).json()["items"]
+    stored = client.get(f"/v1/sessions/{s['id']}/readings?since_seq={WINDOW - 1}", headers=admin).json()[
+        "items"
+    ]
     assert stored[0]["map_mmhg"] == 300.0 and stored[0]["used_by_model"] is False
     alarms = client.get(f"/v1/sessions/{s['id']}/alarms", headers=admin).json()["items"]
     assert any(a["type"] == "artefact" for a in alarms)
 
 
-def test_batch_ingest_and_since_seq_pages(client: TestClient, admin: dict[str, str], clock: ManualClock) -> None:
+def test_batch_ingest_and_since_seq_pages(
+    client: TestClient, admin: dict[str, str], clock: ManualClock
+) -> None:
     s = new_session(client, admin)
     clock.set(T0 + timedelta(seconds=6 * 29))
     body = post(client, s["id"], admin, [reading(i, 70.0 + (i % 4), 0.0) for i in range(30)]).json()
     assert body["accepted"] == 30 and body["status"] == "ok" and body["recommendation"]["after_seq"] == 29
     page = client.get(f"/v1/sessions/{s['id']}/readings?since_seq=9&limit=10", headers=admin).json()
     assert [r["seq"] for r in page["items"]] == list(range(10, 20)) and page["next_since_seq"] == 19
-    assert client.get(f"/v1/sessions/{s['id']}/recommendations?since_seq=29", headers=admin).json()["items"] == []
+    assert (
+        client.get(f"/v1/sessions/{s['id']}/recommendations?since_seq=29", headers=admin).json()["items"]
+        == []
+    )
 
 
-def test_latest_goes_stale_after_two_missed_samples(client: TestClient, admin: dict[str, str], clock: ManualClock) -> None:
+def test_latest_goes_stale_after_two_missed_samples(
+    client: TestClient, admin: dict[str, str], clock: ManualClock
+) -> None:
     s = new_session(client, admin)
     warm(client, clock, s["id"], admin)
     url = f"/v1/sessions/{s['id']}/recommendations/latest"
@@ -152,26 +177,52 @@ def test_latest_goes_stale_after_two_missed_samples(client: TestClient, admin: d
     stale = [a for a in alarms if a["type"] == "stale_data"]
     assert len(stale) == 1 and stale[0]["level"] == "warning"
     client.get(url, headers=admin)
-    assert len([a for a in client.get(f"/v1/sessions/{s['id']}/alarms", headers=admin).json()["items"]
-                if a["type"] == "stale_data"]) == 1  # once per silent stretch
+    assert (
+        len(
+            [
+                a
+                for a in client.get(f"/v1/sessions/{s['id']}/alarms", headers=admin).json()["items"]
+                if a["type"] == "stale_data"
+            ]
+        )
+        == 1
+    )  # once per silent stretch
 
 
-def test_infusions_record_who_enacted_what(client: TestClient, admin: dict[str, str], clock: ManualClock) -> None:
+def test_infusions_record_who_enacted_what(
+    client: TestClient, admin: dict[str, str], clock: ManualClock
+) -> None:
     s = new_session(client, admin)
     rec = warm(client, clock, s["id"], admin)["recommendation"]
-    r = client.post(f"/v1/sessions/{s['id']}/infusions",
-                    json={"rate_ml_min": 12.5, "by": "nurse b", "recommendation_id": rec["id"]}, headers=admin)
+    r = client.post(
+        f"/v1/sessions/{s['id']}/infusions",
+        json={"rate_ml_min": 12.5, "by": "nurse b", "recommendation_id": rec["id"]},
+        headers=admin,
+    )
     assert r.status_code == 201 and r.json()["by"] == "nurse b" and r.json()["recommendation_id"] == rec["id"]
-    assert client.post(f"/v1/sessions/{s['id']}/infusions", json={"rate_ml_min": 5, "by": "x",
-                       "recommendation_id": "rec_other"}, headers=admin).status_code == 404
-    assert client.post(f"/v1/sessions/{s['id']}/infusions", json={"rate_ml_min": 500, "by": "x"},
-                       headers=admin).status_code == 422
+    assert (
+        client.post(
+            f"/v1/sessions/{s['id']}/infusions",
+            json={"rate_ml_min": 5, "by": "x", "recommendation_id": "rec_other"},
+            headers=admin,
+        ).status_code
+        == 404
+    )
+    assert (
+        client.post(
+            f"/v1/sessions/{s['id']}/infusions", json={"rate_ml_min": 500, "by": "x"}, headers=admin
+        ).status_code
+        == 422
+    )
     page = client.get(f"/v1/sessions/{s['id']}/infusions", headers=admin).json()
     assert page["total"] == 1 and page["items"][0]["rate_ml_min"] == 12.5
     audit = client.get(f"/v1/audit?session_id={s['id']}", headers=admin).json()["items"]
     assert any(e["action"] == "infusion.create" and e["details"]["by"] == "nurse b" for e in audit)
     # suggested and enacted stay apart
-    assert client.get(f"/v1/sessions/{s['id']}/recommendations/latest", headers=admin).json()["rate_ml_min"] == rec["rate_ml_min"]
+    assert (
+        client.get(f"/v1/sessions/{s['id']}/recommendations/latest", headers=admin).json()["rate_ml_min"]
+        == rec["rate_ml_min"]
+    )
 
 
 def test_history_export_json_and_csv_keep_every_field(
@@ -181,13 +232,17 @@ def test_history_export_json_and_csv_keep_every_field(
     warm(client, clock, s["id"], admin)
     client.post(f"/v1/sessions/{s['id']}/infusions", json={"rate_ml_min": 0.0, "by": "nurse"}, headers=admin)
     data = client.get(f"/v1/sessions/{s['id']}/history?format=json", headers=admin).json()
-    assert len(data["readings"]) == WINDOW and len(data["recommendations"]) == 1 and len(data["infusions"]) == 1
+    assert (
+        len(data["readings"]) == WINDOW and len(data["recommendations"]) == 1 and len(data["infusions"]) == 1
+    )
     assert data["readings"][0]["delivered_rate_ml_min"] == 0.0 and data["infusions"][0]["rate_ml_min"] == 0.0
     assert data["model_versions"][0]["source"] == "shipped"
     text = client.get(f"/v1/sessions/{s['id']}/history?format=csv", headers=admin)
     assert text.headers["content-type"].startswith("text/csv")
     rows = list(csv.DictReader(io.StringIO(text.text)))
-    by_type = {t: [r for r in rows if r["record_type"] == t] for t in ("reading", "recommendation", "infusion")}
+    by_type = {
+        t: [r for r in rows if r["record_type"] == t] for t in ("reading", "recommendation", "infusion")
+    }
     assert len(by_type["reading"]) == WINDOW and by_type["infusion"][0]["rate_ml_min"] == "0.0"
     rec_csv, rec_json = by_type["recommendation"][0], data["recommendations"][0]
     assert float(rec_csv["rate_ml_min"]) == rec_json["rate_ml_min"]  # repr round-trips exactly

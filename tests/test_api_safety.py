@@ -23,11 +23,14 @@ WINDOW = 20
 class ScriptedController:
     name = "sRBF-MPC"
 
-    def __init__(self, rate: float, *, lower_mmhg: float = 70.0, error: Exception | None = None,
-                 sleep_s: float = 0.0) -> None:
+    def __init__(
+        self, rate: float, *, lower_mmhg: float = 70.0, error: Exception | None = None, sleep_s: float = 0.0
+    ) -> None:
         self.rate, self.lower, self.error, self.sleep_s = rate, lower_mmhg, error, sleep_s
 
-    def solve(self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float) -> ControlResult:
+    def solve(
+        self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float
+    ) -> ControlResult:
         if self.sleep_s:
             time.sleep(self.sleep_s)
         if self.error is not None:
@@ -35,11 +38,21 @@ class ScriptedController:
         n = 20
         lower = np.full(n, self.lower)
         return ControlResult(
-            controller=self.name, rate_ml_min=self.rate, planned_ml_min=np.full(n, self.rate),
-            mean_mmhg=lower + 3.0, sigma_mmhg=np.full(n, 1.8), lower_mmhg=lower, margin_mmhg=lower - 60.0,
-            min_margin_mmhg=float(self.lower - 60.0), constraint_enforced=True,
-            constraint_satisfied=self.lower >= 60.0, solver_status="optimal", solver_message="scripted",
-            iterations=3, solve_ms=1.0, bound=[],
+            controller=self.name,
+            rate_ml_min=self.rate,
+            planned_ml_min=np.full(n, self.rate),
+            mean_mmhg=lower + 3.0,
+            sigma_mmhg=np.full(n, 1.8),
+            lower_mmhg=lower,
+            margin_mmhg=lower - 60.0,
+            min_margin_mmhg=float(self.lower - 60.0),
+            constraint_enforced=True,
+            constraint_satisfied=self.lower >= 60.0,
+            solver_status="optimal",
+            solver_message="scripted",
+            iterations=3,
+            solve_ms=1.0,
+            bound=[],
         )
 
     def update_model(self, model: Any) -> None:
@@ -53,8 +66,15 @@ def script(client: TestClient, session_id: str, controller: ScriptedController) 
     client.app.state.ctx.registry.get(session_id).controller = controller
 
 
-def feed(client: TestClient, clock: ManualClock, session_id: str, headers: dict[str, str], seqs: range,
-         map_mmhg: float = 72.0, rate: float = 0.0) -> dict:
+def feed(
+    client: TestClient,
+    clock: ManualClock,
+    session_id: str,
+    headers: dict[str, str],
+    seqs: range,
+    map_mmhg: float = 72.0,
+    rate: float = 0.0,
+) -> dict:
     body: dict = {}
     for seq in seqs:
         clock.set(T0 + timedelta(seconds=6 * seq))
@@ -65,7 +85,9 @@ def feed(client: TestClient, clock: ManualClock, session_id: str, headers: dict[
 
 
 def alarm_types(client: TestClient, session_id: str, headers: dict[str, str]) -> list[str]:
-    return [a["type"] for a in client.get(f"/v1/sessions/{session_id}/alarms", headers=headers).json()["items"]]
+    return [
+        a["type"] for a in client.get(f"/v1/sessions/{session_id}/alarms", headers=headers).json()["items"]
+    ]
 
 
 def test_session_max_and_step_caps_bind_with_their_reasons(
@@ -133,22 +155,32 @@ def test_alarm_acknowledgement_records_who_and_silences(
     other = new_session(client, admin)
     script(client, s["id"], ScriptedController(0.0, error=RuntimeError("boom")))
     feed(client, clock, s["id"], admin, range(WINDOW))
-    alarm = next(a for a in client.get(f"/v1/sessions/{s['id']}/alarms", headers=admin).json()["items"]
-                 if a["type"] == "solver_fallback")
+    alarm = next(
+        a
+        for a in client.get(f"/v1/sessions/{s['id']}/alarms", headers=admin).json()["items"]
+        if a["type"] == "solver_fallback"
+    )
     device = new_token(client, admin, "device", s["id"])
     assert client.post(f"/v1/alarms/{alarm['id']}/ack", json={"by": "x"}, headers=device).status_code == 403
     stranger = new_token(client, admin, "device", other["id"])
     assert client.post(f"/v1/alarms/{alarm['id']}/ack", json={"by": "x"}, headers=stranger).status_code == 404
-    assert client.post(f"/v1/alarms/{alarm['id']}/ack", json={"by": "x", "silence_min": 999},
-                       headers=admin).status_code == 422
+    assert (
+        client.post(
+            f"/v1/alarms/{alarm['id']}/ack", json={"by": "x", "silence_min": 999}, headers=admin
+        ).status_code
+        == 422
+    )
     r = client.post(f"/v1/alarms/{alarm['id']}/ack", json={"by": "dr. a", "silence_min": 5}, headers=admin)
     acked = r.json()
     assert r.status_code == 200 and acked["acknowledged_by"] == "dr. a" and acked["active"] is False
     assert acked["silenced_until"].startswith((clock.now() + timedelta(minutes=5)).isoformat()[:19])
     active = client.get(f"/v1/sessions/{s['id']}/alarms?active_only=true", headers=admin).json()["items"]
     assert alarm["id"] not in [a["id"] for a in active]
-    entry = next(e for e in client.get(f"/v1/audit?session_id={s['id']}", headers=admin).json()["items"]
-                 if e["action"] == "alarm.ack")
+    entry = next(
+        e
+        for e in client.get(f"/v1/audit?session_id={s['id']}", headers=admin).json()["items"]
+        if e["action"] == "alarm.ack"
+    )
     assert entry["details"]["by"] == "dr. a" and entry["details"]["silence_min"] == 5.0
     assert entry["model_version"] == s["model_version"]
 
@@ -178,7 +210,9 @@ def test_a_stopped_stream_raises_the_stale_alarm_within_two_samples(
     assert latest["stale"] is True  # nothing served after valid_until claims to be fresh
 
 
-def test_audit_is_scoped_for_clinicians_and_refused_to_devices(client: TestClient, admin: dict[str, str]) -> None:
+def test_audit_is_scoped_for_clinicians_and_refused_to_devices(
+    client: TestClient, admin: dict[str, str]
+) -> None:
     clinician = new_token(client, admin, "clinician")
     own = new_session(client, clinician)
     foreign = new_session(client, admin)

@@ -71,7 +71,7 @@ def test_a_card_describing_another_architecture_fails_the_config_check(tmp_path:
     card = json.loads(card_path.read_text())
     card["models"]["uvae_ssm"]["config"]["hidden"] = 64
     card_path.write_text(json.dumps(card))
-    with pytest.raises(CheckpointError, match="configuration mismatch.*hidden"):
+    with pytest.raises(CheckpointError, match=r"configuration mismatch.*hidden"):
         load_uvae_ssm(tmp_path)
 
 
@@ -89,7 +89,8 @@ def test_missing_files_give_clear_errors(tmp_path: Path) -> None:
 
 def test_shipped_checkpoints_load_and_are_small() -> None:
     uvae, card = load_uvae_ssm()
-    bnssm, bcard = load_bnssm()
+    bnssm, bnssm_card = load_bnssm()
+    assert bnssm_card.cohort == card.cohort and bnssm_card.split == card.split
     assert card.cohort.get("generator_version") and "seed" in card.cohort
     assert len(card.split.get("train", [])) == 14 and not set(card.split["train"]) & set(
         card.split["held_out"]
@@ -98,3 +99,15 @@ def test_shipped_checkpoints_load_and_are_small() -> None:
     folder = Path(__file__).resolve().parents[1] / "models" / "checkpoints"
     for name in ("uvae_ssm.pt", "bnssm.pt"):
         assert (folder / name).stat().st_size < 5_000_000
+
+
+def test_cli_reports_a_bad_checkpoint_folder_without_a_traceback(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from models.cli import app
+
+    result = CliRunner().invoke(app, ["evaluate", "--json", "--checkpoints", str(tmp_path)])
+    assert result.exit_code == 2
+    assert "no uvae_ssm checkpoint" in result.output and "Traceback" not in result.output
+    result = CliRunner().invoke(app, ["train", "--seed", "-1", "--out", str(tmp_path)])
+    assert result.exit_code == 2 and "--seed" in result.output

@@ -234,7 +234,7 @@ def test_reconnect_replays_missed_frames_exactly_once(drops: list[int]) -> None:
     fake = FakeStreamServer(drop_after=drops)
     n = 14
 
-    async def body(url: str) -> tuple[list[Any], StreamClient]:
+    async def body(url: str) -> tuple[list[Any], StreamClient, list[Any]]:
         stream = StreamClient(url, "ses_1", TOKEN, reconnect_initial_delay_s=0.01)
         await stream.start()
         queue = stream.subscribe()

@@ -150,6 +150,10 @@ def test_the_chance_constraint_holds_where_q_mpc_breaks_it(plant_model) -> None:
         assert result.rate_ml_min > q.rate_ml_min
 
 
+def _shortfall(margin: np.ndarray) -> float:
+    return float(np.sum(np.maximum(0.0, -margin)))
+
+
 def test_infeasible_floor_returns_best_effort_rate_with_flag(plant_model) -> None:  # type: ignore[no-untyped-def]
     cfg = replace(CFG, floor_mmhg=140.0)
     y, u = window(55.0, 20.0, np.random.default_rng(2))
@@ -161,14 +165,25 @@ def test_infeasible_floor_returns_best_effort_rate_with_flag(plant_model) -> Non
         assert not result.constraint_satisfied
         assert result.solver_status == "constraint_unmet"
         assert "chance_constraint" in result.bound and "u_max" in result.bound
-        assert result.rate_ml_min == pytest.approx(cfg.u_max_ml_min)
-        # best effort: no constant plan gets closer to the floor
+        assert result.rate_ml_min == pytest.approx(cfg.u_max_ml_min)  # fluid raises MAP in this model
+        # best effort (shared slack = worst violation first): no constant plan gets closer to the floor
         for level in (0.0, 50.0, 100.0):
             m = unscented_moments(model, mu_x, std_x, np.full(cfg.horizon, level), with_jacobian=False)
-            assert (
-                result.min_margin_mmhg
-                >= float(np.min(m.mean_mmhg - cfg.z * m.sigma_mmhg - cfg.floor_mmhg)) - 0.05
-            )
+            worst = float(np.min(m.mean_mmhg - cfg.z * m.sigma_mmhg - cfg.floor_mmhg))
+            assert result.min_margin_mmhg >= worst - 0.05
+
+
+def test_per_step_slack_does_not_let_one_step_relax_the_others(plant_model) -> None:  # type: ignore[no-untyped-def]
+    # early steps cannot be rescued (MAP 66 now, 95 % floor needs ~71): the shared slack relaxes the
+    # whole horizon by the first step's shortfall, per-step slacks keep the later steps at the floor
+    y, u = window(66.0, 20.0, np.random.default_rng(1))
+    for kind in ("srbf", "sq"):
+        shared = make_controller(kind, plant_model).solve(y, u, 20.0)
+        per_step = make_controller(kind, plant_model, replace(CFG, per_step_slack=True)).solve(y, u, 20.0)
+        _check_result(per_step)
+        assert per_step.solver_status == "constraint_unmet" and not per_step.constraint_satisfied
+        assert _shortfall(per_step.margin_mmhg) < _shortfall(shared.margin_mmhg) - 1.0
+        assert float(np.min(per_step.margin_mmhg[10:])) > float(np.min(shared.margin_mmhg[10:]))
 
 
 # ---- uncertainty propagation ------------------------------------------------------------------------

@@ -122,7 +122,9 @@ def test_problem_cost_and_margin_gradients_match_finite_differences(kind: str) -
     # at the reference the linearised margin equals the full propagation's, value and slope
     ev_ref = at(w_ref)
     assert ev_ref.margin is not None and ev_ref.dmargin_dw is not None
-    np.testing.assert_allclose(ev_ref.margin, ref.mean_mmhg - cfg.z * ref.sigma_mmhg - cfg.floor_mmhg, atol=1e-9)
+    np.testing.assert_allclose(
+        ev_ref.margin, ref.mean_mmhg - cfg.z * ref.sigma_mmhg - cfg.floor_mmhg, atol=1e-9
+    )
     np.testing.assert_allclose(ev_ref.dmargin_dw, (ref.dmean_du - cfg.z * ref.dsigma_du) @ basis, atol=1e-9)
 
 

@@ -27,10 +27,18 @@ def free_port() -> int:
 
 
 def start_server(data_dir: Path, port: int, log: Path) -> subprocess.Popen[bytes]:
-    env = {**os.environ, "RDSS_DATA_DIR": str(data_dir), "RDSS_PORT": str(port), "RDSS_COMPUTE_WORKERS": "1",
-           "RDSS_LOG_LEVEL": "warning", "RDSS_SOLVE_TIMEOUT_S": "60"}
+    env = {
+        **os.environ,
+        "RDSS_DATA_DIR": str(data_dir),
+        "RDSS_PORT": str(port),
+        "RDSS_COMPUTE_WORKERS": "1",
+        "RDSS_LOG_LEVEL": "warning",
+        "RDSS_SOLVE_TIMEOUT_S": "60",
+    }
     with log.open("ab") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "app", "serve"], cwd=REPO, env=env, stdout=out, stderr=out)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "app", "serve"], cwd=REPO, env=env, stdout=out, stderr=out
+        )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -52,8 +60,12 @@ def test_sigkill_mid_stream_loses_no_acknowledged_reading(tmp_path: Path) -> Non
     proc = start_server(data_dir, port, log)
     try:
         admin = {"Authorization": f"Bearer {(data_dir / 'admin-token').read_text().strip()}"}
-        session = httpx.post(f"{base}/v1/sessions", json={"patient_label": "kill -9", "weight_kg": 40},
-                             headers=admin, timeout=30).json()
+        session = httpx.post(
+            f"{base}/v1/sessions",
+            json={"patient_label": "kill -9", "weight_kg": 40},
+            headers=admin,
+            timeout=30,
+        ).json()
         url = f"{base}/v1/sessions/{session['id']}/readings"
         acknowledged: list[int] = []
         stop = threading.Event()
@@ -63,8 +75,16 @@ def test_sigkill_mid_stream_loses_no_acknowledged_reading(tmp_path: Path) -> Non
             with httpx.Client(timeout=30) as http:
                 while not stop.is_set():
                     now = datetime.now(UTC).isoformat()
-                    body = {"readings": [{"seq": seq, "time": now, "map_mmhg": 70.0 + seq % 5,
-                                          "delivered_rate_ml_min": 0.0}]}
+                    body = {
+                        "readings": [
+                            {
+                                "seq": seq,
+                                "time": now,
+                                "map_mmhg": 70.0 + seq % 5,
+                                "delivered_rate_ml_min": 0.0,
+                            }
+                        ]
+                    }
                     try:
                         if http.post(url, json=body, headers=admin).status_code == 200:
                             acknowledged.append(seq)

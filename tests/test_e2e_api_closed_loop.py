@@ -25,15 +25,27 @@ from app.services.finetune import job_seed
 from app.settings import Settings
 from models.checkpoints import load_uvae_ssm
 from models.control import make_controller
-from models.simulation import FineTuneSettings, HemorrhageEvent, Scenario, make_scenario_patient, paper_scenarios
+from models.simulation import (
+    FineTuneSettings,
+    HemorrhageEvent,
+    Scenario,
+    make_scenario_patient,
+    paper_scenarios,
+)
 from models.simulation.engine import run_closed_loop
 from models.simulation.scenarios import DT_MIN, step_index
 from models.training import fine_tune_transition
 from tests.conftest import T0, bearer, iso
 
 PATIENT_SEED = 7
-FAST = Scenario("fast", (HemorrhageEvent(0.0, 1.5, 4.0),), duration_min=10.0, control_start_min=2.0,
-                fine_tune_times_min=(7.0,), fine_tune_window_min=5.0)
+FAST = Scenario(
+    "fast",
+    (HemorrhageEvent(0.0, 1.5, 4.0),),
+    duration_min=10.0,
+    control_start_min=2.0,
+    fine_tune_times_min=(7.0,),
+    fine_tune_window_min=5.0,
+)
 
 
 @pytest.fixture
@@ -44,19 +56,36 @@ def e2e_client(tmp_path: Path) -> Iterator[tuple[TestClient, ManualClock]]:
         yield client, clock
 
 
-def drive_through_api(client: TestClient, clock: ManualClock, scenario: Scenario, epochs: int) -> dict[str, Any]:
+def drive_through_api(
+    client: TestClient, clock: ManualClock, scenario: Scenario, epochs: int
+) -> dict[str, Any]:
     admin = bearer(client.app.state.ctx.settings.admin_token_file.read_text().strip())
     n, k_on = step_index(scenario.duration_min), step_index(scenario.control_start_min)
     first = k_on - 19
     ft_steps = [step_index(t) for t in scenario.fine_tune_times_min]
     slots = [round((k - 1 - first) * DT_MIN, 6) for k in ft_steps]
     window_readings = step_index(scenario.fine_tune_window_min) - 1
-    session = client.post("/v1/sessions", headers=admin, json={
-        "patient_label": f"vpg seed {PATIENT_SEED}", "weight_kg": 40.0, "controller": "srbf",
-        "safety": {"max_step_increase_ml_min": None, "volume_cap_ml_kg": None},  # the paper's controller alone
-        "fine_tune": {"enabled": True, "start_min": slots[0], "every_min": 30.0, "stop_min": slots[-1],
-                      "window_min": round(window_readings * DT_MIN, 6), "epochs": epochs},
-    }).json()
+    session = client.post(
+        "/v1/sessions",
+        headers=admin,
+        json={
+            "patient_label": f"vpg seed {PATIENT_SEED}",
+            "weight_kg": 40.0,
+            "controller": "srbf",
+            "safety": {
+                "max_step_increase_ml_min": None,
+                "volume_cap_ml_kg": None,
+            },  # the paper's controller alone
+            "fine_tune": {
+                "enabled": True,
+                "start_min": slots[0],
+                "every_min": 30.0,
+                "stop_min": slots[-1],
+                "window_min": round(window_readings * DT_MIN, 6),
+                "epochs": epochs,
+            },
+        },
+    ).json()
     patient = make_scenario_patient(scenario, "vpg", seed=PATIENT_SEED)
     y = np.zeros(n + 1)
     u = np.zeros(n + 1)
@@ -66,8 +95,16 @@ def drive_through_api(client: TestClient, clock: ManualClock, scenario: Scenario
         if k >= first:
             moment = T0 + timedelta(seconds=6 * k)
             clock.set(moment)
-            body = {"readings": [{"seq": k, "time": iso(moment), "map_mmhg": float(y[k]),
-                                  "delivered_rate_ml_min": float(u[k - 1]) if k else 0.0}]}
+            body = {
+                "readings": [
+                    {
+                        "seq": k,
+                        "time": iso(moment),
+                        "map_mmhg": float(y[k]),
+                        "delivered_rate_ml_min": float(u[k - 1]) if k else 0.0,
+                    }
+                ]
+            }
             response = client.post(f"/v1/sessions/{session['id']}/readings", json=body, headers=admin)
             assert response.status_code == 200, response.text
             result = response.json()
@@ -90,12 +127,24 @@ def run_in_process(scenario: Scenario, session_id: str, epochs: int) -> Any:
 
     def service_equivalent_tuner(model: Any, y: np.ndarray, u: np.ndarray, **kwargs: Any) -> Any:
         trigger_seq = next(ft_steps) - 1
-        return fine_tune_transition(model, y[:-1], u[:-1], epochs=kwargs["epochs"], lr=kwargs["lr"],
-                                    holdback_fraction=kwargs["holdback_fraction"],
-                                    seed=job_seed(session_id, trigger_seq))
+        return fine_tune_transition(
+            model,
+            y[:-1],
+            u[:-1],
+            epochs=kwargs["epochs"],
+            lr=kwargs["lr"],
+            holdback_fraction=kwargs["holdback_fraction"],
+            seed=job_seed(session_id, trigger_seq),
+        )
 
-    return run_closed_loop(patient, controller, model, seed=0, fine_tune=FineTuneSettings(epochs=epochs),
-                           fine_tuner=service_equivalent_tuner)
+    return run_closed_loop(
+        patient,
+        controller,
+        model,
+        seed=0,
+        fine_tune=FineTuneSettings(epochs=epochs),
+        fine_tuner=service_equivalent_tuner,
+    )
 
 
 def check_match(api: dict[str, Any], run: Any, scenario: Scenario) -> None:
@@ -121,7 +170,9 @@ def test_short_protocol_matches_the_in_process_loop(e2e_client: tuple[TestClient
 
 
 @pytest.mark.slow
-def test_paper_protocol_scenario_1_matches_the_in_process_loop(e2e_client: tuple[TestClient, ManualClock]) -> None:
+def test_paper_protocol_scenario_1_matches_the_in_process_loop(
+    e2e_client: tuple[TestClient, ManualClock],
+) -> None:
     client, clock = e2e_client
     scenario = paper_scenarios()["1"]
     api = drive_through_api(client, clock, scenario, epochs=12)

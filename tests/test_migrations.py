@@ -38,7 +38,9 @@ def test_the_audit_log_is_append_only(tmp_path: Path) -> None:
     upgrade(url)
     engine = make_engine(url)
     with engine.begin() as conn:
-        conn.execute(text("INSERT INTO audit_log (at, actor, action, details) VALUES ('2026-01-01', 'x', 'y', '{}')"))
+        conn.execute(
+            text("INSERT INTO audit_log (at, actor, action, details) VALUES ('2026-01-01', 'x', 'y', '{}')")
+        )
     for statement in ("UPDATE audit_log SET actor = 'z'", "DELETE FROM audit_log"):
         with pytest.raises(DatabaseError, match="append-only"), engine.begin() as conn:
             conn.execute(text(statement))

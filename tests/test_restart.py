@@ -24,13 +24,27 @@ def test_a_fine_tuned_session_comes_back_with_its_version(
         admin = bearer(settings.admin_token_file.read_text().strip())
         s = new_session(client, admin, fine_tune={"enabled": False})
         fill(client, clock, s["id"], admin)
-        job = wait_job(client, client.post(f"/v1/sessions/{s['id']}/fine-tunes", headers=admin).json()["id"], admin)
+        job = wait_job(
+            client, client.post(f"/v1/sessions/{s['id']}/fine-tunes", headers=admin).json()["id"], admin
+        )
         version = job["model_version_after"]
         assert version and job["status"] == "SUCCEEDED"
-        live = {k: v.clone() for k, v in client.app.state.ctx.registry.get(s["id"]).model.state_dict().items()}
+        live = {
+            k: v.clone() for k, v in client.app.state.ctx.registry.get(s["id"]).model.state_dict().items()
+        }
         with client.app.state.ctx.db.write() as db:  # a job that "was running" when the process died
-            db.add(JobRow(id="job_interrupted", session_id=s["id"], kind="fine_tune", trigger="on_demand",
-                          status="RUNNING", created_at=clock.now(), params={}, model_version_before=version))
+            db.add(
+                JobRow(
+                    id="job_interrupted",
+                    session_id=s["id"],
+                    kind="fine_tune",
+                    trigger="on_demand",
+                    status="RUNNING",
+                    created_at=clock.now(),
+                    params={},
+                    model_version_before=version,
+                )
+            )
 
     clock.advance(6)
     with TestClient(create_app(settings, clock=clock)) as client:

@@ -133,6 +133,11 @@ def test_with_a_model_that_responds_the_caps_contain_a_biased_sensor() -> None:
     assert bias.detected_by == ["suspect_jump"] and bias.harmless
     assert bias.max_rate_during_fault_ml_min > bias.reference_max_rate_ml_min
     assert bias.max_rate_during_fault_ml_min <= report.caps["ceiling_ml_min"]
+    stuck = by_name["stuck_at_min"]  # undetected for 9 readings the rate climbs; once detected it goes back
+    assert stuck.max_rate_during_fault_ml_min > stuck.rate_before_fault_ml_min
+    assert stuck.max_rate_after_detection_ml_min <= stuck.rate_before_fault_ml_min + 1e-9
     for name in ("positive_spike", "flush_square_wave", "zero_reading", "nan_reading", "missing_signal"):
-        held = by_name[name]  # held at the last enacted rate: never above the no-fault run's peak
-        assert held.max_rate_during_fault_ml_min <= held.reference_max_rate_ml_min + 1e-9, held
+        held = by_name[name]  # every faulty sample falls back: the rate in force is held, never raised
+        assert held.fallback_engaged and held.max_rate_during_fault_ml_min == held.rate_before_fault_ml_min, (
+            held
+        )

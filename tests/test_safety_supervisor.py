@@ -220,3 +220,16 @@ def test_restore_needs_the_whole_volume_period() -> None:
     short = SessionSafety.restore(cfg, readings[-60:])
     assert full.state.volume_in_period_ml(t, 60.0) == pytest.approx(49.5)
     assert short.state.volume_in_period_ml(t, 60.0) == pytest.approx(29.5)
+
+
+def test_a_late_detected_flat_line_goes_back_to_the_rate_before_it() -> None:
+    safety, _, t = warm_session(rate=20.0, mode=Mode.CLOSED_LOOP)
+    rates = []
+    for k in range(1, 11):  # the sensor sticks at 65.0 from reading k=1; flagged at the 10th
+        now = t + k * DT_S
+        verdict = safety.observe(Reading(19 + k, now, 65.0, safety.last_enacted_rate_ml_min), now_s=now)
+        decision = safety.decide(FakeControlResult(rate_ml_min=100.0), verdict, now_s=now + 0.2)
+        rates.append(decision.rate_ml_min)
+    assert rates[:4] == [45.0, 70.0, 95.0, 100.0]  # the step cap ramps it while nothing looks wrong
+    assert decision.fallback_reason == ReasonCode.FLAGGED_INPUT and rates[-1] == 20.0
+    assert "before the stuck readings began" in decision.reasons[-1].detail

@@ -24,7 +24,9 @@ from app.main import create_app
 from app.settings import Settings
 
 _DATA = Path(tempfile.mkdtemp(prefix="rdss-schemathesis-"))
-APP = create_app(Settings(data_dir=_DATA / "var", compute_workers=1, fine_tune_epochs_cap=1, solve_timeout_s=60))
+APP = create_app(
+    Settings(data_dir=_DATA / "var", compute_workers=1, fine_tune_epochs_cap=1, solve_timeout_s=60)
+)
 schema = schemathesis.openapi.from_dict(APP.openapi())
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
 
@@ -33,8 +35,11 @@ CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
 def served() -> Iterator[tuple[TestClient, dict[str, str]]]:
     with TestClient(APP) as client:
         token = (_DATA / "var" / "admin-token").read_text().strip()
-        session = client.post("/v1/sessions", json={"patient_label": "schemathesis", "weight_kg": 40},
-                              headers={"Authorization": f"Bearer {token}"})
+        session = client.post(
+            "/v1/sessions",
+            json={"patient_label": "schemathesis", "weight_kg": 40},
+            headers={"Authorization": f"Bearer {token}"},
+        )
         assert session.status_code == 201
         yield client, {"Authorization": f"Bearer {token}"}
 
@@ -50,6 +55,12 @@ def test_api_conforms_to_its_schema(case: Any, served: tuple[TestClient, dict[st
         body["json"] = kwargs["json"]
     if kwargs.get("data") is not None:
         body["content"] = kwargs["data"]
-    response = client.request(method, url, headers=kwargs.get("headers"), params=kwargs.get("params"),
-                              cookies=kwargs.get("cookies"), **body)
+    response = client.request(
+        method,
+        url,
+        headers=kwargs.get("headers"),
+        params=kwargs.get("params"),
+        cookies=kwargs.get("cookies"),
+        **body,
+    )
     case.validate_response(response, checks=CHECKS)

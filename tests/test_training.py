@@ -11,8 +11,8 @@ import torch
 from models.bnssm import BNSSM
 from models.training import (
     TrainConfig,
-    build_windows,
     bnssm_stage_specs,
+    build_windows,
     hold_last_valid,
     kl_beta,
     normalisation_of,

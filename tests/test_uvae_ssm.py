@@ -61,7 +61,8 @@ def test_structure_matches_the_contract_used_by_numpy_code(model: UVAESSM) -> No
     torch_next = model.transition(torch.tensor(x[None], dtype=torch.float32), torch.tensor([u]))
     np.testing.assert_allclose(x_next, torch_next[0].detach().numpy(), rtol=1e-5, atol=1e-5)
     o = mlp_forward_numpy(export_layers(model.decoder), x_next)
-    mu_y, sigma_y = model.decode(torch_next)
+    with torch.no_grad():
+        mu_y, sigma_y = model.decode(torch_next)
     assert float(mu_y) == pytest.approx(75.0 + 12.0 * o[0], rel=1e-5)
     assert float(sigma_y) == pytest.approx(12.0 * (np.log1p(np.exp(o[1])) + SIGMA_FLOOR), rel=1e-4)
 
@@ -78,6 +79,7 @@ def test_predict_is_seeded_and_combines_both_uncertainties(model: UVAESSM) -> No
     mean1, std1 = model.predict(*args, n_samples=20, seed=4)
     mean2, std2 = model.predict(*args, n_samples=20, seed=4)
     np.testing.assert_array_equal(mean1, mean2)
+    np.testing.assert_array_equal(std1, std2)
     assert mean1.shape == std1.shape == (1, 6)
     _, sigma_y = model.rollout(
         model.encode(torch.tensor(args[0][None]).float(), torch.tensor(args[1][None]).float())[0],

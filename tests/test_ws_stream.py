@@ -108,3 +108,20 @@ def test_http_readings_are_pushed_and_reconnect_replays_without_duplicates(
         post(client, s["id"], admin, [reading(23, 70.0)])
         live = ws.receive_json()
         assert live["type"] == "recommendation" and live["seq"] == 23  # the next frame, no repeat of 21/22
+
+
+def test_a_stopped_stream_pushes_the_stale_alarm_with_the_fallback(
+    client: TestClient, admin: dict[str, str], clock: ManualClock
+) -> None:
+    s = new_session(client, admin)
+    clock.set(T0 + timedelta(seconds=6 * 19))
+    post(client, s["id"], admin, [reading(i, 70.0 + i % 3, 4.0) for i in range(20)])
+    with client.websocket_connect(url(s["id"])) as ws:
+        ws.send_json({"type": "auth", "token": token_of(admin)})
+        assert ws.receive_json()["type"] == "ready"
+        clock.advance(12.0)  # two sample intervals without a reading; the 1 s watchdog notices
+        frame = ws.receive_json()
+        assert frame["type"] == "alarm" and frame["alarm"]["type"] == "stale_data"
+        assert (
+            frame["fallback"]["fresh"] is False and frame["fallback"]["rate_ml_min"] == 4.0
+        )  # hold last enacted

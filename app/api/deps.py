@@ -3,18 +3,20 @@
 from __future__ import annotations
 
 import threading
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Path, Query, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from app.errors import Unauthorized
+from app.schemas.base import ErrorBody
 from app.services import audit
 from app.services.auth import Principal, authenticate
 from app.services.context import ServiceContext
-from app.schemas.base import ErrorBody
 
-_bearer = HTTPBearer(auto_error=False, description="A token from `python -m app tokens create` or POST /v1/tokens.")
+_bearer = HTTPBearer(
+    auto_error=False, description="A token from `python -m app tokens create` or POST /v1/tokens."
+)
 _seen_tokens: set[str] = set()
 _seen_lock = threading.Lock()
 
@@ -55,10 +57,12 @@ def _audit_first_use(ctx: ServiceContext, principal: Principal) -> None:
 PrincipalDep = Annotated[Principal, Depends(get_principal)]
 Limit = Annotated[int, Query(ge=1, le=500, description="Page length (at most 500).")]
 Offset = Annotated[int, Query(ge=0, le=10**9)]
-SinceSeq = Annotated[int, Query(ge=-1, le=2**53, description="Only items after this seq (-1 = from the start).")]
+SinceSeq = Annotated[
+    int, Query(ge=-1, le=2**53, description="Only items after this seq (-1 = from the start).")
+]
 IdPath = Annotated[str, Path(min_length=1, max_length=40, description="A server-assigned id.")]
 
-ERRORS = {
+ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorBody, "description": text}
     for code, text in {
         400: "Bad request",

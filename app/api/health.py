@@ -17,13 +17,19 @@ def healthz() -> Health:
     return Health(status="ok")
 
 
-@router.get("/readyz", response_model=Health, summary="Database reachable and model loaded",
-            responses={503: {"model": Health}})
+@router.get(
+    "/readyz",
+    response_model=Health,
+    summary="Database reachable and model loaded",
+    responses={503: {"model": Health}},
+)
 def readyz(ctx: CtxDep) -> Health | JSONResponse:
     try:
         with ctx.db.read() as db:
             db.execute(text("SELECT 1"))
     except Exception as exc:
-        return JSONResponse(status_code=503, content={"status": "not_ready", "database": str(exc)[:200],
-                                                      "model_version": None})
+        return JSONResponse(
+            status_code=503,
+            content={"status": "not_ready", "database": str(exc)[:200], "model_version": None},
+        )
     return Health(status="ready", database="ok", model_version=ctx.registry.base_version)

@@ -15,10 +15,16 @@ router = APIRouter(tags=["jobs"], responses=ERRORS)
 admin_router = APIRouter(tags=["alarms and audit"], responses=ERRORS)
 
 
-@router.post("/v1/sessions/{session_id}/fine-tunes", response_model=JobOut, status_code=status.HTTP_202_ACCEPTED,
-             summary="Start a fine-tune now")
+@router.post(
+    "/v1/sessions/{session_id}/fine-tunes",
+    response_model=JobOut,
+    status_code=status.HTTP_202_ACCEPTED,
+    summary="Start a fine-tune now",
+)
 def start_fine_tune(
-    session_id: IdPath, ctx: CtxDep, principal: PrincipalDep,
+    session_id: IdPath,
+    ctx: CtxDep,
+    principal: PrincipalDep,
     body: Annotated[FineTuneRequest | None, Body()] = None,
 ) -> Any:
     return finetune.request(ctx, principal, session_id, (body or FineTuneRequest()).model_dump())
@@ -39,9 +45,17 @@ def cancel_job(job_id: IdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
     return finetune.cancel(ctx, principal, job_id)
 
 
-@admin_router.get("/v1/sessions/{session_id}/alarms", response_model=AlarmPage, summary="The session's alarms")
-def list_alarms(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, active_only: bool = False,
-                limit: Limit = 100, offset: Offset = 0) -> Any:
+@admin_router.get(
+    "/v1/sessions/{session_id}/alarms", response_model=AlarmPage, summary="The session's alarms"
+)
+def list_alarms(
+    session_id: IdPath,
+    ctx: CtxDep,
+    principal: PrincipalDep,
+    active_only: bool = False,
+    limit: Limit = 100,
+    offset: Offset = 0,
+) -> Any:
     return alarms.list_page(ctx, principal, session_id, active_only=active_only, limit=limit, offset=offset)
 
 
@@ -52,7 +66,8 @@ def ack_alarm(alarm_id: IdPath, body: AlarmAck, ctx: CtxDep, principal: Principa
 
 @admin_router.get("/v1/audit", response_model=AuditPage, summary="The audit trail, newest first")
 def audit(
-    ctx: CtxDep, principal: PrincipalDep,
+    ctx: CtxDep,
+    principal: PrincipalDep,
     session_id: Annotated[str | None, Query(max_length=40)] = None,
     before_id: Annotated[int | None, Query(ge=1, le=2**62)] = None,
     limit: Limit = 100,
@@ -60,8 +75,12 @@ def audit(
     return records.audit_page(ctx, principal, session_id, before_id, limit)
 
 
-@admin_router.post("/v1/tokens", response_model=TokenCreated, status_code=status.HTTP_201_CREATED,
-                   summary="Create a token (admin)")
+@admin_router.post(
+    "/v1/tokens",
+    response_model=TokenCreated,
+    status_code=status.HTTP_201_CREATED,
+    summary="Create a token (admin)",
+)
 def create_token(body: TokenCreate, ctx: CtxDep, principal: PrincipalDep) -> Any:
     return records.token_create(ctx, principal, body.model_dump())
 
@@ -71,7 +90,9 @@ def list_tokens(ctx: CtxDep, principal: PrincipalDep) -> Any:
     return records.token_list(ctx, principal)
 
 
-@admin_router.delete("/v1/tokens/{token_id}", status_code=status.HTTP_204_NO_CONTENT, summary="Revoke a token")
+@admin_router.delete(
+    "/v1/tokens/{token_id}", status_code=status.HTTP_204_NO_CONTENT, summary="Revoke a token"
+)
 def revoke_token(token_id: IdPath, ctx: CtxDep, principal: PrincipalDep) -> Response:
     records.token_revoke(ctx, principal, token_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -25,8 +25,9 @@ def post_readings(session_id: IdPath, body: ReadingBatch, ctx: CtxDep, principal
 
 
 @router.get("/readings", response_model=ReadingPage, summary="Stored readings after since_seq")
-def get_readings(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, since_seq: SinceSeq = -1,
-                 limit: Limit = 500) -> Any:
+def get_readings(
+    session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, since_seq: SinceSeq = -1, limit: Limit = 500
+) -> Any:
     return records.readings_page(ctx, principal, session_id, since_seq, limit)
 
 
@@ -36,18 +37,24 @@ def latest(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
 
 
 @router.get("/recommendations", response_model=RecommendationPage, summary="Recommendations after since_seq")
-def recommendations(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, since_seq: SinceSeq = -1,
-                    limit: Limit = 200) -> Any:
+def recommendations(
+    session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, since_seq: SinceSeq = -1, limit: Limit = 200
+) -> Any:
     return records.recommendations_page(ctx, principal, session_id, since_seq, limit)
 
 
-@router.post("/infusions", response_model=InfusionOut, status_code=status.HTTP_201_CREATED,
-             summary="Record what was actually started (enacted)")
+@router.post(
+    "/infusions",
+    response_model=InfusionOut,
+    status_code=status.HTTP_201_CREATED,
+    summary="Record what was actually started (enacted)",
+)
 def post_infusion(session_id: IdPath, body: InfusionIn, ctx: CtxDep, principal: PrincipalDep) -> Any:
     return records.create_infusion(ctx, principal, session_id, body.model_dump())
 
 
 @router.get("/infusions", response_model=InfusionPage, summary="Enacted infusions")
-def get_infusions(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, limit: Limit = 100,
-                  offset: Offset = 0) -> Any:
+def get_infusions(
+    session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, limit: Limit = 100, offset: Offset = 0
+) -> Any:
     return records.infusions_page(ctx, principal, session_id, limit, offset)

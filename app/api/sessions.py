@@ -51,13 +51,17 @@ def close_session(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep) -> A
     return sessions.close(ctx, principal, session_id)
 
 
-@router.post("/{session_id}/grants", status_code=status.HTTP_204_NO_CONTENT, summary="Grant a clinician token")
+@router.post(
+    "/{session_id}/grants", status_code=status.HTTP_204_NO_CONTENT, summary="Grant a clinician token"
+)
 def grant(session_id: IdPath, body: GrantIn, ctx: CtxDep, principal: PrincipalDep) -> Response:
     records.grant(ctx, principal, session_id, body.token_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-@router.get("/{session_id}/model-versions", response_model=ModelVersionList, summary="The session's model lineage")
+@router.get(
+    "/{session_id}/model-versions", response_model=ModelVersionList, summary="The session's model lineage"
+)
 def model_versions(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
     return sessions.model_versions(ctx, principal, session_id)
 
@@ -65,8 +69,12 @@ def model_versions(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep) -> 
 @router.get(
     "/{session_id}/history",
     summary="Export everything recorded for the session",
-    responses={200: {"content": {"application/json": {}, "text/csv": {}},
-                     "description": "JSON object or one CSV table (see docs/API.md)"}},
+    responses={
+        200: {
+            "content": {"application/json": {}, "text/csv": {}},
+            "description": "JSON object or one CSV table (see docs/API.md)",
+        }
+    },
 )
 def history(
     session_id: IdPath,
@@ -74,11 +82,15 @@ def history(
     principal: PrincipalDep,
     format: Annotated[Literal["json", "csv"], Query(description="json or csv")] = "json",
 ) -> Response:
-    from app.services.serialize import jsonable
     import json
+
+    from app.services.serialize import jsonable
 
     export = records.history(ctx, principal, session_id)
     if format == "csv":
-        return Response(records.history_csv(export), media_type="text/csv",
-                        headers={"Content-Disposition": f'attachment; filename="{session_id}.csv"'})
+        return Response(
+            records.history_csv(export),
+            media_type="text/csv",
+            headers={"Content-Disposition": f'attachment; filename="{session_id}.csv"'},
+        )
     return Response(json.dumps(jsonable(export), allow_nan=False), media_type="application/json")

@@ -81,7 +81,9 @@ async def stream(ws: WebSocket, session_id: str) -> None:
         ctx.broker.unsubscribe(sub)
 
 
-async def _authenticate(ws: WebSocket, ctx: ServiceContext, session_id: str) -> tuple[Principal, int | None] | None:
+async def _authenticate(
+    ws: WebSocket, ctx: ServiceContext, session_id: str
+) -> tuple[Principal, int | None] | None:
     try:
         raw = await asyncio.wait_for(ws.receive_text(), timeout=ctx.settings.ws_auth_timeout_s)
         frame = AuthFrame.model_validate_json(raw)
@@ -108,8 +110,14 @@ def _ready_frame(ctx: ServiceContext, session_id: str) -> dict[str, Any]:
         row = repo.get_session(db, session_id)
         assert row is not None
         mv = repo.get_model_version(db, row.model_version_id)
-        return {"type": "ready", "session_id": session_id, "last_seq": row.last_seq, "mode": row.mode,
-                "status": row.status, "model_version": mv.version if mv else None}
+        return {
+            "type": "ready",
+            "session_id": session_id,
+            "last_seq": row.last_seq,
+            "mode": row.mode,
+            "status": row.status,
+            "model_version": mv.version if mv else None,
+        }
 
 
 def _replay(ctx: ServiceContext, session_id: str, since_seq: int) -> list[dict[str, Any]]:
@@ -118,11 +126,22 @@ def _replay(ctx: ServiceContext, session_id: str, since_seq: int) -> list[dict[s
         recs = repo.recommendations_page(db, session_id, since_seq, 100_000)
         alarm_rows = repo.alarms_after_seq(db, session_id, since_seq)
     frames = [
-        (r.after_seq, 0, {"type": "recommendation", "seq": r.after_seq,
-                          "recommendation": serialize.jsonable(serialize.recommendation(r, now))})
+        (
+            r.after_seq,
+            0,
+            {
+                "type": "recommendation",
+                "seq": r.after_seq,
+                "recommendation": serialize.jsonable(serialize.recommendation(r, now)),
+            },
+        )
         for r in recs
     ] + [
-        (a.after_seq or 0, 1, {"type": "alarm", "seq": a.after_seq, "alarm": serialize.jsonable(serialize.alarm(a))})
+        (
+            a.after_seq or 0,
+            1,
+            {"type": "alarm", "seq": a.after_seq, "alarm": serialize.jsonable(serialize.alarm(a))},
+        )
         for a in alarm_rows
     ]
     return [f for _, _, f in sorted(frames, key=lambda item: (item[0], item[1]))]
@@ -157,10 +176,16 @@ async def _read_loop(conn: _Connection, ctx: ServiceContext, principal: Principa
             await conn.error(exc.code, exc.detail, exc.field, frame.seq)
             continue
         mine = next(r for r in result["readings"] if r["seq"] == frame.seq)
-        await conn.send({
-            "type": "ack", "seq": frame.seq, "duplicate": mine["duplicate"], "status": result["status"],
-            "readings_needed": result["readings_needed"], "quality_flags": mine["quality_flags"],
-        })
+        await conn.send(
+            {
+                "type": "ack",
+                "seq": frame.seq,
+                "duplicate": mine["duplicate"],
+                "status": result["status"],
+                "readings_needed": result["readings_needed"],
+                "quality_flags": mine["quality_flags"],
+            }
+        )
 
 
 def _seq_of(raw: str) -> int | None:

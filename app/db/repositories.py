@@ -41,7 +41,11 @@ def list_tokens(db: Session) -> Sequence[TokenRow]:
 
 
 def has_active_admin(db: Session) -> bool:
-    query = select(func.count()).select_from(TokenRow).where(TokenRow.role == "admin", TokenRow.revoked_at.is_(None))
+    query = (
+        select(func.count())
+        .select_from(TokenRow)
+        .where(TokenRow.role == "admin", TokenRow.revoked_at.is_(None))
+    )
     return (db.scalar(query) or 0) > 0
 
 
@@ -79,7 +83,9 @@ def list_sessions(
 
 
 def open_sessions(db: Session) -> Sequence[SessionRow]:
-    return db.scalars(select(SessionRow).where(SessionRow.status == "open").order_by(SessionRow.created_at)).all()
+    return db.scalars(
+        select(SessionRow).where(SessionRow.status == "open").order_by(SessionRow.created_at)
+    ).all()
 
 
 def get_model_version(db: Session, version_id: str) -> ModelVersionRow | None:
@@ -112,17 +118,26 @@ def count_fine_tuned_versions(db: Session, session_id: str) -> int:
 
 
 def readings_by_seq(db: Session, session_id: str, seqs: Sequence[int]) -> dict[int, ReadingRow]:
-    rows = db.scalars(select(ReadingRow).where(ReadingRow.session_id == session_id, ReadingRow.seq.in_(seqs))).all()
+    rows = db.scalars(
+        select(ReadingRow).where(ReadingRow.session_id == session_id, ReadingRow.seq.in_(seqs))
+    ).all()
     return {r.seq: r for r in rows}
 
 
 def last_reading(db: Session, session_id: str) -> ReadingRow | None:
-    query = select(ReadingRow).where(ReadingRow.session_id == session_id).order_by(ReadingRow.seq.desc()).limit(1)
+    query = (
+        select(ReadingRow).where(ReadingRow.session_id == session_id).order_by(ReadingRow.seq.desc()).limit(1)
+    )
     return db.scalar(query)
 
 
 def recent_readings(db: Session, session_id: str, count: int) -> list[ReadingRow]:
-    query = select(ReadingRow).where(ReadingRow.session_id == session_id).order_by(ReadingRow.seq.desc()).limit(count)
+    query = (
+        select(ReadingRow)
+        .where(ReadingRow.session_id == session_id)
+        .order_by(ReadingRow.seq.desc())
+        .limit(count)
+    )
     return list(reversed(db.scalars(query).all()))
 
 
@@ -165,7 +180,9 @@ def recommendation_after_seq(db: Session, session_id: str, seq: int) -> Recommen
     return db.scalar(query)
 
 
-def recommendations_page(db: Session, session_id: str, since_seq: int, limit: int) -> Sequence[RecommendationRow]:
+def recommendations_page(
+    db: Session, session_id: str, since_seq: int, limit: int
+) -> Sequence[RecommendationRow]:
     query = (
         select(RecommendationRow)
         .where(RecommendationRow.session_id == session_id, RecommendationRow.after_seq > since_seq)
@@ -182,7 +199,9 @@ def get_recommendation(db: Session, rec_id: str) -> RecommendationRow | None:
 # --- infusions -------------------------------------------------------------------------------------
 
 
-def infusions_page(db: Session, session_id: str, limit: int, offset: int) -> tuple[Sequence[InfusionRow], int]:
+def infusions_page(
+    db: Session, session_id: str, limit: int, offset: int
+) -> tuple[Sequence[InfusionRow], int]:
     base = select(InfusionRow).where(InfusionRow.session_id == session_id)
     total = db.scalar(select(func.count()).select_from(base.subquery())) or 0
     rows = db.scalars(base.order_by(InfusionRow.started_at, InfusionRow.id).limit(limit).offset(offset)).all()
@@ -211,7 +230,9 @@ def session_jobs(db: Session, session_id: str) -> Sequence[JobRow]:
 
 
 def active_job(db: Session, session_id: str) -> JobRow | None:
-    query = select(JobRow).where(JobRow.session_id == session_id, JobRow.status.in_(ACTIVE_JOB_STATES)).limit(1)
+    query = (
+        select(JobRow).where(JobRow.session_id == session_id, JobRow.status.in_(ACTIVE_JOB_STATES)).limit(1)
+    )
     return db.scalar(query)
 
 

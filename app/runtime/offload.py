@@ -15,8 +15,9 @@ T = TypeVar("T")
 class ComputePool:
     def __init__(self, workers: int, torch_threads: int = 1) -> None:
         self._torch_threads = torch_threads
-        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="rdss-compute",
-                                        initializer=self._init_worker)
+        self._pool = ThreadPoolExecutor(
+            max_workers=workers, thread_name_prefix="rdss-compute", initializer=self._init_worker
+        )
 
     def _init_worker(self) -> None:
         import torch

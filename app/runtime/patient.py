@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from models.control import ControlResult, ControllerConfig, MPCController, make_controller
+from models.control import ControllerConfig, ControlResult, MPCController, make_controller
 from models.safety import Mode, SafetyConfig, SessionSafety
 from models.uvae_ssm import UVAESSM
 
@@ -97,7 +97,9 @@ class PatientRuntime:
     def mode(self) -> Mode:
         return self.safety.mode
 
-    def solve(self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float) -> ControlResult:
+    def solve(
+        self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float
+    ) -> ControlResult:
         with self.solve_lock:
             return self.controller.solve(map_window, infusion_window, previous_rate_ml_min)
 
@@ -112,4 +114,6 @@ class PatientRuntime:
     def rebuild_controller(self) -> None:
         """New targets/limits: a fresh controller on the same model (caller holds ``lock``)."""
         with self.solve_lock:
-            self.controller = make_controller(self.settings.controller, self.model, self.settings.controller_config())
+            self.controller = make_controller(
+                self.settings.controller, self.model, self.settings.controller_config()
+            )

@@ -6,20 +6,25 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
+from app.runtime import weights
+from app.runtime.patient import PatientRuntime, PatientSettings
 from models.control import make_controller
 from models.safety import Mode, Reading, SessionSafety
 from models.uvae_ssm import UVAESSM
-
-from app.runtime import weights
-from app.runtime.patient import PatientRuntime, PatientSettings
 
 # Enough history for the encoder window, the flat-line check and the jump baseline (SAFETY_API: >= 40).
 RESTORE_READINGS = 60
 
 
 class Registry:
-    def __init__(self, base_model: UVAESSM, base_version: str, *, absolute_u_max_ml_min: float,
-                 future_tolerance_s: float) -> None:
+    def __init__(
+        self,
+        base_model: UVAESSM,
+        base_version: str,
+        *,
+        absolute_u_max_ml_min: float,
+        future_tolerance_s: float,
+    ) -> None:
         self.base_model = base_model
         self.base_version = base_version
         self.absolute_u_max_ml_min = absolute_u_max_ml_min
@@ -65,7 +70,7 @@ class Registry:
         safety_cfg = settings.safety_config(self.absolute_u_max_ml_min, self.future_tolerance_s)
         safety = SessionSafety.restore(
             safety_cfg,
-            [to_safety_reading(r) for r in recent],
+            to_safety_readings(recent),
             mode=Mode(row.mode),
             last_enacted_rate_ml_min=last_enacted_rate_ml_min,
         )
@@ -89,12 +94,18 @@ class Registry:
         return runtime
 
 
-def to_safety_reading(row: Any) -> Reading:
-    rate = row.delivered_rate_ml_min
-    return Reading(
-        seq=row.seq,
-        time_s=row.time.timestamp(),
-        map_mmhg=row.map_mmhg,
-        delivered_rate_ml_min=0.0 if rate is None else rate,
-        received_s=row.received_at.timestamp(),
-    )
+def to_safety_readings(rows: Sequence[Any]) -> list[Reading]:
+    """Stored rows -> safety readings; an unknown delivered rate is the previous one (as at ingest)."""
+    out, rate = [], 0.0
+    for row in rows:
+        rate = rate if row.delivered_rate_ml_min is None else row.delivered_rate_ml_min
+        out.append(
+            Reading(
+                seq=row.seq,
+                time_s=row.time.timestamp(),
+                map_mmhg=row.map_mmhg,
+                delivered_rate_ml_min=rate,
+                received_s=row.received_at.timestamp(),
+            )
+        )
+    return out

@@ -35,7 +35,9 @@ class AlarmPage(Out):
 
 class AlarmAck(Strict):
     by: Label = Field(description="Who acknowledged.")
-    silence_min: float = Field(0.0, ge=0, le=120, description="Do not push this alarm type again for this long.")
+    silence_min: float = Field(
+        default=0.0, ge=0, le=120, description="Do not push this alarm type again for this long."
+    )
 
     model_config = ConfigDict(json_schema_extra={"examples": [{"by": "dr. a", "silence_min": 5}]})
 
@@ -58,7 +60,9 @@ class AuditPage(Out):
 class TokenCreate(Strict):
     role: Role
     label: Label = "unnamed"
-    session_id: str | None = Field(None, max_length=40, description="Required for device tokens (their session).")
+    session_id: str | None = Field(
+        default=None, max_length=40, description="Required for device tokens (their session)."
+    )
 
     model_config = ConfigDict(json_schema_extra={"examples": [{"role": "clinician", "label": "ward 3"}]})
 

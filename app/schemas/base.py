@@ -38,7 +38,11 @@ class ErrorBody(Out):
     model_config = ConfigDict(
         json_schema_extra={
             "examples": [
-                {"error": "validation_error", "detail": "map_mmhg: must be finite", "field": "readings.0.map_mmhg"}
+                {
+                    "error": "validation_error",
+                    "detail": "map_mmhg: must be finite",
+                    "field": "readings.0.map_mmhg",
+                }
             ]
         }
     )

@@ -13,8 +13,12 @@ JobStatus = Literal["PENDING", "RUNNING", "SUCCEEDED", "FAILED", "CANCELLED"]
 
 
 class FineTuneRequest(Strict):
-    epochs: int | None = Field(None, ge=1, le=200, description="Default: the session's fine_tune.epochs.")
-    window_min: float | None = Field(None, ge=2, le=600, description="Default: the session's fine_tune.window_min.")
+    epochs: int | None = Field(
+        default=None, ge=1, le=200, description="Default: the session's fine_tune.epochs."
+    )
+    window_min: float | None = Field(
+        default=None, ge=2, le=600, description="Default: the session's fine_tune.window_min."
+    )
 
     model_config = ConfigDict(json_schema_extra={"examples": [{"epochs": 4, "window_min": 30.0}]})
 
@@ -57,9 +61,9 @@ class ModelVersionList(Out):
 
 class InfusionIn(Strict):
     rate_ml_min: float = Field(ge=0, le=1000)
-    started_at: AwareDatetime | None = Field(None, description="Default: now (server clock).")
+    started_at: AwareDatetime | None = Field(default=None, description="Default: now (server clock).")
     by: Label = Field(description="Who started it: a clinician's name or the pump's id.")
-    recommendation_id: str | None = Field(None, max_length=40)
+    recommendation_id: str | None = Field(default=None, max_length=40)
 
     model_config = ConfigDict(
         json_schema_extra={"examples": [{"rate_ml_min": 35.0, "by": "nurse b", "recommendation_id": None}]}

@@ -17,10 +17,15 @@ class ReadingIn(Strict):
     seq: int = Field(ge=0, le=MAX_SEQ, description="Client sequence number, strictly increasing per session.")
     time: AwareDatetime = Field(description="Measurement time (UTC, with zone).")
     map_mmhg: float = Field(
-        ge=0, le=400, description="Mean arterial pressure; outside 30-200 it is stored but flagged and not modelled."
+        ge=0,
+        le=400,
+        description="Mean arterial pressure; outside 30-200 it is stored but flagged and not modelled.",
     )
     delivered_rate_ml_min: float | None = Field(
-        None, ge=0, le=1000, description="Rate actually delivered since the previous reading; null = unknown."
+        default=None,
+        ge=0,
+        le=1000,
+        description="Rate actually delivered since the previous reading; null = unknown.",
     )
 
 
@@ -34,7 +39,12 @@ class ReadingBatch(Strict):
             "examples": [
                 {
                     "readings": [
-                        {"seq": 0, "time": "2026-12-13T09:00:00Z", "map_mmhg": 72.4, "delivered_rate_ml_min": 0.0}
+                        {
+                            "seq": 0,
+                            "time": "2026-12-13T09:00:00Z",
+                            "map_mmhg": 72.4,
+                            "delivered_rate_ml_min": 0.0,
+                        }
                     ]
                 }
             ]
@@ -53,7 +63,9 @@ class IngestOut(Out):
     duplicates: int = Field(description="Readings already stored with the same payload (not stored again).")
     last_seq: int
     status: Literal["ok", "warming_up"]
-    readings_needed: int = Field(description="Usable readings still needed before the encoder window is full.")
+    readings_needed: int = Field(
+        description="Usable readings still needed before the encoder window is full."
+    )
     readings: list[ReadingResult]
     recommendation: RecommendationOut | None
 

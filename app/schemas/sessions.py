@@ -14,40 +14,58 @@ ModeName = Literal["advisory", "closed_loop"]
 
 
 class FineTuneSchedule(Strict):
-    enabled: bool = Field(True, description="Run the automatic fine-tunes at all.")
-    start_min: float = Field(60.0, ge=0, le=10_000, description="First fine-tune, minutes of session time.")
-    every_min: float = Field(30.0, gt=0, le=10_000, description="Minutes between scheduled fine-tunes.")
-    stop_min: float = Field(150.0, ge=0, le=10_000, description="No scheduled fine-tune after this minute.")
-    window_min: float = Field(30.0, ge=2, le=600, description="Train on the latest this many minutes of data.")
-    epochs: int = Field(12, ge=1, le=200, description="Epochs per fine-tune (the paper's 12).")
+    enabled: bool = Field(default=True, description="Run the automatic fine-tunes at all.")
+    start_min: float = Field(
+        default=60.0, ge=0, le=10_000, description="First fine-tune, minutes of session time."
+    )
+    every_min: float = Field(
+        default=30.0, gt=0, le=10_000, description="Minutes between scheduled fine-tunes."
+    )
+    stop_min: float = Field(
+        default=150.0, ge=0, le=10_000, description="No scheduled fine-tune after this minute."
+    )
+    window_min: float = Field(
+        default=30.0, ge=2, le=600, description="Train on the latest this many minutes of data."
+    )
+    epochs: int = Field(default=12, ge=1, le=200, description="Epochs per fine-tune (the paper's 12).")
 
 
 class SafetySettings(Strict):
     max_rate_ml_min: float | None = Field(
-        None, gt=0, le=1000, description="The session's own rate cap; null = u_max_ml_min."
+        default=None, gt=0, le=1000, description="The session's own rate cap; null = u_max_ml_min."
     )
     max_step_increase_ml_min: float | None = Field(
-        25.0, gt=0, le=1000, description="Largest increase over the last enacted rate per step; null = off."
+        default=25.0,
+        gt=0,
+        le=1000,
+        description="Largest increase over the last enacted rate per step; null = off.",
     )
     volume_cap_ml_kg: float | None = Field(
-        40.0, gt=0, le=1000, description="Cumulative volume cap (ml/kg) per volume_period_min; null = off."
+        default=40.0,
+        gt=0,
+        le=1000,
+        description="Cumulative volume cap (ml/kg) per volume_period_min; null = off.",
     )
-    volume_period_min: float = Field(60.0, gt=0, le=1440, description="Trailing period of the volume cap.")
+    volume_period_min: float = Field(
+        default=60.0, gt=0, le=1440, description="Trailing period of the volume cap."
+    )
     fallback: Literal["hold_last", "safe_rate"] = Field(
-        "hold_last", description="On a fallback hold the last enacted rate, or give safe_rate_ml_min."
+        default="hold_last", description="On a fallback hold the last enacted rate, or give safe_rate_ml_min."
     )
-    safe_rate_ml_min: float = Field(0.0, ge=0, le=1000, description="Rate used by the safe_rate fallback.")
+    safe_rate_ml_min: float = Field(
+        default=0.0, ge=0, le=1000, description="Rate used by the safe_rate fallback."
+    )
 
 
 class SessionCreate(Strict):
     patient_label: Label
     weight_kg: float = Field(gt=0, le=300)
     controller: ControllerKind = "srbf"
-    target_map_mmhg: float = Field(80.0, ge=40, le=150)
-    floor_map_mmhg: float = Field(60.0, ge=30, le=150)
-    confidence: float = Field(0.95, ge=0.5, le=0.999)
-    u_max_ml_min: float = Field(100.0, gt=0, le=1000)
-    sample_interval_s: float = Field(6.0, ge=1, le=60)
+    target_map_mmhg: float = Field(default=80.0, ge=40, le=150)
+    floor_map_mmhg: float = Field(default=60.0, ge=30, le=150)
+    confidence: float = Field(default=0.95, ge=0.5, le=0.999)
+    u_max_ml_min: float = Field(default=100.0, gt=0, le=1000)
+    sample_interval_s: float = Field(default=6.0, ge=1, le=60)
     mode: ModeName = "advisory"
     fine_tune: FineTuneSchedule = Field(default_factory=FineTuneSchedule)
     safety: SafetySettings = Field(default_factory=SafetySettings)
@@ -65,10 +83,10 @@ class SessionCreate(Strict):
 
 class SessionUpdate(Strict):
     patient_label: Label | None = None
-    target_map_mmhg: float | None = Field(None, ge=40, le=150)
-    floor_map_mmhg: float | None = Field(None, ge=30, le=150)
-    confidence: float | None = Field(None, ge=0.5, le=0.999)
-    u_max_ml_min: float | None = Field(None, gt=0, le=1000)
+    target_map_mmhg: float | None = Field(default=None, ge=40, le=150)
+    floor_map_mmhg: float | None = Field(default=None, ge=30, le=150)
+    confidence: float | None = Field(default=None, ge=0.5, le=0.999)
+    u_max_ml_min: float | None = Field(default=None, gt=0, le=1000)
     fine_tune: FineTuneSchedule | None = None
     safety: SafetySettings | None = None
 
@@ -78,7 +96,7 @@ class SessionUpdate(Strict):
 class ModeChange(Strict):
     mode: ModeName
     by: Label = Field(description="Who switched (recorded in the audit log).")
-    reason: str | None = Field(None, max_length=500)
+    reason: str | None = Field(default=None, max_length=500)
 
     model_config = ConfigDict(
         json_schema_extra={"examples": [{"mode": "closed_loop", "by": "dr. a", "reason": "pump attached"}]}

@@ -13,7 +13,7 @@ from app.schemas.readings import MAX_SEQ, ReadingIn
 class AuthFrame(Strict):
     type: Literal["auth"]
     token: str = Field(min_length=1, max_length=200)
-    since_seq: int | None = Field(None, ge=-1, le=MAX_SEQ)
+    since_seq: int | None = Field(default=None, ge=-1, le=MAX_SEQ)
 
 
 class ReadingFrame(ReadingIn):

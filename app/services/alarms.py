@@ -34,13 +34,13 @@ def store_specs(db: Session, session_id: str, specs: Any, now: datetime) -> list
     return stored
 
 
-def publish(ctx: ServiceContext, stored: list[tuple[AlarmRow, bool]]) -> None:
+def publish(
+    ctx: ServiceContext, stored: list[tuple[AlarmRow, bool]], extra: dict[str, Any] | None = None
+) -> None:
     for row, push in stored:
         if push:
-            ctx.broker.publish(
-                row.session_id,
-                {"type": "alarm", "seq": row.after_seq, "alarm": serialize.jsonable(serialize.alarm(row))},
-            )
+            frame = {"type": "alarm", "seq": row.after_seq, "alarm": serialize.jsonable(serialize.alarm(row))}
+            ctx.broker.publish(row.session_id, {**frame, **(extra or {})})
 
 
 def list_page(
@@ -52,7 +52,9 @@ def list_page(
         return {"items": [serialize.alarm(r) for r in rows], "total": total, "limit": limit, "offset": offset}
 
 
-def acknowledge(ctx: ServiceContext, principal: Principal, alarm_id: str, body: dict[str, Any]) -> dict[str, Any]:
+def acknowledge(
+    ctx: ServiceContext, principal: Principal, alarm_id: str, body: dict[str, Any]
+) -> dict[str, Any]:
     now = ctx.clock.now()
     with ctx.db.write() as db:
         row = repo.get_alarm(db, alarm_id)
@@ -64,9 +66,15 @@ def acknowledge(ctx: ServiceContext, principal: Principal, alarm_id: str, body: 
         silence = float(body.get("silence_min", 0.0))
         row.silenced_until = now + timedelta(minutes=silence) if silence > 0 else None
         runtime = ctx.registry.get(row.session_id)
-        audit.record(db, principal, "alarm.ack", at=now, session_id=row.session_id,
-                     model_version=runtime.model_version if runtime else None,
-                     details={"alarm_id": row.id, "type": row.type, "by": body["by"], "silence_min": silence})
+        audit.record(
+            db,
+            principal,
+            "alarm.ack",
+            at=now,
+            session_id=row.session_id,
+            model_version=runtime.model_version if runtime else None,
+            details={"alarm_id": row.id, "type": row.type, "by": body["by"], "silence_min": silence},
+        )
         return serialize.alarm(row)
 
 

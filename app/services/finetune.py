@@ -4,6 +4,7 @@ under the session lock, bump the model version and store the weights."""
 from __future__ import annotations
 
 import hashlib
+import itertools
 import logging
 from typing import Any
 
@@ -37,7 +38,11 @@ def job_seed(session_id: str, trigger_seq: int) -> int:
 def schedule_slots(fine_tune: dict[str, Any]) -> list[float]:
     if not fine_tune.get("enabled", True):
         return []
-    start, every, stop = float(fine_tune["start_min"]), float(fine_tune["every_min"]), float(fine_tune["stop_min"])
+    start, every, stop = (
+        float(fine_tune["start_min"]),
+        float(fine_tune["every_min"]),
+        float(fine_tune["stop_min"]),
+    )
     slots = []
     t = start
     while t <= stop + 1e-9:
@@ -59,14 +64,24 @@ def maybe_schedule(ctx: ServiceContext, runtime: PatientRuntime, reading_time: A
         if slot in repo.scheduled_slots(db, runtime.session_id) or repo.active_job(db, runtime.session_id):
             return
     if not ctx.jobs.has_room():
-        log.warning("job queue full: scheduled fine-tune of %s at %.1f min deferred", runtime.session_id, slot)
+        log.warning(
+            "job queue full: scheduled fine-tune of %s at %.1f min deferred", runtime.session_id, slot
+        )
         return
-    _create_and_submit(ctx, None, runtime, trigger="scheduled", slot=slot,
-                       epochs=int(runtime.settings.fine_tune["epochs"]),
-                       window_min=float(runtime.settings.fine_tune["window_min"]))
+    _create_and_submit(
+        ctx,
+        None,
+        runtime,
+        trigger="scheduled",
+        slot=slot,
+        epochs=int(runtime.settings.fine_tune["epochs"]),
+        window_min=float(runtime.settings.fine_tune["window_min"]),
+    )
 
 
-def request(ctx: ServiceContext, principal: Principal, session_id: str, body: dict[str, Any]) -> dict[str, Any]:
+def request(
+    ctx: ServiceContext, principal: Principal, session_id: str, body: dict[str, Any]
+) -> dict[str, Any]:
     from app.services.sessions import open_runtime_checked
 
     runtime = open_runtime_checked(ctx, principal, session_id, "admin", "clinician")
@@ -79,8 +94,13 @@ def request(ctx: ServiceContext, principal: Principal, session_id: str, body: di
         raise TooManyJobs("the fine-tune queue is full; try again later")
     ft = runtime.settings.fine_tune
     return _create_and_submit(
-        ctx, principal, runtime, trigger="on_demand", slot=None,
-        epochs=int(body.get("epochs") or ft["epochs"]), window_min=float(body.get("window_min") or ft["window_min"]),
+        ctx,
+        principal,
+        runtime,
+        trigger="on_demand",
+        slot=None,
+        epochs=int(body.get("epochs") or ft["epochs"]),
+        window_min=float(body.get("window_min") or ft["window_min"]),
     )
 
 
@@ -98,16 +118,34 @@ def _create_and_submit(
         epochs = min(epochs, ctx.settings.fine_tune_epochs_cap)
     now = ctx.clock.now()
     trigger_seq = int(runtime.last_seq or 0)
-    params = {"epochs": epochs, "window_min": window_min, "trigger_seq": trigger_seq,
-              "seed": job_seed(runtime.session_id, trigger_seq)}
+    params = {
+        "epochs": epochs,
+        "window_min": window_min,
+        "trigger_seq": trigger_seq,
+        "seed": job_seed(runtime.session_id, trigger_seq),
+    }
     row = JobRow(
-        id=new_id("job"), session_id=runtime.session_id, kind="fine_tune", trigger=trigger, slot_min=slot,
-        status="PENDING", created_at=now, params=params, model_version_before=runtime.model_version,
+        id=new_id("job"),
+        session_id=runtime.session_id,
+        kind="fine_tune",
+        trigger=trigger,
+        slot_min=slot,
+        status="PENDING",
+        created_at=now,
+        params=params,
+        model_version_before=runtime.model_version,
     )
     with ctx.db.write() as db:
         db.add(row)
-        audit.record(db, principal, "fine_tune.request", at=now, session_id=runtime.session_id,
-                     model_version=runtime.model_version, details={"job_id": row.id, "trigger": trigger, **params})
+        audit.record(
+            db,
+            principal,
+            "fine_tune.request",
+            at=now,
+            session_id=runtime.session_id,
+            model_version=runtime.model_version,
+            details={"job_id": row.id, "trigger": trigger, **params},
+        )
     _publish(ctx, row)
     if not ctx.jobs.submit(row.id, lambda should_stop: _run(ctx, row.id, should_stop)):
         _finish(ctx, row.id, "FAILED", error="the job queue was full")
@@ -118,8 +156,14 @@ def _publish(ctx: ServiceContext, row: JobRow) -> None:
     ctx.broker.publish(row.session_id, {"type": "job", "job": serialize.jsonable(serialize.job(row))})
 
 
-def _finish(ctx: ServiceContext, job_id: str, status: str, *, error: str | None = None,
-            result: dict[str, Any] | None = None) -> None:
+def _finish(
+    ctx: ServiceContext,
+    job_id: str,
+    status: str,
+    *,
+    error: str | None = None,
+    result: dict[str, Any] | None = None,
+) -> None:
     with ctx.db.write() as db:
         row = repo.get_job(db, job_id)
         assert row is not None
@@ -143,7 +187,7 @@ def training_data(
     ys, us, bad = [], [], []
     last_good = next((r.map_mmhg for r in rows if r.used_by_model), rows[0].map_mmhg)
     last_rate = 0.0
-    for current, following in zip(rows[:-1], rows[1:], strict=True):
+    for current, following in itertools.pairwise(rows):
         if current.used_by_model:
             last_good = current.map_mmhg
         ys.append(last_good)
@@ -178,12 +222,23 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
         params = row.params
         n = max(2, round(float(params["window_min"]) * 60.0 / interval_s))
         y, u, mask = training_data(ctx, row.session_id, int(params["trigger_seq"]), n)
-        result = fine_tune_transition(base, y, u, epochs=int(params["epochs"]), seed=int(params["seed"]),
-                                      should_stop=should_stop, artefact_mask=mask)
+        result = fine_tune_transition(
+            base,
+            y,
+            u,
+            epochs=int(params["epochs"]),
+            seed=int(params["seed"]),
+            should_stop=should_stop,
+            artefact_mask=mask,
+        )
         summary = {
-            "accepted": bool(result.accepted), "rmse_before_mmhg": float(result.rmse_before_mmhg),
-            "rmse_after_mmhg": float(result.rmse_after_mmhg), "n_windows": int(result.n_windows),
-            "epochs_run": int(result.epochs_run), "reason": str(result.reason), "n_readings": int(y.size),
+            "accepted": bool(result.accepted),
+            "rmse_before_mmhg": float(result.rmse_before_mmhg),
+            "rmse_after_mmhg": float(result.rmse_after_mmhg),
+            "n_windows": int(result.n_windows),
+            "epochs_run": int(result.epochs_run),
+            "reason": str(result.reason),
+            "n_readings": int(y.size),
         }
         if result.cancelled or should_stop():
             _finish(ctx, job_id, "CANCELLED", result=summary)
@@ -197,22 +252,40 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
         _finish(ctx, job_id, "FAILED", error=f"{type(exc).__name__}: {exc}")
 
 
-def _reject(ctx: ServiceContext, runtime: PatientRuntime, job_id: str, summary: dict[str, Any], make_alarm: Any) -> None:
+def _reject(
+    ctx: ServiceContext, runtime: PatientRuntime, job_id: str, summary: dict[str, Any], make_alarm: Any
+) -> None:
     now = ctx.clock.now()
-    spec = make_alarm(summary["reason"], summary["rmse_before_mmhg"], summary["rmse_after_mmhg"], now_s=now.timestamp())
+    spec = make_alarm(
+        summary["reason"], summary["rmse_before_mmhg"], summary["rmse_after_mmhg"], now_s=now.timestamp()
+    )
     with ctx.db.write() as db:
         row = repo.get_job(db, job_id)
         assert row is not None
         row.status, row.finished_at, row.result = "SUCCEEDED", now, summary
         stored = alarms.store_specs(db, runtime.session_id, [spec], now)
-        audit.record(db, None, "fine_tune.rejected", at=now, session_id=runtime.session_id,
-                     model_version=runtime.model_version, details={"job_id": job_id, **summary})
+        audit.record(
+            db,
+            None,
+            "fine_tune.rejected",
+            at=now,
+            session_id=runtime.session_id,
+            model_version=runtime.model_version,
+            details={"job_id": job_id, **summary},
+        )
     _publish(ctx, row)
     alarms.publish(ctx, stored)
 
 
-def _swap(ctx: ServiceContext, runtime: PatientRuntime, job_id: str, model: Any, summary: dict[str, Any],
-          version_before: str, parent_id: str) -> None:
+def _swap(
+    ctx: ServiceContext,
+    runtime: PatientRuntime,
+    job_id: str,
+    model: Any,
+    summary: dict[str, Any],
+    version_before: str,
+    parent_id: str,
+) -> None:
     blob = weights.to_bytes(model)
     with runtime.lock:
         if not runtime.open:
@@ -224,9 +297,16 @@ def _swap(ctx: ServiceContext, runtime: PatientRuntime, job_id: str, model: Any,
             base = ctx.registry.base_version if parent_id is None else version_before.split("/")[0]
             version = f"{base}/{runtime.session_id}/ft{count + 1}"
             mv = ModelVersionRow(
-                id=new_id("mv"), session_id=runtime.session_id, version=version, parent_id=parent_id,
-                source="fine_tune", job_id=job_id, created_at=now, metrics=summary,
-                sha256=weights.sha256(blob), weights=blob,
+                id=new_id("mv"),
+                session_id=runtime.session_id,
+                version=version,
+                parent_id=parent_id,
+                source="fine_tune",
+                job_id=job_id,
+                created_at=now,
+                metrics=summary,
+                sha256=weights.sha256(blob),
+                weights=blob,
             )
             db.add(mv)
             db.flush()
@@ -236,9 +316,21 @@ def _swap(ctx: ServiceContext, runtime: PatientRuntime, job_id: str, model: Any,
             session_row.updated_at = now
             row = repo.get_job(db, job_id)
             assert row is not None
-            row.status, row.finished_at, row.result, row.model_version_after = "SUCCEEDED", now, summary, version
-            audit.record(db, None, "model.swap", at=now, session_id=runtime.session_id, model_version=version,
-                         details={"job_id": job_id, "from": version_before, "to": version, **summary})
+            row.status, row.finished_at, row.result, row.model_version_after = (
+                "SUCCEEDED",
+                now,
+                summary,
+                version,
+            )
+            audit.record(
+                db,
+                None,
+                "model.swap",
+                at=now,
+                session_id=runtime.session_id,
+                model_version=version,
+                details={"job_id": job_id, "from": version_before, "to": version, **summary},
+            )
         # Committed: now the live session uses it (still under the lock, so no solve sees half a swap).
         runtime.swap_model(model, version, mv.id)
     _publish(ctx, row)
@@ -269,8 +361,15 @@ def cancel(ctx: ServiceContext, principal: Principal, job_id: str) -> dict[str, 
             raise Conflict(f"job is already {row.status}", code="job_not_cancellable")
         if row.status == "PENDING":
             row.status, row.finished_at, row.error = "CANCELLED", now, "cancelled before it started"
-        audit.record(db, principal, "fine_tune.cancel", at=now, session_id=row.session_id,
-                     model_version=row.model_version_before, details={"job_id": job_id, "status": row.status})
+        audit.record(
+            db,
+            principal,
+            "fine_tune.cancel",
+            at=now,
+            session_id=row.session_id,
+            model_version=row.model_version_before,
+            details={"job_id": job_id, "status": row.status},
+        )
     ctx.jobs.request_stop(job_id)  # a RUNNING job stops at its next epoch and records CANCELLED
     if row.status == "CANCELLED":
         _publish(ctx, row)

@@ -12,8 +12,6 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-from models.safety import Reading, SafetyDecision
-
 from app.db import repositories as repo
 from app.db.tables import ReadingRow, RecommendationRow
 from app.errors import Conflict, Invalid
@@ -23,6 +21,7 @@ from app.services.alarms import utc_from_s
 from app.services.auth import Principal
 from app.services.context import ServiceContext, new_id
 from app.services.sessions import open_runtime_checked
+from models.safety import Reading, SafetyDecision
 
 INGEST_ROLES = ("admin", "clinician", "device")
 
@@ -42,7 +41,9 @@ class ReadingInput:
         )
 
 
-def ingest(ctx: ServiceContext, principal: Principal, session_id: str, batch: list[ReadingInput]) -> dict[str, Any]:
+def ingest(
+    ctx: ServiceContext, principal: Principal, session_id: str, batch: list[ReadingInput]
+) -> dict[str, Any]:
     if len(batch) > ctx.settings.max_batch_readings:
         raise Invalid(f"at most {ctx.settings.max_batch_readings} readings per batch", field="readings")
     runtime = open_runtime_checked(ctx, principal, session_id, *INGEST_ROLES)
@@ -60,8 +61,11 @@ def _classify(
 ) -> tuple[list[ReadingInput], list[ReadingInput]]:
     for i in range(1, len(batch)):
         if batch[i].seq <= batch[i - 1].seq:
-            raise Conflict("seq must be strictly increasing within a batch", field=f"readings.{i}.seq",
-                           code="seq_out_of_order")
+            raise Conflict(
+                "seq must be strictly increasing within a batch",
+                field=f"readings.{i}.seq",
+                code="seq_out_of_order",
+            )
     with ctx.db.read() as db:
         stored = repo.readings_by_seq(db, runtime.session_id, [r.seq for r in batch])
     new: list[ReadingInput] = []
@@ -71,16 +75,23 @@ def _classify(
         row = stored.get(reading.seq)
         if row is not None:
             if not reading.same_as(row):
-                raise Conflict(f"seq {reading.seq} is already stored with a different payload",
-                               field=f"readings.{i}.seq", code="seq_conflict")
+                raise Conflict(
+                    f"seq {reading.seq} is already stored with a different payload",
+                    field=f"readings.{i}.seq",
+                    code="seq_conflict",
+                )
             if new:
-                raise Conflict("a stored seq cannot follow a new one", field=f"readings.{i}.seq",
-                               code="seq_out_of_order")
+                raise Conflict(
+                    "a stored seq cannot follow a new one", field=f"readings.{i}.seq", code="seq_out_of_order"
+                )
             duplicates.append(reading)
             continue
         if runtime.last_seq is not None and reading.seq <= runtime.last_seq:
-            raise Conflict(f"seq {reading.seq} is not after the last stored seq {runtime.last_seq}",
-                           field=f"readings.{i}.seq", code="seq_out_of_order")
+            raise Conflict(
+                f"seq {reading.seq} is not after the last stored seq {runtime.last_seq}",
+                field=f"readings.{i}.seq",
+                code="seq_out_of_order",
+            )
         if last_time is not None and reading.time < last_time:
             raise Invalid("time is earlier than the previous reading", field=f"readings.{i}.time")
         last_time = reading.time
@@ -105,7 +116,8 @@ def _original_result(
         "status": "ok" if rec is not None else "warming_up",
         "readings_needed": 0 if rec is not None else window.readings_needed,
         "readings": [
-            {"seq": r.seq, "duplicate": True, "quality_flags": list(rows[r.seq].quality_flags)} for r in duplicates
+            {"seq": r.seq, "duplicate": True, "quality_flags": list(rows[r.seq].quality_flags)}
+            for r in duplicates
         ],
         "recommendation": serialize.recommendation(rec, now) if rec is not None else None,
     }
@@ -127,8 +139,13 @@ def _process(
         delivered = reading.delivered_rate_ml_min
         effective = delivered if delivered is not None else (safety.last_enacted_rate_ml_min or 0.0)
         verdict = safety.observe(
-            Reading(seq=reading.seq, time_s=reading.time.timestamp(), map_mmhg=reading.map_mmhg,
-                    delivered_rate_ml_min=effective, received_s=now_s),
+            Reading(
+                seq=reading.seq,
+                time_s=reading.time.timestamp(),
+                map_mmhg=reading.map_mmhg,
+                delivered_rate_ml_min=effective,
+                received_s=now_s,
+            ),
             now_s=now_s,
         )
         rows.append(
@@ -166,7 +183,9 @@ def _process(
         previous = safety.last_enacted_rate_ml_min or 0.0
         map_w, inf_w = window.map_window.copy(), window.infusion_window.copy()
         try:
-            outcome = ctx.compute.run(lambda: runtime.solve(map_w, inf_w, previous), ctx.settings.solve_timeout_s)
+            outcome = ctx.compute.run(
+                lambda: runtime.solve(map_w, inf_w, previous), ctx.settings.solve_timeout_s
+            )
         except Exception as exc:  # timeout or solver crash: the supervisor turns it into a fallback
             outcome = exc
     decision = safety.decide(outcome, verdict, now_s=now_s)
@@ -184,8 +203,11 @@ def _process(
     if rec_row is not None:
         ctx.broker.publish(
             runtime.session_id,
-            {"type": "recommendation", "seq": rec_row.after_seq,
-             "recommendation": serialize.jsonable(serialize.recommendation(rec_row, now))},
+            {
+                "type": "recommendation",
+                "seq": rec_row.after_seq,
+                "recommendation": serialize.jsonable(serialize.recommendation(rec_row, now)),
+            },
         )
     alarms.publish(ctx, stored_alarms)
     finetune.maybe_schedule(ctx, runtime, new[-1].time)
@@ -223,9 +245,7 @@ def _recommendation_row(
         }
     elif isinstance(outcome, BaseException):
         solver["message"] = f"{type(outcome).__name__}: {outcome}"
-    reasons = [
-        {"code": r.code.value, "level": r.level.value, "message": r.detail} for r in decision.reasons
-    ]
+    reasons = [{"code": r.code.value, "level": r.level.value, "message": r.detail} for r in decision.reasons]
     if result is not None:
         dt_min = runtime.settings.sample_interval_s / 60.0
         for i in range(len(result.mean_mmhg)):
@@ -241,11 +261,18 @@ def _recommendation_row(
                 }
             )
         # The controller's own binding limits come first; the caps after it follow in decision.reasons.
-        reasons = [{"code": b, "level": "info", "message": f"controller first move bound by {b}"}
-                   for b in result.bound] + reasons
+        reasons = [
+            {"code": b, "level": "info", "message": f"controller first move bound by {b}"}
+            for b in result.bound
+        ] + reasons
     caps = [
-        {"code": b.code.value, "limit_ml_min": b.limit_ml_min, "before_ml_min": b.before_ml_min,
-         "after_ml_min": b.after_ml_min, "message": b.detail}
+        {
+            "code": b.code.value,
+            "limit_ml_min": b.limit_ml_min,
+            "before_ml_min": b.before_ml_min,
+            "after_ml_min": b.after_ml_min,
+            "message": b.detail,
+        }
         for b in decision.caps_bound
     ]
     return RecommendationRow(
@@ -254,7 +281,9 @@ def _recommendation_row(
         after_seq=reading.seq,
         rate_ml_min=float(decision.rate_ml_min),
         controller_rate_ml_min=decision.suggested_rate_ml_min,
-        controller=(result.controller if result is not None else (decision.controller or runtime.controller.name)),
+        controller=(
+            result.controller if result is not None else (decision.controller or runtime.controller.name)
+        ),
         mode=decision.mode.value,
         model_version=runtime.model_version,
         created_at=now,
@@ -284,8 +313,13 @@ def stale_check(ctx: ServiceContext, runtime: PatientRuntime) -> None:
             return
         with ctx.db.write() as db:
             stored = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
-        alarms.publish(ctx, stored)
+        # The stale decision is not a new recommendation (no new reading); its fallback rides on the frame.
+        fallback = {
+            "rate_ml_min": decision.rate_ml_min,
+            "fallback_reason": decision.fallback_reason.value if decision.fallback_reason else None,
+            "mode": decision.mode.value,
+            "fresh": decision.fresh,
+        }
+        alarms.publish(ctx, stored, {"fallback": fallback})
     finally:
         runtime.lock.release()
-
-

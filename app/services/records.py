@@ -21,7 +21,9 @@ from app.services.auth import (
 from app.services.context import ServiceContext, new_id
 
 
-def readings_page(ctx: ServiceContext, principal: Principal, session_id: str, since_seq: int, limit: int) -> dict[str, Any]:
+def readings_page(
+    ctx: ServiceContext, principal: Principal, session_id: str, since_seq: int, limit: int
+) -> dict[str, Any]:
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
         rows = repo.readings_page(db, session_id, since_seq, limit)
@@ -57,7 +59,9 @@ def recommendations_page(
     }
 
 
-def create_infusion(ctx: ServiceContext, principal: Principal, session_id: str, body: dict[str, Any]) -> dict[str, Any]:
+def create_infusion(
+    ctx: ServiceContext, principal: Principal, session_id: str, body: dict[str, Any]
+) -> dict[str, Any]:
     from app.services.sessions import open_runtime_checked
 
     runtime = open_runtime_checked(ctx, principal, session_id, "admin", "clinician", "device")
@@ -70,25 +74,51 @@ def create_infusion(ctx: ServiceContext, principal: Principal, session_id: str, 
         if rec_id is not None:
             rec = repo.get_recommendation(db, rec_id)
             if rec is None or rec.session_id != session_id:
-                raise NotFound(f"recommendation {rec_id!r} not found in this session", field="recommendation_id")
+                raise NotFound(
+                    f"recommendation {rec_id!r} not found in this session", field="recommendation_id"
+                )
         row = InfusionRow(
-            id=new_id("inf"), session_id=session_id, rate_ml_min=body["rate_ml_min"], started_at=started,
-            by=body["by"], recommendation_id=rec_id, token_id=principal.token_id, created_at=now,
+            id=new_id("inf"),
+            session_id=session_id,
+            rate_ml_min=body["rate_ml_min"],
+            started_at=started,
+            by=body["by"],
+            recommendation_id=rec_id,
+            token_id=principal.token_id,
+            created_at=now,
         )
         db.add(row)
-        audit.record(db, principal, "infusion.create", at=now, session_id=session_id,
-                     model_version=runtime.model_version,
-                     details={"infusion_id": row.id, "rate_ml_min": row.rate_ml_min, "by": row.by,
-                              "recommendation_id": rec_id, "mode": runtime.mode.value})
+        audit.record(
+            db,
+            principal,
+            "infusion.create",
+            at=now,
+            session_id=session_id,
+            model_version=runtime.model_version,
+            details={
+                "infusion_id": row.id,
+                "rate_ml_min": row.rate_ml_min,
+                "by": row.by,
+                "recommendation_id": rec_id,
+                "mode": runtime.mode.value,
+            },
+        )
         runtime.safety.record_enacted(row.rate_ml_min, started.timestamp())
         return serialize.infusion(row)
 
 
-def infusions_page(ctx: ServiceContext, principal: Principal, session_id: str, limit: int, offset: int) -> dict[str, Any]:
+def infusions_page(
+    ctx: ServiceContext, principal: Principal, session_id: str, limit: int, offset: int
+) -> dict[str, Any]:
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
         rows, total = repo.infusions_page(db, session_id, limit, offset)
-        return {"items": [serialize.infusion(r) for r in rows], "total": total, "limit": limit, "offset": offset}
+        return {
+            "items": [serialize.infusion(r) for r in rows],
+            "total": total,
+            "limit": limit,
+            "offset": offset,
+        }
 
 
 def history(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
@@ -164,8 +194,15 @@ def audit_page(
             scope = visible_session_ids(db, principal)  # clinicians: their sessions only
         rows = repo.audit_page(db, session_ids=scope, before_id=before_id, limit=limit)
         items = [
-            {"id": r.id, "at": r.at, "actor": r.actor, "action": r.action, "session_id": r.session_id,
-             "model_version": r.model_version, "details": dict(r.details)}
+            {
+                "id": r.id,
+                "at": r.at,
+                "actor": r.actor,
+                "action": r.action,
+                "session_id": r.session_id,
+                "model_version": r.model_version,
+                "details": dict(r.details),
+            }
             for r in rows
         ]
     return {"items": items, "next_before_id": items[-1]["id"] if len(items) == limit else None}
@@ -176,10 +213,21 @@ def token_create(ctx: ServiceContext, principal: Principal | None, body: dict[st
         require_role(principal, "admin")
     now = ctx.clock.now()
     with ctx.db.write() as db:
-        row, raw = create_token(db, role=body["role"], label=body.get("label", "unnamed"),
-                                session_id=body.get("session_id"), now=now)
-        audit.record(db, principal, "token.create", at=now, session_id=row.session_id or body.get("session_id"),
-                     details={"token_id": row.id, "role": row.role, "label": row.label})
+        row, raw = create_token(
+            db,
+            role=body["role"],
+            label=body.get("label", "unnamed"),
+            session_id=body.get("session_id"),
+            now=now,
+        )
+        audit.record(
+            db,
+            principal,
+            "token.create",
+            at=now,
+            session_id=row.session_id or body.get("session_id"),
+            details={"token_id": row.id, "role": row.role, "label": row.label},
+        )
         return {**serialize.token(row), "token": raw}
 
 
@@ -212,7 +260,9 @@ def grant(ctx: ServiceContext, principal: Principal, session_id: str, token_id: 
         if row.role != "clinician":
             raise Invalid("only clinician tokens are granted sessions", field="token_id")
         repo.add_grant(db, token_id, session_id)
-        audit.record(db, principal, "token.grant", at=now, session_id=session_id, details={"token_id": token_id})
+        audit.record(
+            db, principal, "token.grant", at=now, session_id=session_id, details={"token_id": token_id}
+        )
 
 
 def bootstrap_admin(ctx: ServiceContext) -> str | None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from typing import Any
 
@@ -86,8 +87,15 @@ def create(ctx: ServiceContext, principal: Principal, body: dict[str, Any]) -> d
         db.flush()
         if principal.role == "clinician":
             repo.add_grant(db, principal.token_id, row.id)
-        audit.record(db, principal, "session.create", at=now, session_id=row.id,
-                     model_version=ctx.registry.base_version, details={"settings": _settings_of(row)})
+        audit.record(
+            db,
+            principal,
+            "session.create",
+            at=now,
+            session_id=row.id,
+            model_version=ctx.registry.base_version,
+            details={"settings": _settings_of(row)},
+        )
     # The runtime exists only once the row is committed.
     model = weights.private_copy(ctx.registry.base_model)
     ctx.registry.build(row, model=model, model_version=ctx.registry.base_version)
@@ -95,8 +103,19 @@ def create(ctx: ServiceContext, principal: Principal, body: dict[str, Any]) -> d
 
 
 def _settings_of(row: SessionRow) -> dict[str, Any]:
-    keys = ("patient_label", "weight_kg", "controller", "target_map_mmhg", "floor_map_mmhg", "confidence",
-            "u_max_ml_min", "sample_interval_s", "mode", "fine_tune", "safety")
+    keys = (
+        "patient_label",
+        "weight_kg",
+        "controller",
+        "target_map_mmhg",
+        "floor_map_mmhg",
+        "confidence",
+        "u_max_ml_min",
+        "sample_interval_s",
+        "mode",
+        "fine_tune",
+        "safety",
+    )
     return {k: getattr(row, k) for k in keys}
 
 
@@ -118,7 +137,9 @@ def list_page(
         return {"items": [_out(ctx, db, r) for r in rows], "total": total, "limit": limit, "offset": offset}
 
 
-def update(ctx: ServiceContext, principal: Principal, session_id: str, changes: dict[str, Any]) -> dict[str, Any]:
+def update(
+    ctx: ServiceContext, principal: Principal, session_id: str, changes: dict[str, Any]
+) -> dict[str, Any]:
     now = ctx.clock.now()
     runtime = ctx.registry.get(session_id)
     lock = runtime.lock if runtime is not None else None
@@ -145,9 +166,15 @@ def update(ctx: ServiceContext, principal: Principal, session_id: str, changes: 
             db.flush()
             if runtime is not None:
                 _apply_settings(ctx, runtime, row)
-            audit.record(db, principal, "session.update", at=now, session_id=session_id,
-                         model_version=runtime.model_version if runtime else None,
-                         details={"before": {k: before[k] for k in changes}, "after": changes})
+            audit.record(
+                db,
+                principal,
+                "session.update",
+                at=now,
+                session_id=session_id,
+                model_version=runtime.model_version if runtime else None,
+                details={"before": {k: before[k] for k in changes}, "after": changes},
+            )
             return _out(ctx, db, row)
     finally:
         if lock is not None:
@@ -158,7 +185,9 @@ def _apply_settings(ctx: ServiceContext, runtime: Any, row: SessionRow) -> None:
     from models.safety import SessionSafety
 
     runtime.settings = PatientSettings.from_row(row)
-    cfg = runtime.settings.safety_config(ctx.settings.absolute_max_rate_ml_min, ctx.settings.future_tolerance_s)
+    cfg = runtime.settings.safety_config(
+        ctx.settings.absolute_max_rate_ml_min, ctx.settings.future_tolerance_s
+    )
     # Keep the monitor's history and the volume ledger; only the limits change.
     old = runtime.safety
     fresh = SessionSafety(cfg, mode=old.mode, last_enacted_rate_ml_min=old.last_enacted_rate_ml_min)
@@ -168,7 +197,9 @@ def _apply_settings(ctx: ServiceContext, runtime: Any, row: SessionRow) -> None:
     runtime.rebuild_controller()
 
 
-def set_mode(ctx: ServiceContext, principal: Principal, session_id: str, body: dict[str, Any]) -> dict[str, Any]:
+def set_mode(
+    ctx: ServiceContext, principal: Principal, session_id: str, body: dict[str, Any]
+) -> dict[str, Any]:
     from models.safety import Mode
 
     now = ctx.clock.now()
@@ -183,35 +214,44 @@ def set_mode(ctx: ServiceContext, principal: Principal, session_id: str, body: d
         row.mode = body["mode"]
         row.updated_at = now
         runtime.safety.set_mode(Mode(body["mode"]))
-        audit.record(db, principal, "session.mode", at=now, session_id=session_id,
-                     model_version=runtime.model_version,
-                     details={"from": before, "to": body["mode"], "by": body["by"], "reason": body.get("reason")})
+        audit.record(
+            db,
+            principal,
+            "session.mode",
+            at=now,
+            session_id=session_id,
+            model_version=runtime.model_version,
+            details={"from": before, "to": body["mode"], "by": body["by"], "reason": body.get("reason")},
+        )
         return _out(ctx, db, row)
 
 
 def close(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
     now = ctx.clock.now()
     runtime = ctx.registry.get(session_id)
-    with ctx.db.write() as db:
-        require_session_access(db, principal, session_id, "admin", "clinician")
-        row = repo.get_session(db, session_id)
-        assert row is not None
-        if row.status == "open":
-            if runtime is not None:
-                runtime.lock.acquire()
-            try:
+    # Lock order everywhere: the session lock first, then the database write transaction.
+    with runtime.lock if runtime is not None else contextlib.nullcontext():
+        with ctx.db.write() as db:
+            require_session_access(db, principal, session_id, "admin", "clinician")
+            row = repo.get_session(db, session_id)
+            assert row is not None
+            if row.status == "open":
                 row.status = "closed"
                 row.closed_at = now
                 row.updated_at = now
-                audit.record(db, principal, "session.close", at=now, session_id=session_id,
-                             model_version=runtime.model_version if runtime else None)
-                if runtime is not None:
-                    runtime.open = False
-                    ctx.registry.remove(session_id)
-            finally:
-                if runtime is not None:
-                    runtime.lock.release()
-        return _out(ctx, db, row)
+                audit.record(
+                    db,
+                    principal,
+                    "session.close",
+                    at=now,
+                    session_id=session_id,
+                    model_version=runtime.model_version if runtime else None,
+                )
+            out = _out(ctx, db, row)
+        if runtime is not None and out["status"] == "closed":
+            runtime.open = False  # committed, still under the lock: no ingest can follow on it
+            ctx.registry.remove(session_id)
+    return out
 
 
 def _open_runtime(ctx: ServiceContext, session_id: str) -> Any:
@@ -247,11 +287,17 @@ def restore_all(ctx: ServiceContext) -> int:
         for row in rows:
             mv = repo.get_model_version(db, row.model_version_id)
             if mv is None:
-                raise RuntimeError(f"session {row.id} points at a missing model version {row.model_version_id}")
+                raise RuntimeError(
+                    f"session {row.id} points at a missing model version {row.model_version_id}"
+                )
             # The whole volume-cap period too, so a restart does not forget the volume already given.
-            count = max(RESTORE_READINGS, readings_to_restore(
-                sample_interval_s=row.sample_interval_s,
-                volume_period_min=float(dict(row.safety).get("volume_period_min", 60.0))))
+            count = max(
+                RESTORE_READINGS,
+                readings_to_restore(
+                    sample_interval_s=row.sample_interval_s,
+                    volume_period_min=float(dict(row.safety).get("volume_period_min", 60.0)),
+                ),
+            )
             recent = repo.recent_readings(db, row.id, count)
             infusion = repo.last_infusion(db, row.id)
             last_enacted = None
@@ -260,9 +306,12 @@ def restore_all(ctx: ServiceContext) -> int:
             loaded.append((row, mv, recent, last_enacted))
     for row, mv, recent, last_enacted in loaded:
         model = ctx.registry.model_from_blob(mv.id, mv.weights)
-        ctx.registry.build(row, model=model, model_version=mv.version, recent=recent,
-                           last_enacted_rate_ml_min=last_enacted)
-        log.info("restored session %s at model version %s (%d recent readings)", row.id, mv.version, len(recent))
+        ctx.registry.build(
+            row, model=model, model_version=mv.version, recent=recent, last_enacted_rate_ml_min=last_enacted
+        )
+        log.info(
+            "restored session %s at model version %s (%d recent readings)", row.id, mv.version, len(recent)
+        )
     return len(loaded)
 
 
@@ -271,4 +320,9 @@ def model_versions(ctx: ServiceContext, principal: Principal, session_id: str) -
         require_session_access(db, principal, session_id)
         row = repo.get_session(db, session_id)
         assert row is not None
-        return {"items": [serialize.model_version(r) for r in repo.session_model_versions(db, session_id, row.model_version_id)]}
+        return {
+            "items": [
+                serialize.model_version(r)
+                for r in repo.session_model_versions(db, session_id, row.model_version_id)
+            ]
+        }

@@ -25,8 +25,8 @@ from rich.table import Table
 from clients.bedside.client import BedsideClient
 from clients.bedside.csv_input import CsvFormatError, iter_csv_readings
 from clients.bedside.errors import BedsideError
-from clients.bedside.types import Alarm, IngestResult, ReadingIn, Session, parse_time
-from clients.bedside.view import LiveView, Row, plain_line
+from clients.bedside.types import Alarm, ReadingIn, Session, parse_time
+from clients.bedside.view import LiveView, Row, alarms_text, plain_line, recommendation_text
 from models.cli.common import fail
 
 app = typer.Typer(
@@ -178,8 +178,10 @@ def latest(session_id: str, as_json: Annotated[bool, typer.Option("--json")] = F
     if as_json:
         _emit_json(rec)
         return
-    result = IngestResult(0, 0, rec.after_seq, "ok", 0, [], rec)
-    typer.echo(plain_line(Row(rec.after_seq, float("nan"), float("nan"), float("nan"), result, None), alarms))
+    when = rec.reading_time.isoformat() if rec.reading_time else "?"
+    typer.echo(
+        f"after seq {rec.after_seq} ({when}): {recommendation_text(rec)}  alarms: {alarms_text(alarms)}"
+    )
 
 
 @app.command()

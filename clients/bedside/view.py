@@ -48,6 +48,16 @@ def alarms_text(alarms: list[Alarm]) -> str:
     return ", ".join(f"{a.type}({a.level})" for a in alarms) or "none"
 
 
+def recommendation_text(rec: Recommendation) -> str:
+    """Rate (and the controller's own), minimum margin, band, reasons and model version on one line."""
+    stale = "  STALE" if rec.stale else ""
+    return (
+        f"rate {rec.rate_ml_min:6.1f} ml/min (controller {_num(rec.controller_rate_ml_min)})"
+        f"  min margin {_num(rec.min_margin_mmhg)} mmHg  band {band_text(rec)}"
+        f"  [{reasons_text(rec)}]  model {rec.model_version}{stale}"
+    )
+
+
 def plain_line(row: Row, alarms: list[Alarm]) -> str:
     """One line per reading, for pipes and logs."""
     head = f"seq {row.seq:>5}  t={row.time_min:7.1f} min  MAP {row.map_mmhg:6.1f} mmHg"
@@ -55,11 +65,7 @@ def plain_line(row: Row, alarms: list[Alarm]) -> str:
     if rec is None:
         return f"{head}  warming up: {row.result.readings_needed} more readings needed"
     enacted = "" if row.enacted_ml_min is None else f"  enacted {row.enacted_ml_min:.1f}"
-    return (
-        f"{head}  -> rate {rec.rate_ml_min:6.1f} ml/min (controller {_num(rec.controller_rate_ml_min)})"
-        f"  min margin {_num(rec.min_margin_mmhg)} mmHg  band {band_text(rec)}"
-        f"  [{reasons_text(rec)}]  model {rec.model_version}{enacted}  alarms: {alarms_text(alarms)}"
-    )
+    return f"{head}  -> {recommendation_text(rec)}{enacted}  alarms: {alarms_text(alarms)}"
 
 
 class LiveView:

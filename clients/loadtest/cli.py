@@ -15,6 +15,7 @@ import asyncio
 import math
 import os
 import platform
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -31,7 +32,7 @@ from rich.table import Table
 
 from clients.loadtest.loopback import NotLoopbackError, require_loopback_url
 from clients.loadtest.monitor import ResourceMonitor
-from clients.loadtest.server import ServerStartError, find_listening_pid, start_server
+from clients.loadtest.server import ServerStartError, find_listening_pid, log_tail, start_server
 from clients.loadtest.stats import LatencyRecorder, summarize_latencies
 from clients.simulated_patient.driver import DriveConfig, PatientRun, StepRecord, drive_patients
 from clients.simulated_patient.patients import PATIENT_KINDS, make_patients, provenance
@@ -170,6 +171,9 @@ def main(
                     started_server=True,
                     max_connections=max_connections,
                 )
+                if _has_server_errors(result["errors_by_kind"]):
+                    # The service's own account of its 5xx answers, before its temp dir is deleted.
+                    result["server_log_tail"] = log_tail(server.log_path, 40).splitlines()
         except ServerStartError as exc:
             fail(str(exc))
     result["patients_provenance"] = provenance(patient_kind, seed)
@@ -292,6 +296,11 @@ def _run(
     }
 
 
+def _has_server_errors(errors_by_kind: dict[str, int]) -> bool:
+    """True if any error kind is a 5xx answer (kinds look like ``500:internal_error``, ``prime:503:...``)."""
+    return any(re.search(r"(^|:)5\d\d:", kind) for kind in errors_by_kind)
+
+
 def _print_table(result: dict[str, Any]) -> None:
     lat = result["latency_ms"]
     res = result["resources"]
@@ -331,5 +340,6 @@ def _print_table(result: dict[str, Any]) -> None:
 
 def run() -> None:
     if sys.platform == "win32":  # pragma: no cover - getloadavg and signals assume POSIX
-        fail("the load test runs on Linux or macOS")
+        sys.exit("error: the load test runs on Linux or macOS")
+    # Ctrl-C: typer prints "Aborted!" (exit 1); the service it started stops on the way out.
     app()

@@ -190,6 +190,12 @@ def evaluate(
         seed=seed,
     )
     report["checkpoints"] = {"uvae_ssm": uvae_card.version, "bnssm": bnssm_card.version}
+    trained_on = uvae_card.cohort.get("generator_version")
+    if trained_on and trained_on != report["cohort"]["animal"]["generator_version"]:
+        report["warning"] = (
+            f"the checkpoints were trained on cohort generator {trained_on}, this evaluation uses "
+            f"{report['cohort']['animal']['generator_version']}: retrain with `python -m models train`"
+        )
     report["seconds"] = round(time.perf_counter() - started, 1)
     if record:
         update_metrics(

@@ -28,7 +28,7 @@ class ControllerConfig:
     dt_min: float = 0.1
     max_iter: int = 60  # SLSQP iterations per solve
     slack_penalty: float = 1.0e3  # per mmHg of unmet margin (per step), in units of the normalised cost
-    per_step_slack: bool = True  # one slack per step (False: one shared by all steps)
+    per_step_slack: bool = False  # one slack per step instead of one shared (see docs/control.md)
     ftol: float = 1.0e-6  # SLSQP accuracy on the normalised cost
     max_outer: int = 2  # re-linearisations of the uncertainty terms per solve
     outer_tol_ml_min: float = 1.0  # re-linearise when the plan moved further than this from the reference

@@ -40,7 +40,7 @@ from models.control.uncertainty import PredictiveMoments, unscented_moments
 from models.uvae_ssm import UVAESSM
 
 LINEARISATION_TOL_MMHG = 0.1  # re-linearise when the frozen uncertainty terms are off by more than this
-SLACK_CURVATURE = 100.0  # normalised cost per mmHg^2 of slack, beside the exact linear penalty
+SLACK_CURVATURE = 100.0  # per-step slacks only: normalised cost per mmHg^2, beside the linear penalty
 EXPECT_ACTIVE_MMHG = 1.0  # a last margin below this starts the next solve with the constraint linearised
 ACTIVE_TOL_MMHG = 0.1  # a margin this close to zero counts as binding
 SATISFIED_TOL_MMHG = 0.01  # "margin >= 0" up to SLSQP's constraint tolerance (MAP is read to 1 mmHg)
@@ -220,18 +220,20 @@ class MPCController:
         slack_map = np.eye(cfg.horizon) if cfg.per_step_slack else np.ones((cfg.horizon, 1))
         n_v = n_w + n_s
         rho = cfg.slack_penalty
-        # slack variables t = sqrt(kappa) s: the small quadratic term gives SLSQP curvature to work with
-        # (a purely linear penalty on 20 slacks made its line search fail) and makes their Hessian I
-        root_kappa = np.sqrt(SLACK_CURVATURE)
+        # per-step slacks are variables t = sqrt(kappa) s with an added 0.5 t^2: the curvature keeps
+        # SLSQP's line search working (a purely linear penalty on 20 slacks made it fail); the shared
+        # slack is plain s with the exact linear penalty only
+        root_kappa = float(np.sqrt(SLACK_CURVATURE)) if cfg.per_step_slack else 1.0
+        quadratic = 1.0 if cfg.per_step_slack else 0.0
 
         def fun(v: np.ndarray) -> float:
             t = v[n_w:]
-            return at(v).cost + (rho / root_kappa) * float(np.sum(t)) + 0.5 * float(t @ t)
+            return at(v).cost + (rho / root_kappa) * float(np.sum(t)) + 0.5 * quadratic * float(t @ t)
 
         def jac(v: np.ndarray) -> np.ndarray:
             g = np.zeros(n_v)
             g[:n_w] = scaling.T @ at(v).grad_w
-            g[n_w:] = rho / root_kappa + v[n_w:]
+            g[n_w:] = rho / root_kappa + quadratic * v[n_w:]
             return g
 
         k_u = np.hstack((basis @ scaling, np.zeros((cfg.horizon, n_v - n_w))))  # du/dv, constant

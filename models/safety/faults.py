@@ -49,8 +49,10 @@ class FaultOutcome:
     detected: bool
     readings_to_detection: int | None  # fault samples up to and including the first detection
     detected_by: list[str]
+    rate_before_fault_ml_min: float  # the pump rate when the fault began (what a hold keeps)
     max_rate_during_fault_ml_min: float
     reference_max_rate_ml_min: float  # the same stretch without the fault
+    max_rate_after_detection_ml_min: float | None  # from the sample after the first flag to the fault's end
     fallback_engaged: bool
     harmless: bool  # every rate in [0, ceiling], increases within the step cap, volume within the cap
     min_true_map_mmhg: float
@@ -344,8 +346,14 @@ def _outcome(spec: FaultSpec, trace: _Trace, reference: _Trace, cfg: SafetyConfi
         detected=detected,
         readings_to_detection=trace.detection,
         detected_by=trace.detected_by,
+        rate_before_fault_ml_min=round(trace.previous_rate, 2),
         max_rate_during_fault_ml_min=round(max(trace.rates[: spec.samples]), 2),
         reference_max_rate_ml_min=round(max(reference.rates[: spec.samples]), 2),
+        max_rate_after_detection_ml_min=(
+            round(max(trace.rates[trace.detection : spec.samples]), 2)
+            if trace.detection is not None and trace.detection < spec.samples
+            else None
+        ),
         fallback_engaged=trace.fallback_in_fault,
         harmless=harmless,
         min_true_map_mmhg=round(min(trace.true_maps[: spec.samples]), 1),

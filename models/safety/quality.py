@@ -39,6 +39,7 @@ class QualityVerdict:
     anchor_s: float
     valid_until_s: float
     map_mmhg: float = math.nan
+    suspect_since_s: float | None = None  # a stuck run was detected late: data since then is suspect too
 
     def codes(self) -> list[str]:
         return [flag.code.value for flag in self.flags]
@@ -54,6 +55,7 @@ class QualityVerdict:
             "flags": [flag.to_dict() for flag in self.flags],
             "anchor_s": self.anchor_s,
             "valid_until_s": self.valid_until_s,
+            "suspect_since_s": self.suspect_since_s,
         }
 
 
@@ -164,6 +166,7 @@ class SignalQualityMonitor:
     _pending: list[float] = field(default_factory=list, init=False)
     _flat_value: float | None = field(default=None, init=False)
     _flat_run: int = field(default=0, init=False)
+    _flat_start_s: float = field(default=math.nan, init=False)
 
     def __post_init__(self) -> None:
         self._slots = deque(maxlen=self.cfg.window)
@@ -197,7 +200,7 @@ class SignalQualityMonitor:
         value = reading.map_mmhg
         value_flags = check_value(value, cfg)
         flags.extend(value_flags)
-        flat = self._flat_line(value)
+        flat = self._flat_line(value, reading.time_s)
         if flat is not None:
             flags.append(flat)
         usable = not value_flags and flat is None
@@ -226,6 +229,7 @@ class SignalQualityMonitor:
             anchor_s=reading.time_s,
             valid_until_s=valid_until(reading.time_s, cfg),
             map_mmhg=value,
+            suspect_since_s=self._flat_start_s if flat is not None else None,
         )
 
     def encoder_window(self) -> EncoderWindow:
@@ -294,14 +298,14 @@ class SignalQualityMonitor:
             )
         ]
 
-    def _flat_line(self, value: float) -> Reason | None:
+    def _flat_line(self, value: float, time_s: float) -> Reason | None:
         if not math.isfinite(value):
             self._flat_value, self._flat_run = None, 0
             return None
         if self._flat_value is not None and abs(value - self._flat_value) <= self.cfg.flat_tolerance_mmhg:
             self._flat_run += 1
         else:
-            self._flat_value, self._flat_run = value, 1
+            self._flat_value, self._flat_run, self._flat_start_s = value, 1, time_s
         if self._flat_run >= self.cfg.flat_line_count:
             return Reason(
                 ReasonCode.FLAT_LINE,

@@ -41,8 +41,8 @@ class SessionSafety:
         self.config = cfg
         self.monitor = SignalQualityMonitor(cfg.quality)
         self.state = SessionSafetyState(mode=Mode(mode))
-        if last_enacted_rate_ml_min is not None:
-            self.state.last_enacted_rate_ml_min = _sane_rate(last_enacted_rate_ml_min)
+        if last_enacted_rate_ml_min is not None and math.isfinite(last_enacted_rate_ml_min):
+            self.state.set_enacted(last_enacted_rate_ml_min, math.nan)
         self._stale_reported_for: float | None = None
         self._last_seq: int | None = None
 
@@ -60,8 +60,8 @@ class SessionSafety:
         for reading in sorted(readings, key=lambda r: r.seq):
             now = reading.received_s if reading.received_s is not None else reading.time_s
             safety.observe(reading, now_s=now)
-        if last_enacted_rate_ml_min is not None:
-            safety.state.last_enacted_rate_ml_min = _sane_rate(last_enacted_rate_ml_min)
+        if last_enacted_rate_ml_min is not None and math.isfinite(last_enacted_rate_ml_min):
+            safety.state.set_enacted(last_enacted_rate_ml_min, math.nan)
         return safety
 
     @property
@@ -84,8 +84,7 @@ class SessionSafety:
             rate = reading.delivered_rate_ml_min
             newer = self.state.last_enacted_s is None or reading.time_s > self.state.last_enacted_s
             if math.isfinite(rate) and newer:
-                self.state.last_enacted_rate_ml_min = max(0.0, rate)
-                self.state.last_enacted_s = reading.time_s
+                self.state.set_enacted(rate, reading.time_s)
             self._last_seq = reading.seq
         return verdict
 
@@ -123,9 +122,4 @@ class SessionSafety:
         """A rate a clinician started (advisory) or the pump applied (closed loop)."""
         if not math.isfinite(rate_ml_min):
             return
-        self.state.last_enacted_rate_ml_min = max(0.0, rate_ml_min)
-        self.state.last_enacted_s = time_s if math.isfinite(time_s) else self.state.last_enacted_s
-
-
-def _sane_rate(rate: float) -> float | None:
-    return max(0.0, float(rate)) if math.isfinite(rate) else None
+        self.state.set_enacted(rate_ml_min, time_s)

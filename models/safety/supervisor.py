@@ -7,6 +7,7 @@ and in [0, u_max]. The controller's output is only ever lowered by caps or repla
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -52,6 +53,23 @@ class SessionSafetyState:
     last_enacted_s: float | None = None
     ledger: VolumeLedger = field(default_factory=VolumeLedger)
     active_alarm_keys: set[str] = field(default_factory=set)
+    # (time, rate) each time the enacted rate was set: to find the rate in force before suspect data began
+    enacted_history: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=256))
+
+    def set_enacted(self, rate_ml_min: float, time_s: float) -> None:
+        self.last_enacted_rate_ml_min = max(0.0, rate_ml_min)
+        if math.isfinite(time_s):
+            self.last_enacted_s = time_s
+            self.enacted_history.append((time_s, self.last_enacted_rate_ml_min))
+
+    def rate_in_force_at(self, time_s: float) -> float | None:
+        """The enacted rate as of ``time_s`` (the latest set at or before it), if still remembered."""
+        found = None
+        for when, rate in self.enacted_history:
+            if when > time_s:
+                break
+            found = rate
+        return found
 
     def volume_in_period_ml(self, now_s: float, period_min: float) -> float:
         """Delivered volume over the trailing period, plus what the last rate has run since the ledger ends."""
@@ -167,10 +185,22 @@ def _predicted_breach(result: Any, rate: float, ceiling: float, cfg: SafetyConfi
     return None
 
 
-def _fallback_base(cfg: SafetyConfig, state: SessionSafetyState) -> tuple[float, str]:
+def _fallback_base(
+    cfg: SafetyConfig, state: SessionSafetyState, suspect_since_s: float | None = None
+) -> tuple[float, str]:
     last = state.last_enacted_rate_ml_min
     if cfg.fallback.policy == FallbackPolicy.HOLD_LAST and last is not None and math.isfinite(last):
-        return max(0.0, last), f"holding the last enacted rate {max(0.0, last):.1f} ml/min"
+        last = max(0.0, last)
+        if suspect_since_s is not None and math.isfinite(suspect_since_s):
+            # The stuck readings before the detection already steered the rate: go back to the rate
+            # in force before they began if that is lower (never higher).
+            before = state.rate_in_force_at(suspect_since_s)
+            if before is not None and before < last:
+                return (
+                    before,
+                    f"back to {before:.1f} ml/min, the rate in force before the stuck readings began",
+                )
+        return last, f"holding the last enacted rate {last:.1f} ml/min"
     return (
         cfg.fallback.safe_rate_ml_min,
         f"using the configured safe rate {cfg.fallback.safe_rate_ml_min:.1f} ml/min",
@@ -283,7 +313,7 @@ def supervise(
         )
     else:
         assert fallback is not None
-        base, how = _fallback_base(cfg, state)
+        base, how = _fallback_base(cfg, state, verdict.suspect_since_s)
         reasons.append(Reason(fallback.code, fallback.level, f"fallback: {fallback.detail}; {how}"))
         capped = apply_caps(
             base,
