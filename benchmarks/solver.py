@@ -93,31 +93,33 @@ def _propagation_check(
     model: NumpyUVAESSM, windows: list[tuple[np.ndarray, np.ndarray, float]], plans: list[np.ndarray]
 ) -> dict[str, Any]:
     """Sigma points vs Monte Carlo (T = 50, five seeds, and a 4000-draw reference) along the chosen plans."""
-    rel_t50, rel_ref, mean_err = [], [], []
+    rel_t50, rel_ref, mean_err, spread_share, sigmas = [], [], [], [], []
     for (y, u, _), plan in zip(windows, plans, strict=True):
         mu_x, std_x = model.encode(y, u)
         ut = unscented_moments(model, mu_x, std_x, plan, with_jacobian=False)
+        sigmas.append(ut.sigma_mmhg)
+        # how much of the variance the encoder posterior's spread contributes (the rest: decoder sigma)
+        decoder_sigma = model.rollout(mu_x, plan, with_jacobian=False).sigma_mmhg[0]
+        spread_share.append(np.clip(1.0 - decoder_sigma**2 / ut.sigma_mmhg**2, 0.0, 1.0))
         ref_mean, ref_sigma = monte_carlo_moments(model, mu_x, std_x, plan, n_draws=4000, seed=12345)
         rel_ref.append(np.abs(ut.sigma_mmhg - ref_sigma) / ref_sigma)
         mean_err.append(np.abs(ut.mean_mmhg - ref_mean))
         for seed in range(5):
             _, mc_sigma = monte_carlo_moments(model, mu_x, std_x, plan, n_draws=50, seed=seed)
             rel_t50.append(np.abs(ut.sigma_mmhg - mc_sigma) / mc_sigma)
-    t50, ref, merr = np.concatenate(rel_t50), np.concatenate(rel_ref), np.concatenate(mean_err)
+
+    def stats(parts: list[np.ndarray], upper: str = "max") -> dict[str, float]:
+        values = np.concatenate(parts)
+        top = np.percentile(values, 95) if upper == "p95" else values.max()
+        return {"median": round(float(np.median(values)), 4), upper: round(float(top), 4)}
+
     return {
         "windows": len(windows),
-        "sigma_rel_err_vs_mc50": {
-            "median": round(float(np.median(t50)), 4),
-            "p95": round(float(np.percentile(t50, 95)), 4),
-        },
-        "sigma_rel_err_vs_mc4000": {
-            "median": round(float(np.median(ref)), 4),
-            "max": round(float(ref.max()), 4),
-        },
-        "mean_abs_err_vs_mc4000_mmhg": {
-            "median": round(float(np.median(merr)), 4),
-            "max": round(float(merr.max()), 4),
-        },
+        "sigma_rel_err_vs_mc50": stats(rel_t50, "p95"),
+        "sigma_rel_err_vs_mc4000": stats(rel_ref),
+        "mean_abs_err_vs_mc4000_mmhg": stats(mean_err),
+        "encoder_spread_share_of_variance": stats(spread_share),
+        "sigma_mmhg": {"min": round(float(np.concatenate(sigmas).min()), 3), **stats(sigmas)},
     }
 
 

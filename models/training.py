@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
@@ -195,6 +196,7 @@ class TrainConfig:
     # validation: animals drawn (seeded) from the training subjects, never the held-out ones
     n_validation_subjects: int = 2
     max_validation_samples: int = 1024  # fixed seeded subset of the validation windows, per stage
+    rest_baseline_min: float = 10.0  # simulated rest before each record's bleed (series_from_records)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -880,9 +882,32 @@ def fine_tune_transition(
     return FineTuneResult(True, tuned, rmse_before, rmse_after, len(data), epochs_run, reason, False)
 
 
-def series_from_records(records: Sequence[Any]) -> list[Series]:
-    """``Series`` from ``models.cohort.SubjectRecord``-like objects."""
-    return [
-        Series(r.subject_id, r.map_mmhg, r.infusion_ml_min, getattr(r, "artefact_mask", None))
-        for r in records
-    ]
+def series_from_records(
+    records: Sequence[Any], *, rest_baseline_min: float = 0.0, seed: int = 0
+) -> list[Series]:
+    """``Series`` from ``models.cohort.SubjectRecord``-like objects, optionally with a rest baseline.
+
+    The Rafie records start with the bleed at t = 0, so a window of steady baseline MAP without fluid
+    never occurs in them and a model trained on them alone extrapolates a fall from any steady state.
+    With ``rest_baseline_min > 0`` each record is preceded by that many minutes of instrumented rest
+    (no bleed, no fluid) simulated by ``models.cohort.PhysiologyPatient`` with the subject's own
+    parameters and fresh sensor noise (seeded by subject id and ``seed``).
+    """
+    out = []
+    for r in records:
+        y = np.asarray(r.map_mmhg, dtype=np.float64)
+        u = np.asarray(r.infusion_ml_min, dtype=np.float64)
+        mask = getattr(r, "artefact_mask", None)
+        n_rest = round(rest_baseline_min / 0.1)
+        if n_rest > 0:
+            from models.cohort import PhysiologyPatient
+
+            sensor_seed = (zlib.crc32(r.subject_id.encode()) + seed) % 2**31
+            patient = PhysiologyPatient(r.params, seed=sensor_seed, noise=True)
+            rest = [patient.map_mmhg] + [patient.step(0.0, 0.0) for _ in range(n_rest - 1)]
+            y = np.concatenate((rest, y))
+            u = np.concatenate((np.zeros(n_rest), u))
+            base = np.zeros(r.map_mmhg.size, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+            mask = np.concatenate((np.zeros(n_rest, dtype=bool), base))
+        out.append(Series(r.subject_id, y, u, mask))
+    return out

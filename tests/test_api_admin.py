@@ -66,6 +66,15 @@ def test_openapi_documents_examples_and_errors(client: TestClient) -> None:
     for name in ("SessionCreate", "ReadingBatch", "InfusionIn", "AlarmAck", "ModeChange", "TokenCreate"):
         assert schemas[name].get("examples"), name
         assert schemas[name].get("additionalProperties") is False, name
+    from app.schemas.admin import AlarmOut
+    from app.schemas.jobs import JobOut
+    from app.schemas.readings import IngestOut
+    from app.schemas.recommendations import RecommendationOut
+    from app.schemas.sessions import SessionOut
+
+    for model in (SessionOut, IngestOut, RecommendationOut, JobOut, AlarmOut):
+        assert schemas[model.__name__]["examples"], model.__name__
+        model.model_validate(model.model_json_schema()["examples"][0])  # every response example is valid
     post_readings = spec["paths"]["/v1/sessions/{session_id}/readings"]["post"]
     assert {"401", "404", "409", "422"} <= set(post_readings["responses"])
 

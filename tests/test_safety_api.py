@@ -47,7 +47,7 @@ def send(
     headers: dict[str, str],
     seq: int,
     value: float,
-    rate: float = 20.0,
+    rate: float | None = 20.0,
 ) -> dict[str, Any]:
     clock.set(T0 + timedelta(seconds=DT_S * seq))
     r = post(client, sid, headers, [reading(seq, value, rate)])
@@ -342,3 +342,22 @@ def test_volume_cap_survives_a_restart(settings, clock: ManualClock, monkeypatch
         after = send(second, clock, s["id"], admin, n, 70.0, rate=0.0)["recommendation"]
     assert after["controller_rate_ml_min"] == 50.0
     assert after["rate_ml_min"] == 0.0 and after["caps_bound"][-1]["code"] == "cap_volume_window"
+
+
+def test_an_enacted_infusion_is_audited_and_is_what_a_fallback_holds(
+    client: TestClient, admin: dict[str, str], clock: ManualClock
+) -> None:
+    s = new_session(client, admin)
+    rec = warm(client, clock, s["id"], admin)["recommendation"]
+    r = client.post(
+        f"/v1/sessions/{s['id']}/infusions",
+        json={"rate_ml_min": 35.0, "by": "nurse h", "recommendation_id": rec["id"]},
+        headers=admin,
+    )
+    assert r.status_code == 201, r.text
+    entry = next(e for e in audit(client, admin, s["id"]) if e["action"] == "infusion.create")
+    assert entry["model_version"] == s["model_version"]
+    # The next reading is a flush and the monitor does not report a delivered rate: the hold is the
+    # clinician's 35 ml/min, not the 20 ml/min the device reported before.
+    held = send(client, clock, s["id"], admin, WINDOW, 300.0, rate=None)["recommendation"]
+    assert held["fallback"] is True and held["rate_ml_min"] == 35.0

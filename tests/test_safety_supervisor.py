@@ -233,3 +233,18 @@ def test_a_late_detected_flat_line_goes_back_to_the_rate_before_it() -> None:
     assert rates[:4] == [45.0, 70.0, 95.0, 100.0]  # the step cap ramps it while nothing looks wrong
     assert decision.fallback_reason == ReasonCode.FLAGGED_INPUT and rates[-1] == 20.0
     assert "before the stuck readings began" in decision.reasons[-1].detail
+
+
+def test_an_artefact_inside_a_batch_still_raises_the_alarm() -> None:
+    safety, _, t = warm_session()
+    flush = safety.observe(Reading(20, t + DT_S, 300.0, 20.0), now_s=t + 2 * DT_S)
+    clean = safety.observe(Reading(21, t + 2 * DT_S, 72.0, 20.0), now_s=t + 2 * DT_S)
+    assert not flush.usable and clean.usable
+    decision = safety.decide(FakeControlResult(), clean, now_s=t + 2 * DT_S)  # one decision per batch
+    assert not decision.fallback
+    assert alarm_types(decision) == [AlarmType.ARTEFACT]
+    assert decision.alarms[0].code == ReasonCode.FLUSH_ARTEFACT and decision.alarms[0].seq == 20
+    after = safety.observe(Reading(22, t + 3 * DT_S, 72.0, 20.0), now_s=t + 3 * DT_S)
+    assert safety.decide(FakeControlResult(), after, now_s=t + 3 * DT_S).cleared_alarm_keys == (
+        "artefact:flush_artefact",
+    )

@@ -382,7 +382,17 @@ def test_cli_rejects_bad_input_with_a_message(args: list[str], message: str) -> 
 
 def test_cli_json_report_and_figure(tmp_path: Path) -> None:
     result = _cli(
-        ["--scenario", "2", "--controllers", "q,srbf", "--duration-min", "31", "--json", "--figures", str(tmp_path)]
+        [
+            "--scenario",
+            "2",
+            "--controllers",
+            "q,srbf",
+            "--duration-min",
+            "31",
+            "--json",
+            "--figures",
+            str(tmp_path),
+        ]
     )
     assert result.exit_code == 0, result.output
     payload = json.loads(result.stdout)
@@ -394,3 +404,34 @@ def test_cli_json_report_and_figure(tmp_path: Path) -> None:
     meta = payload["meta"]
     assert meta["patient"] == "vpg" and meta["seed"] == 0 and meta["uvae_ssm"].startswith("uvae-ssm-")
     assert Path(meta["figure"]).is_file() and Path(meta["figure"]).stat().st_size > 10_000
+
+
+def test_floor_recovery_splits_b60_into_the_initial_lift_and_the_rest() -> None:
+    from models.simulation import ClosedLoopRun
+    from models.simulation.report import floor_recovery, run_metrics
+
+    n = 600
+    t = np.arange(n + 1) * DT_MIN
+    y = np.full(n + 1, 80.0)
+    y[300:320] = 50.0  # 2 min below the floor right after activation
+    y[400:410] = 55.0  # 1 min later, e.g. a second bleed
+    run = ClosedLoopRun(
+        "4",
+        "test",
+        0,
+        {},
+        30.0,
+        (),
+        t,
+        y,
+        y,
+        np.zeros(n + 1),
+        np.zeros(n + 1),
+        np.full(n + 1, np.nan),
+        np.arange(300, 600),
+        [_Result(1.0)],
+    )
+    parts = floor_recovery(run)
+    assert parts["recovery_min"] == pytest.approx(2.0)
+    assert parts["b60_after_recovery_pct"] == pytest.approx(100.0 * 10 / 301, abs=1e-3)
+    assert run_metrics(run)["b60"] == pytest.approx(100.0 * 30 / 301)

@@ -25,6 +25,26 @@ class AlarmOut(Out):
     silenced_until: datetime | None
     active: bool
 
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": "alm_0001",
+                    "session_id": "ses_0001",
+                    "type": "stale_data",
+                    "level": "warning",
+                    "message": "no reading for 12 s (2 sample intervals)",
+                    "after_seq": 41,
+                    "created_at": "2026-12-13T09:04:18Z",
+                    "acknowledged_by": "dr. a",
+                    "acknowledged_at": "2026-12-13T09:04:30Z",
+                    "silenced_until": "2026-12-13T09:09:30Z",
+                    "active": False,
+                }
+            ]
+        }
+    )
+
 
 class AlarmPage(Out):
     items: list[AlarmOut]

@@ -39,6 +39,29 @@ class JobOut(Out):
     result: dict[str, Any] | None
     error: str | None
 
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": "job_0001",
+                    "session_id": "ses_0001",
+                    "kind": "fine_tune",
+                    "trigger": "scheduled",
+                    "slot_min": 60.0,
+                    "status": "SUCCEEDED",
+                    "created_at": "2026-12-13T10:00:00Z",
+                    "started_at": "2026-12-13T10:00:00Z",
+                    "finished_at": "2026-12-13T10:00:09Z",
+                    "params": {"epochs": 12, "window_min": 30.0, "trigger_seq": 600, "seed": 123},
+                    "model_version_before": "uvae-ssm-1.0.0+8fabaa6a44de",
+                    "model_version_after": "uvae-ssm-1.0.0+8fabaa6a44de/ses_0001/ft1",
+                    "result": {"accepted": True, "rmse_before_mmhg": 3.1, "rmse_after_mmhg": 2.4},
+                    "error": None,
+                }
+            ]
+        }
+    )
+
 
 class JobList(Out):
     items: list[JobOut]

@@ -69,6 +69,22 @@ class IngestOut(Out):
     readings: list[ReadingResult]
     recommendation: RecommendationOut | None
 
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "accepted": 1,
+                    "duplicates": 0,
+                    "last_seq": 5,
+                    "status": "warming_up",
+                    "readings_needed": 14,
+                    "readings": [{"seq": 5, "duplicate": False, "quality_flags": []}],
+                    "recommendation": None,
+                }
+            ]
+        }
+    )
+
 
 class ReadingOut(Out):
     seq: int

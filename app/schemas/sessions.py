@@ -125,6 +125,35 @@ class SessionOut(Out):
     updated_at: datetime
     closed_at: datetime | None
 
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": "ses_0001",
+                    "patient_label": "bed 4",
+                    "weight_kg": 40.0,
+                    "controller": "srbf",
+                    "target_map_mmhg": 80.0,
+                    "floor_map_mmhg": 60.0,
+                    "confidence": 0.95,
+                    "u_max_ml_min": 100.0,
+                    "sample_interval_s": 6.0,
+                    "mode": "advisory",
+                    "status": "open",
+                    "fine_tune": FineTuneSchedule().model_dump(),
+                    "safety": SafetySettings().model_dump(),
+                    "model_version": "uvae-ssm-1.0.0+8fabaa6a44de",
+                    "last_seq": 41,
+                    "readings_count": 42,
+                    "first_reading_time": "2026-12-13T09:00:00Z",
+                    "created_at": "2026-12-13T08:59:00Z",
+                    "updated_at": "2026-12-13T09:04:06Z",
+                    "closed_at": None,
+                }
+            ]
+        }
+    )
+
 
 class SessionPage(Out):
     items: list[SessionOut]

@@ -72,7 +72,14 @@ def closed_loop(
     from models.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm
     from models.simulation.engine import FineTuneSettings
     from models.simulation.patients import DEFAULT_SENSOR_NOISE_SD_MMHG
-    from models.simulation.report import observed_bleeds, plot_fig8, rounded, run_metrics, run_scenarios
+    from models.simulation.report import (
+        floor_recovery,
+        observed_bleeds,
+        plot_fig8,
+        rounded,
+        run_metrics,
+        run_scenarios,
+    )
 
     torch.set_num_threads(1)
     try:
@@ -124,6 +131,11 @@ def closed_loop(
         details[res.scenario] = {
             "patient": first.patient,
             "bleeds_observed": {name: observed_bleeds(run) for name, run in res.runs.items()},
+            "floor_recovery": {name: floor_recovery(run) for name, run in res.runs.items()},
+            # Identical for every controller: same patient, no infusion before activation.
+            "map_true_mmhg_at_min": {
+                f"{t:g}": round(float(first.map_true_mmhg[round(t / 0.1)]), 2) for t in (0.0, 15.0, 30.0)
+            },
             "fine_tunes": {name: [e.as_dict() for e in run.fine_tunes] for name, run in res.runs.items()},
             "constraint_unmet_steps": {
                 name: int(

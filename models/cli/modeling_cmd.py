@@ -51,8 +51,9 @@ def _train_one(
     from models.training import default_config, series_from_records, train_bnssm, train_uvae_ssm
 
     torch.set_num_threads(threads)
-    series = series_from_records(make_sheep_cohort(DEFAULT_SEED).in_split("train"))
     cfg = default_config(kind, seed, quick=quick)
+    records = make_sheep_cohort(DEFAULT_SEED).in_split("train")
+    series = series_from_records(records, rest_baseline_min=cfg.rest_baseline_min, seed=seed)
     trainer = train_uvae_ssm if kind == "uvae_ssm" else train_bnssm
     model, report = trainer(series, cfg, progress=None if events is None else events.put)
     return model, report.to_dict(), cfg.to_dict()

@@ -171,6 +171,13 @@ class MPCController:
                 moved = float(np.max(np.abs(u_new - lin.u_ref)))
                 if lin_error <= LINEARISATION_TOL_MMHG or moved <= cfg.outer_tol_ml_min:
                     break
+                # floor unreachable and the applied first move already at u_max: a re-linearisation
+                # would only reshape the unapplied tail of the plan
+                if (
+                    u_new[0] >= cfg.u_max_ml_min - BOUND_TOL_ML_MIN
+                    and float(np.min(_margin(cfg, verified))) < 0.0
+                ):
+                    break
             w_ref = w_new
             lin = _linearise(
                 self.basis @ w_ref,

@@ -45,6 +45,7 @@ class SessionSafety:
             self.state.set_enacted(last_enacted_rate_ml_min, math.nan)
         self._stale_reported_for: float | None = None
         self._last_seq: int | None = None
+        self._undecided: list[QualityVerdict] = []  # verdicts since the last decide() (a batch)
 
     @classmethod
     def restore(
@@ -60,6 +61,7 @@ class SessionSafety:
         for reading in sorted(readings, key=lambda r: r.seq):
             now = reading.received_s if reading.received_s is not None else reading.time_s
             safety.observe(reading, now_s=now)
+        safety._undecided.clear()  # their alarms were raised before the restart
         if last_enacted_rate_ml_min is not None and math.isfinite(last_enacted_rate_ml_min):
             safety.state.set_enacted(last_enacted_rate_ml_min, math.nan)
         return safety
@@ -86,6 +88,8 @@ class SessionSafety:
             if math.isfinite(rate) and newer:
                 self.state.set_enacted(rate, reading.time_s)
             self._last_seq = reading.seq
+        self._undecided.append(verdict)
+        del self._undecided[:-64]
         return verdict
 
     def encoder_window(self) -> EncoderWindow:
@@ -94,8 +98,16 @@ class SessionSafety:
     def decide(
         self, outcome: ControlResultLike | BaseException | None, verdict: QualityVerdict, *, now_s: float
     ) -> SafetyDecision:
+        earlier = [v for v in self._undecided if v is not verdict]
+        self._undecided.clear()
         decision = supervise(
-            outcome, verdict, self.config, self.state, now_s=now_s, window=self.monitor.encoder_window()
+            outcome,
+            verdict,
+            self.config,
+            self.state,
+            now_s=now_s,
+            window=self.monitor.encoder_window(),
+            earlier=earlier,
         )
         if self.state.mode == Mode.CLOSED_LOOP:
             # The pump applies the decision: it is the enacted rate until the next report says otherwise.

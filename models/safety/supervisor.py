@@ -247,8 +247,13 @@ def supervise(
     *,
     now_s: float,
     window: EncoderWindow | None = None,
+    earlier: Sequence[QualityVerdict] = (),
 ) -> SafetyDecision:
-    """The final decision for one reading. Mutates ``state.active_alarm_keys`` only."""
+    """The final decision for one reading. Mutates ``state.active_alarm_keys`` only.
+
+    ``earlier``: verdicts of readings that arrived in the same batch before ``verdict`` (no decision of
+    their own); an artefact among them still raises the artefact alarm.
+    """
     issued = now_s if math.isfinite(now_s) else _finite_or(verdict.anchor_s, 0.0)
     reasons: list[Reason] = list(verdict.flags)
     conditions: list[AlarmSpec] = []
@@ -258,10 +263,12 @@ def supervise(
     status: str | None = None
     seq = verdict.seq
 
-    artefact = next((c for c in ARTEFACT_CODES if verdict.has(c)), None)
-    if artefact is not None:
-        flag = next(f for f in verdict.flags if f.code == artefact)
-        conditions.append(_alarm_for(flag, AlarmType.ARTEFACT, Level.WARNING, issued, seq))
+    for source in (verdict, *reversed(earlier)):  # the newest reading's own flag names the alarm first
+        artefact = next((c for c in ARTEFACT_CODES if source.has(c)), None)
+        if artefact is not None:
+            flag = next(f for f in source.flags if f.code == artefact)
+            conditions.append(_alarm_for(flag, AlarmType.ARTEFACT, Level.WARNING, issued, source.seq))
+            break
 
     until = _finite_or(verdict.valid_until_s, issued)
     expired = not (math.isfinite(now_s) and issued < until)

@@ -83,6 +83,26 @@ def observed_bleeds(run: ClosedLoopRun) -> list[dict[str, float]]:
     return out
 
 
+def floor_recovery(run: ClosedLoopRun, floor_mmhg: float = FLOOR_MMHG) -> dict[str, float | None]:
+    """Split B60 into the unavoidable part and the rest.
+
+    A patient below the floor at activation needs time to be lifted (no controller can beat u_max);
+    ``recovery_min`` is the minutes from activation to the first MAP >= floor, and
+    ``b60_after_recovery_pct`` is B60 counted over the samples after that (in percent of all samples
+    after activation, so the two parts add up to B60).
+    """
+    mask = run.active
+    map_on = run.map_true_mmhg[mask]
+    above = np.flatnonzero(map_on >= floor_mmhg)
+    if above.size == 0:
+        return {"recovery_min": None, "b60_after_recovery_pct": None}
+    first = int(above[0])
+    return {
+        "recovery_min": round(first * DT_MIN, 2),
+        "b60_after_recovery_pct": round(float(100.0 * np.sum(map_on[first:] < floor_mmhg) / map_on.size), 3),
+    }
+
+
 def rounded(values: dict[str, Any], digits: int = 3) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in values.items():
