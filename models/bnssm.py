@@ -88,14 +88,13 @@ class BayesianMLP(nn.Module):
     def kl_to_prior(self, prior_sigma: float) -> torch.Tensor:
         return sum((layer.kl_to_prior(prior_sigma) for layer in self.layers), torch.zeros(()))
 
-    def n_parameters(self) -> int:
-        return sum(layer.weight_mu.numel() + layer.bias_mu.numel() for layer in self.layers)
-
 
 class BNSSM(nn.Module):
     """Deterministic AE (encoder, decoder) + Bayesian residual transition ``x + f_beta(x, u)``."""
 
     dt_min = DT_MIN
+    y_mean: torch.Tensor  # buffers: MAP normalisation from the training subjects
+    y_std: torch.Tensor
 
     def __init__(
         self,

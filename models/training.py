@@ -196,7 +196,9 @@ class TrainConfig:
     # validation: animals drawn (seeded) from the training subjects, never the held-out ones
     n_validation_subjects: int = 2
     max_validation_samples: int = 1024  # fixed seeded subset of the validation windows, per stage
-    rest_baseline_min: float = 10.0  # simulated rest before each record's bleed (series_from_records)
+    rest_baseline_min: float = (
+        0.0  # minutes of simulated rest before each record (0: off, see docs/models.md)
+    )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -491,7 +493,7 @@ def run_stage(
             count += idx.numel()
         epochs_run = epoch + 1
         train_loss = running / max(count, 1)
-        if val_pool.size:
+        if val is not None and val_pool.size:
             val_loss = _eval_loss(model, spec.loss_fn, val, val_pool, epoch, spec.batch_size)
         else:  # no validation animals: monitor the deterministic loss on the fixed training subset
             val_loss = _eval_loss(model, spec.loss_fn, fit, fixed_train, epoch, spec.batch_size)

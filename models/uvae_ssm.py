@@ -56,6 +56,8 @@ class UVAESSM(nn.Module):
     """Encoder -> Gaussian latent (reparameterised) -> residual transition -> Gaussian MAP decoder."""
 
     dt_min = DT_MIN
+    y_mean: torch.Tensor  # buffers: MAP normalisation from the training subjects
+    y_std: torch.Tensor
 
     def __init__(
         self,

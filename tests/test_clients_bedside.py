@@ -10,6 +10,7 @@ import asyncio
 import csv
 import io
 import math
+import time
 from datetime import timedelta
 from pathlib import Path
 
@@ -27,6 +28,7 @@ from clients.bedside import (
     Conflict,
     InvalidRequest,
     NotFound,
+    PermissionDenied,
     ReadingIn,
 )
 from tests.conftest import T0
@@ -154,7 +156,9 @@ def test_async_client_against_the_app_over_asgi_transport(tmp_path: Path) -> Non
             transport = httpx.ASGITransport(app=app)
             async with AsyncBedsideClient("http://app", token, transport=transport) as client:
                 session = await client.create_session("bed 7", 38.0, controller="q")
-                result = await client.post_readings(session.id, [_reading(k, _wobbly_map(k, 68.0)) for k in range(WINDOW)])
+                result = await client.post_readings(
+                    session.id, [_reading(k, _wobbly_map(k, 68.0)) for k in range(WINDOW)]
+                )
                 assert result.status == "ok" and result.recommendation is not None
                 assert result.recommendation.controller == "Q-MPC"
                 page = await client.list_sessions(status="open")
@@ -163,3 +167,45 @@ def test_async_client_against_the_app_over_asgi_transport(tmp_path: Path) -> Non
                 assert len(history.readings) == WINDOW and len(history.recommendations) == 1
 
     asyncio.run(body())
+
+
+def test_jobs_tokens_mode_and_paging_routes(
+    bedside: BedsideClient, client: TestClient, clock: ManualClock
+) -> None:
+    session = bedside.create_session("bed 8", 40.0, controller="q")
+    n = 40
+    clock.set(T0 + timedelta(seconds=6 * (n - 1)))
+    bedside.post_readings(session.id, [_reading(k, _wobbly_map(k, 66.0), 10.0) for k in range(n)])
+
+    job = bedside.request_fine_tune(session.id, epochs=1, window_min=3.0)
+    assert job.session_id == session.id and job.status in ("PENDING", "RUNNING", "SUCCEEDED")
+    for _ in range(600):  # the job runs in the service's worker thread
+        job = bedside.get_job(job.id)
+        if job.finished:
+            break
+        time.sleep(0.05)
+    assert job.status == "SUCCEEDED", job.error
+    assert "accepted" in job.result and job.id in [j.id for j in bedside.list_jobs(session.id)]
+    versions = bedside.model_versions(session.id)
+    assert versions and versions[0].version == session.model_version
+    with pytest.raises(Conflict) as finished:
+        bedside.cancel_job(job.id)
+    assert finished.value.error == "job_not_cancellable"
+
+    page = bedside.list_readings(session.id, since_seq=n - 6, limit=3)
+    assert [r.seq for r in page.items] == [n - 5, n - 4, n - 3] and page.next_since_seq == n - 3
+
+    changed = bedside.update_session(session.id, target_map_mmhg=75.0)
+    assert changed.target_map_mmhg == 75.0
+    switched = bedside.set_mode(session.id, "closed_loop", by="dr. a", reason="pump attached")
+    assert switched.mode == "closed_loop"
+
+    device = bedside.create_token("device", label="pump 3", session_id=session.id)
+    assert device.role == "device" and device.token
+    pump = BedsideClient(token=device.token, http_client=TestClient(client.app))
+    assert pump.get_session(session.id).id == session.id
+    with pytest.raises(PermissionDenied):
+        pump.create_session("not allowed", 40.0)
+    assert {"session.update", "session.mode", "fine_tune.request"} <= {
+        e.action for e in bedside.audit(session_id=session.id).items
+    }

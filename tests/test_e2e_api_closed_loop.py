@@ -40,7 +40,7 @@ from tests.conftest import T0, bearer, iso
 PATIENT_SEED = 7
 FAST = Scenario(
     "fast",
-    (HemorrhageEvent(0.0, 1.5, 4.0),),
+    (HemorrhageEvent(0.0, 1.9, 15.0),),  # MAP falls ~28 mmHg: below target when control starts
     duration_min=10.0,
     control_start_min=2.0,
     fine_tune_times_min=(7.0,),
@@ -166,7 +166,7 @@ def test_short_protocol_matches_the_in_process_loop(e2e_client: tuple[TestClient
     client, clock = e2e_client
     api = drive_through_api(client, clock, FAST, epochs=2)
     check_match(api, run_in_process(FAST, api["session"]["id"], epochs=2), FAST)
-    assert max(api["u"]) >= 0.0 and len(api["jobs"]) == 1
+    assert max(api["u"]) > 10.0 and len(api["jobs"]) == 1  # the controller really infused
 
 
 @pytest.mark.slow

@@ -65,6 +65,9 @@ def test_three_simulated_patients_in_closed_loop_over_http(server: ServerProcess
                 assert 0.0 <= rec.rate_ml_min <= 100.0 and rec.model_version == served_version
                 expected = 0.0 if step.time_min < 30.0 else rec.rate_ml_min  # no infusion before 30 min
                 assert step.enacted_rate_ml_min == pytest.approx(expected)
+                assert "gap_filled" not in rec.quality_flags  # the primed window and live cadence join up
+            controlled = [s.enacted_rate_ml_min for s in run.steps if s.time_min >= 30.0]
+            assert max(controlled) > 0.0, "after the bleed (MAP well below target) the controller infuses"
 
             assert run.session_id is not None
             history = client.history(run.session_id)

@@ -17,6 +17,7 @@ from models.training import (
     kl_beta,
     normalisation_of,
     run_stage,
+    series_from_records,
     train_uvae_ssm,
     uvae_stage_specs,
 )
@@ -128,3 +129,15 @@ def test_progress_and_cancellation_callbacks() -> None:
     _, report = train_uvae_ssm(series, TINY, progress=events.append, should_stop=stop)
     assert report.cancelled and report.stages[0].epochs_run == 2 and len(report.stages) == 1
     assert [e.epoch for e in events] == [1, 2] and events[0].stage == "1-vae"
+
+
+def test_optional_rest_baseline_precedes_each_record() -> None:
+    from models.cohort import make_sheep_cohort
+
+    record = make_sheep_cohort().in_split("train")[0]
+    plain, rested = series_from_records([record])[0], series_from_records([record], rest_baseline_min=10.0)[0]
+    assert plain.map_mmhg.size == record.map_mmhg.size
+    assert rested.map_mmhg.size == record.map_mmhg.size + 100
+    np.testing.assert_array_equal(rested.map_mmhg[100:], record.map_mmhg)
+    assert not rested.infusion_ml_min[:100].any() and not rested.artefact_mask[:100].any()
+    assert abs(np.median(rested.map_mmhg[:100]) - record.params["map_baseline_mmhg"]) < 5.0

@@ -15,15 +15,19 @@ make recommendations stale), so readings always carry the wall-clock time at whi
 At ``accelerate = 1`` a reading goes out every 6 s, as at the bedside; at ``accelerate = a`` every
 ``6/a`` s, and the session's ``sample_interval_s`` is set to that interval (the service allows 1-60 s;
 for ``a`` > 6 it stays at 1 s and readings simply come faster than it, which the service accepts);
-``accelerate = inf`` sends each reading as soon as the previous answer arrived, on a 6-s session. The simulated time of a step is always ``k * 0.1`` min: the model takes one
-step per reading whatever the wall clock does.
+``accelerate = inf`` sends each reading as soon as the previous answer arrived, on a 6-s session.
+The simulated time of a step is always ``k * 0.1`` min: the model takes one step per reading
+whatever the wall clock does.
 
 ``start_min`` fast-forwards the scenario locally (no server); the patient's first request is then the
-last 20 readings as one batch (times ending now), so the service recommends from the first live
-reading on (the load test uses this to measure steady state rather than warm-up).
+last 20 readings as one batch (the newest stamped now, one sample interval apart), so the service
+recommends from the first live reading on, one interval later (the load test uses this to measure
+steady state rather than warm-up).
 
-Latency is measured from each reading's *scheduled* send time to its answer, so a server that makes a
-patient fall behind its cadence shows up in the figures instead of hiding (no coordinated omission).
+Latency is measured from each reading's *scheduled* send time to its answer. A patient has one reading
+in flight at a time; when an answer comes more than one interval late, the ticks that passed are not
+sent as a backlog but counted as *missed readings* (the patient lives through them at the running
+rate and sends its current reading at the next tick), as a monitor showing the latest value would.
 """
 
 from __future__ import annotations
@@ -346,14 +350,14 @@ async def _prime(
     clock: _Clock,
     sample_interval_s: float,
 ) -> None:
-    """Send the last encoder window of the fast-forwarded history as one batch, times ending now."""
+    """Send the last encoder window of the fast-forwarded history as one batch, the newest stamped now."""
     window = history[-ENCODER_WINDOW:]
     first_seq = next_seq - len(window)
     now = clock.now()
     readings = [
         ReadingIn(
             first_seq + j,
-            now - timedelta(seconds=sample_interval_s * (len(window) - j)),
+            now - timedelta(seconds=sample_interval_s * (len(window) - 1 - j)),
             float(map_mmhg),
             float(rate),
         )
