@@ -223,3 +223,21 @@ def test_audit_is_scoped_for_clinicians_and_refused_to_devices(
     assert client.get("/v1/audit", headers=device).status_code == 403
     everything = client.get("/v1/audit", headers=admin).json()["items"]
     assert {"session.create", "token.create", "token.use"} <= {e["action"] for e in everything}
+
+
+def test_new_limits_apply_from_the_next_reading(
+    client: TestClient, admin: dict[str, str], clock: ManualClock
+) -> None:
+    s = new_session(client, admin, safety={"max_step_increase_ml_min": None})
+    script(client, s["id"], ScriptedController(80.0))
+    assert feed(client, clock, s["id"], admin, range(WINDOW))["recommendation"]["rate_ml_min"] == 80.0
+    patched = client.patch(
+        f"/v1/sessions/{s['id']}",
+        json={"safety": {"max_rate_ml_min": 20.0, "max_step_increase_ml_min": None}},
+        headers=admin,
+    )
+    assert patched.status_code == 200 and patched.json()["safety"]["max_rate_ml_min"] == 20.0
+    script(client, s["id"], ScriptedController(80.0))  # the update rebuilt the controller
+    rec = feed(client, clock, s["id"], admin, range(WINDOW, WINDOW + 1))["recommendation"]
+    assert rec["rate_ml_min"] == 20.0 and [c["code"] for c in rec["caps_bound"]] == ["cap_session_max"]
+    assert rec["quality_flags"] == []  # the monitor's history survived the update: no new warm-up or gap
