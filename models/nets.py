@@ -7,6 +7,8 @@ evaluate the networks and their Jacobians without torch overhead.
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import numpy as np
 import torch
 from torch import nn
@@ -18,7 +20,7 @@ class MLP(nn.Module):
     def __init__(self, n_in: int, n_hidden: int, n_out: int, n_hidden_layers: int = 2) -> None:
         super().__init__()
         sizes = [n_in] + [n_hidden] * n_hidden_layers + [n_out]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise(sizes))
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         for i, layer in enumerate(self.layers):

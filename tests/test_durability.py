@@ -15,7 +15,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import httpx
-import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -53,7 +52,6 @@ def start_server(data_dir: Path, port: int, log: Path) -> subprocess.Popen[bytes
     raise AssertionError(f"server did not become ready:\n{log.read_text()}")
 
 
-@pytest.mark.slow
 def test_sigkill_mid_stream_loses_no_acknowledged_reading(tmp_path: Path) -> None:
     data_dir, port, log = tmp_path / "var", free_port(), tmp_path / "server.log"
     base = f"http://127.0.0.1:{port}"

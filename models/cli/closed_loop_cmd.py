@@ -211,8 +211,9 @@ def _print_table(table: dict[str, Any], meta: dict[str, Any], provenance: str) -
                 f"{m['solve_ms'][0]:.1f} ± {m['solve_ms'][1]:.1f}",
                 f"{ref.get('rmse', float('nan')):.2f} / {ref.get('b60', float('nan')):.1f}",
             )
-    Console().print(out)
-    Console().print(f"wall time {meta['wall_s']} s")
+    console = Console(width=150)  # the table is wide; keep it readable when piped
+    console.print(out)
+    console.print(f"wall time {meta['wall_s']} s")
 
 
 def register(app: typer.Typer) -> None:
