@@ -11,7 +11,7 @@ from anyio import to_thread
 from fastapi import FastAPI
 
 from app.api import errors as api_errors
-from app.api import health, jobs, readings, sessions, stream
+from app.api import health, jobs, openapi, readings, sessions, stream
 from app.db.engine import Database, make_engine
 from app.db.migrate import upgrade
 from app.runtime.broker import EventBroker
@@ -121,6 +121,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         stream.router,
     ):
         app.include_router(router)
+    openapi.install(app)
     return app
 
 

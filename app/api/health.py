@@ -6,13 +6,21 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from sqlalchemy import text
 
-from app.api.deps import CtxDep
+from app.api.deps import CtxDep, example_response
+from app.schemas import examples as ex
 from app.schemas.admin import Health
 
 router = APIRouter(tags=["health"])
+ALIVE = {"status": "ok", "database": None, "model_version": None}
+READY = {"status": "ready", "database": "ok", "model_version": ex.MODEL_VERSION}
 
 
-@router.get("/healthz", response_model=Health, summary="The process is alive")
+@router.get(
+    "/healthz",
+    response_model=Health,
+    summary="The process is alive",
+    responses={200: example_response("Alive", ok=("the process answers", ALIVE))},
+)
 def healthz() -> Health:
     return Health(status="ok")
 
@@ -21,7 +29,23 @@ def healthz() -> Health:
     "/readyz",
     response_model=Health,
     summary="Database reachable and model loaded",
-    responses={503: {"model": Health}},
+    responses={
+        200: example_response("Ready to serve", ready=("database reachable, model loaded", READY)),
+        503: {
+            "model": Health,
+            **example_response(
+                "Not ready",
+                database_down=(
+                    "the database cannot be reached",
+                    {
+                        "status": "not_ready",
+                        "database": "(sqlite3.OperationalError) unable to open database file",
+                        "model_version": None,
+                    },
+                ),
+            ),
+        },
+    },
 )
 def readyz(ctx: CtxDep) -> Health | JSONResponse:
     try:

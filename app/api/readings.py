@@ -2,11 +2,22 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, status
+from fastapi import APIRouter, Body, status
 
-from app.api.deps import ERRORS, CtxDep, IdPath, Limit, Offset, PrincipalDep, SinceSeq
+from app.api.deps import (
+    ERRORS,
+    CtxDep,
+    Limit,
+    Offset,
+    PrincipalDep,
+    SessionIdPath,
+    SinceSeq,
+    example_response,
+    named_examples,
+)
+from app.schemas import examples as ex
 from app.schemas.jobs import InfusionIn, InfusionOut, InfusionPage
 from app.schemas.readings import IngestOut, ReadingBatch, ReadingPage
 from app.schemas.recommendations import RecommendationOut, RecommendationPage
@@ -19,26 +30,58 @@ def to_inputs(body: ReadingBatch) -> list[ingest.ReadingInput]:
     return [ingest.ReadingInput(r.seq, r.time, r.map_mmhg, r.delivered_rate_ml_min) for r in body.readings]
 
 
-@router.post("/readings", response_model=IngestOut, summary="Post one reading or a batch")
-def post_readings(session_id: IdPath, body: ReadingBatch, ctx: CtxDep, principal: PrincipalDep) -> Any:
+@router.post(
+    "/readings",
+    response_model=IngestOut,
+    summary="Post one reading or a batch",
+    responses={
+        200: example_response(
+            "Committed; the recommendation after the latest reading, or how many readings are still needed",
+            warming_up=("the encoder window is not full yet", ex.INGEST_WARMING_UP),
+            ok=("window full: the recommendation after seq 19", ex.INGEST_OK),
+        )
+    },
+)
+def post_readings(
+    session_id: SessionIdPath,
+    body: Annotated[
+        ReadingBatch,
+        Body(
+            openapi_examples=named_examples(
+                one=("the first reading of a session", ex.READING_BATCH_ONE),
+                backfill=("a batch; the last delivered rate unknown (null)", ex.READING_BATCH_BACKFILL),
+            )
+        ),
+    ],
+    ctx: CtxDep,
+    principal: PrincipalDep,
+) -> Any:
     return ingest.ingest(ctx, principal, session_id, to_inputs(body))
 
 
 @router.get("/readings", response_model=ReadingPage, summary="Stored readings after since_seq")
 def get_readings(
-    session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, since_seq: SinceSeq = -1, limit: Limit = 500
+    session_id: SessionIdPath,
+    ctx: CtxDep,
+    principal: PrincipalDep,
+    since_seq: SinceSeq = -1,
+    limit: Limit = 500,
 ) -> Any:
     return records.readings_page(ctx, principal, session_id, since_seq, limit)
 
 
 @router.get("/recommendations/latest", response_model=RecommendationOut, summary="The latest recommendation")
-def latest(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
+def latest(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
     return records.latest_recommendation(ctx, principal, session_id)
 
 
 @router.get("/recommendations", response_model=RecommendationPage, summary="Recommendations after since_seq")
 def recommendations(
-    session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, since_seq: SinceSeq = -1, limit: Limit = 200
+    session_id: SessionIdPath,
+    ctx: CtxDep,
+    principal: PrincipalDep,
+    since_seq: SinceSeq = -1,
+    limit: Limit = 200,
 ) -> Any:
     return records.recommendations_page(ctx, principal, session_id, since_seq, limit)
 
@@ -49,12 +92,12 @@ def recommendations(
     status_code=status.HTTP_201_CREATED,
     summary="Record what was actually started (enacted)",
 )
-def post_infusion(session_id: IdPath, body: InfusionIn, ctx: CtxDep, principal: PrincipalDep) -> Any:
+def post_infusion(session_id: SessionIdPath, body: InfusionIn, ctx: CtxDep, principal: PrincipalDep) -> Any:
     return records.create_infusion(ctx, principal, session_id, body.model_dump())
 
 
 @router.get("/infusions", response_model=InfusionPage, summary="Enacted infusions")
 def get_infusions(
-    session_id: IdPath, ctx: CtxDep, principal: PrincipalDep, limit: Limit = 100, offset: Offset = 0
+    session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep, limit: Limit = 100, offset: Offset = 0
 ) -> Any:
     return records.infusions_page(ctx, principal, session_id, limit, offset)

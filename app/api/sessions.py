@@ -4,19 +4,55 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Query, Response, status
+from fastapi import APIRouter, Body, Query, Response, status
 
-from app.api.deps import ERRORS, CtxDep, IdPath, Limit, Offset, PrincipalDep
+from app.api.deps import (
+    ERRORS,
+    CtxDep,
+    Limit,
+    Offset,
+    PrincipalDep,
+    SessionIdPath,
+    example_response,
+    named_examples,
+)
+from app.schemas import examples as ex
 from app.schemas.admin import GrantIn
+from app.schemas.history import HistoryExport
 from app.schemas.jobs import ModelVersionList
 from app.schemas.sessions import ModeChange, SessionCreate, SessionOut, SessionPage, SessionUpdate
 from app.services import records, sessions
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"], responses=ERRORS)
+# The CSV export of the JSON example, written by the exporter itself.
+HISTORY_CSV_EXAMPLE = records.history_csv(ex.HISTORY)
 
 
-@router.post("", response_model=SessionOut, status_code=status.HTTP_201_CREATED, summary="Create a session")
-def create_session(body: SessionCreate, ctx: CtxDep, principal: PrincipalDep) -> Any:
+@router.post(
+    "",
+    response_model=SessionOut,
+    status_code=status.HTTP_201_CREATED,
+    summary="Create a session",
+    responses={
+        201: example_response("The new session", created=("a new session, no readings yet", ex.SESSION_NEW))
+    },
+)
+def create_session(
+    body: Annotated[
+        SessionCreate,
+        Body(
+            openapi_examples=named_examples(
+                minimal=(
+                    "only the required fields (the paper's defaults for the rest)",
+                    ex.SESSION_CREATE_MINIMAL,
+                ),
+                full=("every field, at the paper's defaults", ex.SESSION_CREATE_FULL),
+            )
+        ),
+    ],
+    ctx: CtxDep,
+    principal: PrincipalDep,
+) -> Any:
     return sessions.create(ctx, principal, body.model_dump())
 
 
@@ -26,35 +62,85 @@ def list_sessions(
     principal: PrincipalDep,
     limit: Limit = 50,
     offset: Offset = 0,
-    status_filter: Annotated[Literal["open", "closed"] | None, Query(alias="status")] = None,
+    status_filter: Annotated[
+        Literal["open", "closed"] | None,
+        Query(
+            alias="status",
+            description="Only open or only closed sessions (default: both).",
+            openapi_examples=named_examples(open=("sessions still running", "open")),
+        ),
+    ] = None,
 ) -> Any:
     return sessions.list_page(ctx, principal, status=status_filter, limit=limit, offset=offset)
 
 
 @router.get("/{session_id}", response_model=SessionOut, summary="Read a session")
-def get_session(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
+def get_session(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
     return sessions.get(ctx, principal, session_id)
 
 
-@router.patch("/{session_id}", response_model=SessionOut, summary="Update a session's settings")
-def update_session(session_id: IdPath, body: SessionUpdate, ctx: CtxDep, principal: PrincipalDep) -> Any:
+@router.patch(
+    "/{session_id}",
+    response_model=SessionOut,
+    summary="Update a session's settings",
+    responses={
+        200: example_response(
+            "The updated session", retargeted=("target MAP lowered to 75 mmHg", ex.SESSION_RETARGETED)
+        )
+    },
+)
+def update_session(
+    session_id: SessionIdPath,
+    body: Annotated[
+        SessionUpdate,
+        Body(
+            openapi_examples=named_examples(
+                target=("a lower MAP target", {"target_map_mmhg": 75.0}),
+                no_fine_tune=(
+                    "switch the fine-tune schedule off",
+                    {"fine_tune": {**ex.FINE_TUNE_DEFAULTS, "enabled": False}},
+                ),
+                safety=(
+                    "a tighter step cap",
+                    {"safety": {**ex.SAFETY_DEFAULTS, "max_step_increase_ml_min": 10.0}},
+                ),
+            )
+        ),
+    ],
+    ctx: CtxDep,
+    principal: PrincipalDep,
+) -> Any:
     return sessions.update(ctx, principal, session_id, body.model_dump(exclude_unset=True, exclude_none=True))
 
 
-@router.put("/{session_id}/mode", response_model=SessionOut, summary="Switch advisory / closed-loop mode")
-def set_mode(session_id: IdPath, body: ModeChange, ctx: CtxDep, principal: PrincipalDep) -> Any:
+@router.put(
+    "/{session_id}/mode",
+    response_model=SessionOut,
+    summary="Switch advisory / closed-loop mode",
+    responses={
+        200: example_response(
+            "The session in its new mode", closed_loop=("now closed-loop", ex.SESSION_CLOSED_LOOP)
+        )
+    },
+)
+def set_mode(session_id: SessionIdPath, body: ModeChange, ctx: CtxDep, principal: PrincipalDep) -> Any:
     return sessions.set_mode(ctx, principal, session_id, body.model_dump())
 
 
-@router.post("/{session_id}/close", response_model=SessionOut, summary="Close a session")
-def close_session(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
+@router.post(
+    "/{session_id}/close",
+    response_model=SessionOut,
+    summary="Close a session",
+    responses={200: example_response("The closed session", closed=("status closed", ex.SESSION_CLOSED))},
+)
+def close_session(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
     return sessions.close(ctx, principal, session_id)
 
 
 @router.post(
     "/{session_id}/grants", status_code=status.HTTP_204_NO_CONTENT, summary="Grant a clinician token"
 )
-def grant(session_id: IdPath, body: GrantIn, ctx: CtxDep, principal: PrincipalDep) -> Response:
+def grant(session_id: SessionIdPath, body: GrantIn, ctx: CtxDep, principal: PrincipalDep) -> Response:
     records.grant(ctx, principal, session_id, body.token_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
@@ -62,7 +148,7 @@ def grant(session_id: IdPath, body: GrantIn, ctx: CtxDep, principal: PrincipalDe
 @router.get(
     "/{session_id}/model-versions", response_model=ModelVersionList, summary="The session's model lineage"
 )
-def model_versions(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
+def model_versions(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
     return sessions.model_versions(ctx, principal, session_id)
 
 
@@ -71,16 +157,31 @@ def model_versions(session_id: IdPath, ctx: CtxDep, principal: PrincipalDep) -> 
     summary="Export everything recorded for the session",
     responses={
         200: {
-            "content": {"application/json": {}, "text/csv": {}},
+            "model": HistoryExport,
+            "content": {
+                "application/json": {"examples": named_examples(json=("format=json", ex.HISTORY))},
+                "text/csv": {
+                    "schema": {"type": "string"},
+                    "examples": named_examples(
+                        csv=("format=csv: one table, first column record_type", HISTORY_CSV_EXAMPLE)
+                    ),
+                },
+            },
             "description": "JSON object or one CSV table (see docs/API.md)",
         }
     },
 )
 def history(
-    session_id: IdPath,
+    session_id: SessionIdPath,
     ctx: CtxDep,
     principal: PrincipalDep,
-    format: Annotated[Literal["json", "csv"], Query(description="json or csv")] = "json",
+    format: Annotated[
+        Literal["json", "csv"],
+        Query(
+            description="json or csv",
+            openapi_examples=named_examples(json=("one JSON object", "json"), csv=("one CSV table", "csv")),
+        ),
+    ] = "json",
 ) -> Response:
     import json
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import ConfigDict, Field
+from pydantic import Field
 
-from app.schemas.base import Label, Out, Strict
+from app.schemas import examples as ex
+from app.schemas.base import Label, Out, Strict, with_examples
 
 Role = Literal["admin", "clinician", "device"]
 
@@ -25,25 +26,7 @@ class AlarmOut(Out):
     silenced_until: datetime | None
     active: bool
 
-    model_config = ConfigDict(
-        json_schema_extra={
-            "examples": [
-                {
-                    "id": "alm_0001",
-                    "session_id": "ses_0001",
-                    "type": "stale_data",
-                    "level": "warning",
-                    "message": "no reading for 12 s (2 sample intervals)",
-                    "after_seq": 41,
-                    "created_at": "2026-12-13T09:04:18Z",
-                    "acknowledged_by": "dr. a",
-                    "acknowledged_at": "2026-12-13T09:04:30Z",
-                    "silenced_until": "2026-12-13T09:09:30Z",
-                    "active": False,
-                }
-            ]
-        }
-    )
+    model_config = with_examples(ex.ALARM, ex.ALARM_ACKNOWLEDGED)
 
 
 class AlarmPage(Out):
@@ -52,6 +35,8 @@ class AlarmPage(Out):
     limit: int
     offset: int
 
+    model_config = with_examples({"items": [ex.ALARM], "total": 1, "limit": 100, "offset": 0})
+
 
 class AlarmAck(Strict):
     by: Label = Field(description="Who acknowledged.")
@@ -59,7 +44,7 @@ class AlarmAck(Strict):
         default=0.0, ge=0, le=120, description="Do not push this alarm type again for this long."
     )
 
-    model_config = ConfigDict(json_schema_extra={"examples": [{"by": "dr. a", "silence_min": 5}]})
+    model_config = with_examples({"by": "dr. a", "silence_min": 5.0})
 
 
 class AuditOut(Out):
@@ -71,10 +56,14 @@ class AuditOut(Out):
     model_version: str | None
     details: dict[str, Any]
 
+    model_config = with_examples(ex.AUDIT_ENTRY)
+
 
 class AuditPage(Out):
     items: list[AuditOut]
     next_before_id: int | None
+
+    model_config = with_examples({"items": [ex.AUDIT_ENTRY], "next_before_id": 4})
 
 
 class TokenCreate(Strict):
@@ -84,7 +73,7 @@ class TokenCreate(Strict):
         default=None, max_length=40, description="Required for device tokens (their session)."
     )
 
-    model_config = ConfigDict(json_schema_extra={"examples": [{"role": "clinician", "label": "ward 3"}]})
+    model_config = with_examples({"role": "clinician", "label": "ward 3"}, ex.TOKEN_CREATE_DEVICE)
 
 
 class TokenOut(Out):
@@ -95,20 +84,33 @@ class TokenOut(Out):
     created_at: datetime
     revoked_at: datetime | None
 
+    model_config = with_examples(ex.TOKEN_DEVICE)
+
 
 class TokenCreated(TokenOut):
     token: str = Field(description="The bearer token in plain text; shown once, stored only hashed.")
+
+    model_config = with_examples(ex.TOKEN_CREATED)
 
 
 class TokenList(Out):
     items: list[TokenOut]
 
+    model_config = with_examples({"items": [ex.TOKEN_ADMIN, ex.TOKEN_DEVICE]})
+
 
 class GrantIn(Strict):
     token_id: str = Field(min_length=1, max_length=40)
+
+    model_config = with_examples({"token_id": "tok_066280e04b8a31f0d27c15"})
 
 
 class Health(Out):
     status: str
     database: str | None = None
     model_version: str | None = None
+
+    model_config = with_examples(
+        {"status": "ready", "database": "ok", "model_version": ex.MODEL_VERSION},
+        {"status": "ok", "database": None, "model_version": None},
+    )

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated
+from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
@@ -30,19 +30,20 @@ AwareDatetime = Annotated[datetime, AfterValidator(_aware)]
 Label = Annotated[str, Field(min_length=1, max_length=200)]
 
 
+def with_examples(*examples: dict[str, Any]) -> ConfigDict:
+    """A model config carrying OpenAPI examples (the config merges with the base class's)."""
+    return ConfigDict(json_schema_extra={"examples": list(examples)})
+
+
 class ErrorBody(Out):
     error: str = Field(description="Stable machine-readable code, e.g. validation_error, seq_conflict.")
     detail: str = Field(description="Human-readable explanation.")
     field: str | None = Field(description="Dotted path of the offending field, or null.")
 
-    model_config = ConfigDict(
-        json_schema_extra={
-            "examples": [
-                {
-                    "error": "validation_error",
-                    "detail": "map_mmhg: must be finite",
-                    "field": "readings.0.map_mmhg",
-                }
-            ]
+    model_config = with_examples(
+        {
+            "error": "validation_error",
+            "detail": "readings.0.map_mmhg: Input should be a finite number",
+            "field": "readings.0.map_mmhg",
         }
     )

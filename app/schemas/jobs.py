@@ -5,9 +5,10 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import ConfigDict, Field
+from pydantic import Field
 
-from app.schemas.base import AwareDatetime, Label, Out, Strict
+from app.schemas import examples as ex
+from app.schemas.base import AwareDatetime, Label, Out, Strict, with_examples
 
 JobStatus = Literal["PENDING", "RUNNING", "SUCCEEDED", "FAILED", "CANCELLED"]
 
@@ -20,7 +21,7 @@ class FineTuneRequest(Strict):
         default=None, ge=2, le=600, description="Default: the session's fine_tune.window_min."
     )
 
-    model_config = ConfigDict(json_schema_extra={"examples": [{"epochs": 4, "window_min": 30.0}]})
+    model_config = with_examples({}, {"epochs": 4, "window_min": 30.0})
 
 
 class JobOut(Out):
@@ -39,32 +40,13 @@ class JobOut(Out):
     result: dict[str, Any] | None
     error: str | None
 
-    model_config = ConfigDict(
-        json_schema_extra={
-            "examples": [
-                {
-                    "id": "job_0001",
-                    "session_id": "ses_0001",
-                    "kind": "fine_tune",
-                    "trigger": "scheduled",
-                    "slot_min": 60.0,
-                    "status": "SUCCEEDED",
-                    "created_at": "2026-12-13T10:00:00Z",
-                    "started_at": "2026-12-13T10:00:00Z",
-                    "finished_at": "2026-12-13T10:00:09Z",
-                    "params": {"epochs": 12, "window_min": 30.0, "trigger_seq": 600, "seed": 123},
-                    "model_version_before": "uvae-ssm-1.0.0+8fabaa6a44de",
-                    "model_version_after": "uvae-ssm-1.0.0+8fabaa6a44de/ses_0001/ft1",
-                    "result": {"accepted": True, "rmse_before_mmhg": 3.1, "rmse_after_mmhg": 2.4},
-                    "error": None,
-                }
-            ]
-        }
-    )
+    model_config = with_examples(ex.JOB_PENDING, ex.JOB_SUCCEEDED, ex.JOB_CANCELLED)
 
 
 class JobList(Out):
     items: list[JobOut]
+
+    model_config = with_examples({"items": [ex.JOB_SUCCEEDED]})
 
 
 class ModelVersionOut(Out):
@@ -77,9 +59,13 @@ class ModelVersionOut(Out):
     sha256: str
     metrics: dict[str, Any]
 
+    model_config = with_examples(ex.MODEL_VERSION_SHIPPED, ex.MODEL_VERSION_FINE_TUNED)
+
 
 class ModelVersionList(Out):
     items: list[ModelVersionOut]
+
+    model_config = with_examples({"items": [ex.MODEL_VERSION_SHIPPED, ex.MODEL_VERSION_FINE_TUNED]})
 
 
 class InfusionIn(Strict):
@@ -88,9 +74,7 @@ class InfusionIn(Strict):
     by: Label = Field(description="Who started it: a clinician's name or the pump's id.")
     recommendation_id: str | None = Field(default=None, max_length=40)
 
-    model_config = ConfigDict(
-        json_schema_extra={"examples": [{"rate_ml_min": 35.0, "by": "nurse b", "recommendation_id": None}]}
-    )
+    model_config = with_examples(ex.INFUSION_IN, {"rate_ml_min": 35.0, "by": "pump 2"})
 
 
 class InfusionOut(Out):
@@ -103,9 +87,13 @@ class InfusionOut(Out):
     token_id: str
     created_at: datetime
 
+    model_config = with_examples(ex.INFUSION)
+
 
 class InfusionPage(Out):
     items: list[InfusionOut]
     total: int
     limit: int
     offset: int
+
+    model_config = with_examples({"items": [ex.INFUSION], "total": 1, "limit": 100, "offset": 0})

@@ -5,9 +5,10 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import ConfigDict, Field
+from pydantic import Field
 
-from app.schemas.base import AwareDatetime, Out, Strict
+from app.schemas import examples as ex
+from app.schemas.base import AwareDatetime, Out, Strict, with_examples
 from app.schemas.recommendations import RecommendationOut
 
 MAX_SEQ = 2**53  # JSON-safe integer range
@@ -28,28 +29,15 @@ class ReadingIn(Strict):
         description="Rate actually delivered since the previous reading; null = unknown.",
     )
 
+    model_config = with_examples(ex.READING_BATCH_ONE["readings"][0])
+
 
 class ReadingBatch(Strict):
     readings: list[ReadingIn] = Field(
         min_length=1, max_length=10_000, description="1..RDSS_MAX_BATCH_READINGS (default 600) readings."
     )
 
-    model_config = ConfigDict(
-        json_schema_extra={
-            "examples": [
-                {
-                    "readings": [
-                        {
-                            "seq": 0,
-                            "time": "2026-12-13T09:00:00Z",
-                            "map_mmhg": 72.4,
-                            "delivered_rate_ml_min": 0.0,
-                        }
-                    ]
-                }
-            ]
-        }
-    )
+    model_config = with_examples(ex.READING_BATCH_ONE, ex.READING_BATCH_BACKFILL)
 
 
 class ReadingResult(Out):
@@ -69,21 +57,7 @@ class IngestOut(Out):
     readings: list[ReadingResult]
     recommendation: RecommendationOut | None
 
-    model_config = ConfigDict(
-        json_schema_extra={
-            "examples": [
-                {
-                    "accepted": 1,
-                    "duplicates": 0,
-                    "last_seq": 5,
-                    "status": "warming_up",
-                    "readings_needed": 14,
-                    "readings": [{"seq": 5, "duplicate": False, "quality_flags": []}],
-                    "recommendation": None,
-                }
-            ]
-        }
-    )
+    model_config = with_examples(ex.INGEST_WARMING_UP, ex.INGEST_OK)
 
 
 class ReadingOut(Out):
@@ -95,7 +69,11 @@ class ReadingOut(Out):
     quality_flags: list[str]
     used_by_model: bool
 
+    model_config = with_examples(ex.READING, ex.READING_FLAGGED)
+
 
 class ReadingPage(Out):
     items: list[ReadingOut]
     next_since_seq: int | None
+
+    model_config = with_examples({"items": [ex.READING, ex.READING_FLAGGED], "next_since_seq": 20})

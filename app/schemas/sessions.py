@@ -5,9 +5,10 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal, Self
 
-from pydantic import ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
-from app.schemas.base import Label, Out, Strict
+from app.schemas import examples as ex
+from app.schemas.base import Label, Out, Strict, with_examples
 
 ControllerKind = Literal["srbf", "sq", "q"]
 ModeName = Literal["advisory", "closed_loop"]
@@ -28,6 +29,8 @@ class FineTuneSchedule(Strict):
         default=30.0, ge=2, le=600, description="Train on the latest this many minutes of data."
     )
     epochs: int = Field(default=12, ge=1, le=200, description="Epochs per fine-tune (the paper's 12).")
+
+    model_config = with_examples(ex.FINE_TUNE_DEFAULTS, {**ex.FINE_TUNE_DEFAULTS, "enabled": False})
 
 
 class SafetySettings(Strict):
@@ -56,6 +59,8 @@ class SafetySettings(Strict):
         default=0.0, ge=0, le=1000, description="Rate used by the safe_rate fallback."
     )
 
+    model_config = with_examples(ex.SAFETY_DEFAULTS)
+
 
 class SessionCreate(Strict):
     patient_label: Label
@@ -70,9 +75,7 @@ class SessionCreate(Strict):
     fine_tune: FineTuneSchedule = Field(default_factory=FineTuneSchedule)
     safety: SafetySettings = Field(default_factory=SafetySettings)
 
-    model_config = ConfigDict(
-        json_schema_extra={"examples": [{"patient_label": "bed 4", "weight_kg": 40.0, "controller": "srbf"}]}
-    )
+    model_config = with_examples(ex.SESSION_CREATE_MINIMAL, ex.SESSION_CREATE_FULL)
 
     @model_validator(mode="after")
     def _floor_below_target(self) -> Self:
@@ -90,7 +93,7 @@ class SessionUpdate(Strict):
     fine_tune: FineTuneSchedule | None = None
     safety: SafetySettings | None = None
 
-    model_config = ConfigDict(json_schema_extra={"examples": [{"target_map_mmhg": 75.0}]})
+    model_config = with_examples({"target_map_mmhg": 75.0, "floor_map_mmhg": 60.0})
 
 
 class ModeChange(Strict):
@@ -98,9 +101,7 @@ class ModeChange(Strict):
     by: Label = Field(description="Who switched (recorded in the audit log).")
     reason: str | None = Field(default=None, max_length=500)
 
-    model_config = ConfigDict(
-        json_schema_extra={"examples": [{"mode": "closed_loop", "by": "dr. a", "reason": "pump attached"}]}
-    )
+    model_config = with_examples({"mode": "closed_loop", "by": "dr. a", "reason": "pump attached"})
 
 
 class SessionOut(Out):
@@ -125,34 +126,7 @@ class SessionOut(Out):
     updated_at: datetime
     closed_at: datetime | None
 
-    model_config = ConfigDict(
-        json_schema_extra={
-            "examples": [
-                {
-                    "id": "ses_0001",
-                    "patient_label": "bed 4",
-                    "weight_kg": 40.0,
-                    "controller": "srbf",
-                    "target_map_mmhg": 80.0,
-                    "floor_map_mmhg": 60.0,
-                    "confidence": 0.95,
-                    "u_max_ml_min": 100.0,
-                    "sample_interval_s": 6.0,
-                    "mode": "advisory",
-                    "status": "open",
-                    "fine_tune": FineTuneSchedule().model_dump(),
-                    "safety": SafetySettings().model_dump(),
-                    "model_version": "uvae-ssm-1.0.0+8fabaa6a44de",
-                    "last_seq": 41,
-                    "readings_count": 42,
-                    "first_reading_time": "2026-12-13T09:00:00Z",
-                    "created_at": "2026-12-13T08:59:00Z",
-                    "updated_at": "2026-12-13T09:04:06Z",
-                    "closed_at": None,
-                }
-            ]
-        }
-    )
+    model_config = with_examples(ex.SESSION, ex.SESSION_CLOSED)
 
 
 class SessionPage(Out):
@@ -160,3 +134,5 @@ class SessionPage(Out):
     total: int
     limit: int
     offset: int
+
+    model_config = with_examples({"items": [ex.SESSION], "total": 1, "limit": 50, "offset": 0})

@@ -6,7 +6,8 @@ from typing import Literal
 
 from pydantic import Field
 
-from app.schemas.base import Strict
+from app.schemas import examples as ex
+from app.schemas.base import Strict, with_examples
 from app.schemas.readings import MAX_SEQ, ReadingIn
 
 
@@ -15,6 +16,10 @@ class AuthFrame(Strict):
     token: str = Field(min_length=1, max_length=200)
     since_seq: int | None = Field(default=None, ge=-1, le=MAX_SEQ)
 
+    model_config = with_examples({"type": "auth", "token": ex.TOKEN_CREATED["token"], "since_seq": 19})
+
 
 class ReadingFrame(ReadingIn):
     type: Literal["reading"]
+
+    model_config = with_examples({"type": "reading", **ex.READING_BATCH_ONE["readings"][0]})
