@@ -6,6 +6,7 @@ import copy
 import re
 import tempfile
 from collections.abc import Iterator
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,9 @@ from jsonschema import Draft202012Validator, FormatChecker
 
 from app.api.openapi import _schema_models
 from app.main import create_app
+from app.runtime.clock import ManualClock
 from app.settings import Settings
+from tests.conftest import T0, new_session, post, reading
 
 HTTP_METHODS = {"get", "post", "put", "patch", "delete"}
 RFC3339_UTC = re.compile(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d(\.\d+)?Z")
@@ -162,3 +165,23 @@ def test_examples_pass_the_models_cross_field_validators(spec: dict[str, Any]) -
     full = session_create["examples"]["full"]["value"]
     assert (full["target_map_mmhg"], full["floor_map_mmhg"], full["confidence"]) == (80.0, 60.0, 0.95)
     assert (full["u_max_ml_min"], full["sample_interval_s"], full["fine_tune"]["epochs"]) == (100.0, 6.0, 12)
+
+
+def test_a_served_history_export_matches_its_documented_schema(
+    client: TestClient, admin: dict[str, str], clock: ManualClock, spec: dict[str, Any]
+) -> None:
+    """The history route returns a raw Response, so FastAPI never checks it: check it here, with nulls."""
+    session = new_session(client, admin)
+    clock.set(T0 + timedelta(seconds=6 * 19))  # the readings below are not in the future
+    assert (
+        post(client, session["id"], admin, [reading(i, 70.0 - 0.3 * i) for i in range(20)]).status_code == 200
+    )
+    infusion = {"rate_ml_min": 25.0, "by": "nurse b", "recommendation_id": None}
+    assert (
+        client.post(f"/v1/sessions/{session['id']}/infusions", json=infusion, headers=admin).status_code
+        == 201
+    )
+    export = client.get(f"/v1/sessions/{session['id']}/history?format=json", headers=admin).json()
+    assert export["recommendations"] and export["infusions"] and export["model_versions"]
+    errors = list(validator(spec, {"$ref": "#/components/schemas/HistoryExport"}).iter_errors(export))
+    assert not errors, [e.message for e in errors]
