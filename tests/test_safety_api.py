@@ -323,6 +323,22 @@ def test_silenced_alarm_type_is_stored_but_not_pushed(
     assert len(artefacts) == 2 and artefacts[0]["after_seq"] != artefacts[1]["after_seq"]  # stored anyway
 
 
+def test_a_recurring_condition_is_stored_once_until_acknowledged(
+    client: TestClient, admin: dict[str, str], clock: ManualClock
+) -> None:
+    s = new_session(client, admin)
+    warm(client, clock, s["id"], admin)
+    for seq in range(WINDOW, WINDOW + 6, 2):  # the artefact comes and goes three times
+        send(client, clock, s["id"], admin, seq, 300.0)
+        send(client, clock, s["id"], admin, seq + 1, 70.0)
+    artefacts = of_type(alarms(client, s["id"], admin), "artefact")
+    assert len(artefacts) == 1 and artefacts[0]["after_seq"] == WINDOW  # one open alarm, not three
+    ack(client, admin, artefacts[0], "nurse b", 0.0)
+    send(client, clock, s["id"], admin, WINDOW + 6, 300.0)  # after acknowledgement it is raised again
+    artefacts = of_type(alarms(client, s["id"], admin), "artefact")
+    assert [a["after_seq"] for a in artefacts] == [WINDOW, WINDOW + 6]
+
+
 def test_volume_cap_survives_a_restart(settings, clock: ManualClock, monkeypatch: pytest.MonkeyPatch) -> None:
     from app.main import create_app
     from tests.conftest import bearer

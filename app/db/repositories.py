@@ -282,6 +282,14 @@ def alarms_after_seq(db: Session, session_id: str, since_seq: int) -> Sequence[A
     return db.scalars(query).all()
 
 
+def unacknowledged_alarm_levels(db: Session, session_id: str, alarm_type: str) -> set[str]:
+    """Levels of this session's alarms of ``alarm_type`` that nobody has acknowledged yet."""
+    query = select(AlarmRow.level).where(
+        AlarmRow.session_id == session_id, AlarmRow.type == alarm_type, AlarmRow.acknowledged_at.is_(None)
+    )
+    return set(db.scalars(query).all())
+
+
 def silenced_until(db: Session, session_id: str, alarm_type: str, now: datetime) -> datetime | None:
     query = select(func.max(AlarmRow.silenced_until)).where(
         AlarmRow.session_id == session_id, AlarmRow.type == alarm_type, AlarmRow.silenced_until > now

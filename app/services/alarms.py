@@ -14,21 +14,45 @@ from app.services import audit, serialize
 from app.services.auth import Principal, can_see, require_role, require_session_access
 from app.services.context import ServiceContext, new_id
 
+# Events are stored every time; conditions (low MAP, stale data, artefacts, ...) are stored once until a
+# clinician acknowledges them, so a pressure hovering at the floor does not bury the bedside in copies.
+EVENT_ALARM_TYPES = frozenset({"fine_tune_rejected"})
+LEVEL_RANK = {"info": 0, "warning": 1, "urgent": 2}
+
+
+def _value(field: Any) -> str:
+    return str(field.value if hasattr(field, "value") else field)
+
+
+def already_raised(db: Session, session_id: str, alarm_type: str, level: str) -> bool:
+    """True while an unacknowledged alarm of this condition type, at this level or higher, is open."""
+    if alarm_type in EVENT_ALARM_TYPES:
+        return False
+    open_levels = repo.unacknowledged_alarm_levels(db, session_id, alarm_type)
+    return any(LEVEL_RANK.get(lvl, 0) >= LEVEL_RANK.get(level, 0) for lvl in open_levels)
+
 
 def store_specs(db: Session, session_id: str, specs: Any, now: datetime) -> list[tuple[AlarmRow, bool]]:
-    """Insert one row per AlarmSpec; returns (row, push?) with push False while the type is silenced."""
+    """Insert one row per new AlarmSpec; returns (row, push?) with push False while the type is silenced.
+
+    A condition already raised and not yet acknowledged is not stored again (see EVENT_ALARM_TYPES).
+    """
     stored = []
     for spec in specs:
+        alarm_type, level = _value(spec.type), _value(spec.level)
+        if already_raised(db, session_id, alarm_type, level):
+            continue
         row = AlarmRow(
             id=new_id("alm"),
             session_id=session_id,
-            type=str(spec.type.value if hasattr(spec.type, "value") else spec.type),
-            level=str(spec.level.value if hasattr(spec.level, "value") else spec.level),
+            type=alarm_type,
+            level=level,
             message=spec.message,
             after_seq=spec.seq,
             created_at=now,
         )
         db.add(row)
+        db.flush()  # visible to already_raised for the next spec of this batch
         push = repo.silenced_until(db, session_id, row.type, now) is None
         stored.append((row, push))
     return stored

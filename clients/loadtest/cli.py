@@ -253,6 +253,7 @@ def _run(
                 tick.cancel()
 
     started = time.monotonic()
+    started_utc = datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
     try:
         runs = asyncio.run(body())
     finally:
@@ -265,7 +266,7 @@ def _run(
     resources = monitor.report()
     met = latency.n > 0 and latency.p99_ms <= TARGET_P99_MS and recorder.n_errors == 0 and missed == 0
     return {
-        "started_utc": datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z"),
+        "started_utc": started_utc,
         "url": url,
         "service_started_by_loadtest": started_server,
         "patients": len(sims),
