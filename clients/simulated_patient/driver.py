@@ -333,8 +333,8 @@ async def run_live(
                 run.missed_readings += 1
     except BedsideError as exc:  # the stream could not be opened, or stopped for good
         _count(run, observer, index, error_kind(exc))
-    except ConnectionError:
-        _count(run, observer, index, "ConnectionError")
+    except (ConnectionError, TimeoutError, OSError) as exc:
+        _count(run, observer, index, type(exc).__name__)
     finally:
         if stream is not None:
             run.stream_reconnects = stream.reconnects

@@ -226,6 +226,11 @@ class StreamClient:
         try:
             await ws.send(json.dumps({"type": "auth", "token": self._token, "since_seq": since_seq}))
             first = parse_frame(json.loads(await asyncio.wait_for(ws.recv(), self._open_timeout)))
+        except TimeoutError:
+            await ws.close()
+            raise ConnectionError(
+                f"no 'ready' frame from {self.url} within {self._open_timeout:g} s"
+            ) from None
         except ConnectionClosed as exc:
             if _close_code(exc) == POLICY_VIOLATION:
                 raise StreamAuthRefused(f"the server refused the stream: {_close_reason(exc)}") from None
