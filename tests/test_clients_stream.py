@@ -80,6 +80,7 @@ class FakeStreamServer:
     log: list[tuple[int, dict[str, Any]]] = field(default_factory=list)  # replayable frames by seq
     auths: list[dict[str, Any]] = field(default_factory=list)
     connections: int = 0
+    ready_delay_s: float = 0.0  # a server too busy to answer the auth frame in time
 
     async def handler(self, ws: ServerConnection) -> None:
         index = self.connections
@@ -104,6 +105,8 @@ class FakeStreamServer:
             await ws.close(1008, "bad token")
             return
         self.auths.append(first)
+        if self.ready_delay_s:
+            await asyncio.sleep(self.ready_delay_s)
         last_seq = max(self.readings) if self.readings else None
         with contextlib.suppress(ConnectionResetError, Exception):
             await send(
@@ -212,6 +215,16 @@ def test_bad_token_is_refused_with_1008_and_not_retried() -> None:
     asyncio.run(_with_server(fake, body))
     assert fake.connections == 1
     assert fake.auths == []
+
+
+def test_no_ready_frame_in_time_is_a_connection_error() -> None:
+    fake = FakeStreamServer(ready_delay_s=1.0)
+
+    async def body(url: str) -> None:
+        with pytest.raises(ConnectionError, match="no 'ready' frame"):
+            await StreamClient(url, "ses_1", TOKEN, open_timeout_s=0.2).start()
+
+    asyncio.run(_with_server(fake, body))
 
 
 def test_submit_returns_ack_then_recommendation_after_warm_up() -> None:

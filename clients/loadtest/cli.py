@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Annotated, Any
 from urllib.parse import urlsplit
 
+import httpx
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -252,6 +253,7 @@ def _run(
             finally:
                 tick.cancel()
 
+    model_version = _served_model_version(url)
     started = time.monotonic()
     started_utc = datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
     try:
@@ -272,6 +274,7 @@ def _run(
         "patients": len(sims),
         "transport": config.transport,
         "controller": config.controller,
+        "service_model_version": model_version,
         "accelerate": config.accelerate,
         "interval_s": config.interval_s,
         "offered_readings_per_s": round(len(sims) / config.interval_s, 2) if config.interval_s else None,
@@ -295,6 +298,15 @@ def _run(
             "platform": platform.platform(),
         },
     }
+
+
+def _served_model_version(url: str) -> str | None:
+    """The model version the service reports on ``/readyz`` (every figure says what produced it)."""
+    try:
+        answer = httpx.get(f"{url}/readyz", timeout=10.0)
+        return str(answer.json().get("model_version")) if answer.status_code == 200 else None
+    except (httpx.HTTPError, ValueError):
+        return None
 
 
 def _has_server_errors(errors_by_kind: dict[str, int]) -> bool:
