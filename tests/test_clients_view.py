@@ -77,3 +77,22 @@ def test_live_view_renders_rows_and_alarms() -> None:
     console.print(view.render())
     text = console.export_text()
     assert "bed 4" in text and "35.2" in text and "map_below_floor [urgent]" in text and "alm_1" in text
+
+
+def test_alarm_summary_groups_repeats_and_puts_urgent_first() -> None:
+    from clients.bedside.types import Alarm
+    from clients.bedside.view import alarms_text
+
+    def alarm(i: int, kind: str, level: str) -> Alarm:
+        return Alarm.from_json({
+            "id": f"alm_{i}", "session_id": "ses_1", "type": kind, "level": level, "message": "m",
+            "after_seq": i, "created_at": "2026-12-13T09:00:00Z", "acknowledged_by": None,
+            "acknowledged_at": None, "silenced_until": None, "active": True,
+        })  # fmt: skip
+
+    alarms = [alarm(1, "artefact", "warning"), alarm(2, "predicted_floor_breach", "urgent"),
+              alarm(3, "artefact", "warning"), alarm(4, "measured_below_floor", "urgent")]  # fmt: skip
+    assert alarms_text(alarms) == (
+        "measured_below_floor(urgent), predicted_floor_breach(urgent), artefact(warning) x2"
+    )
+    assert alarms_text([]) == "none"

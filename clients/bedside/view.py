@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 
 from rich.console import Group, RenderableType
@@ -11,6 +11,8 @@ from rich.table import Table
 from rich.text import Text
 
 from clients.bedside.types import Alarm, IngestResult, Recommendation, Session
+
+MAX_ALARM_LINES = 8  # the live panel keeps the newest few; `alarms` lists them all
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,10 @@ def reasons_text(rec: Recommendation) -> str:
 
 
 def alarms_text(alarms: list[Alarm]) -> str:
-    return ", ".join(f"{a.type}({a.level})" for a in alarms) or "none"
+    """Active alarms grouped by type and level (``artefact(warning) x3``), most urgent first."""
+    counts = Counter((a.type, a.level) for a in alarms)
+    ordered = sorted(counts.items(), key=lambda item: (item[0][1] != "urgent", item[0][0]))
+    return ", ".join(f"{t}({lvl})" + (f" x{n}" if n > 1 else "") for (t, lvl), n in ordered) or "none"
 
 
 def recommendation_text(rec: Recommendation) -> str:
@@ -134,7 +139,10 @@ class LiveView:
             )
         if self.alarms:
             alarm_lines = Text()
-            for alarm in self.alarms:
+            shown = self.alarms[-MAX_ALARM_LINES:]
+            if len(self.alarms) > len(shown):
+                alarm_lines.append(f"... {len(self.alarms) - len(shown)} older active alarms\n", style="red")
+            for alarm in shown:
                 style = "bold red" if alarm.level == "urgent" else "yellow"
                 acked = f" (ack by {alarm.acknowledged_by})" if alarm.acknowledged_by else ""
                 alarm_lines.append(
