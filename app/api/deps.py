@@ -12,7 +12,7 @@ from app.errors import Unauthorized
 from app.schemas import examples as ex
 from app.schemas.base import ErrorBody
 from app.services import audit
-from app.services.auth import Principal, authenticate
+from app.services.auth import Principal, authenticate_cached
 from app.services.context import ServiceContext
 
 _bearer = HTTPBearer(
@@ -38,8 +38,7 @@ def get_principal(
 
 
 def principal_from_token(ctx: ServiceContext, raw: str | None) -> Principal:
-    with ctx.db.read() as db:
-        principal = authenticate(db, raw)
+    principal = authenticate_cached(ctx.tokens, ctx.db.read, raw)
     _audit_first_use(ctx, principal)
     return principal
 

@@ -1,7 +1,14 @@
-"""SQLAlchemy engine with SQLite done right: WAL, foreign keys, busy timeout, BEGIN IMMEDIATE for writers."""
+"""SQLAlchemy engine with SQLite done right: WAL, foreign keys, busy timeout, BEGIN IMMEDIATE for writers.
+
+SQLite has one writer at a time. Writers of this process queue on an in-process lock instead of on
+SQLite's busy wait (which gives up after ``busy_timeout`` and polls with sleeps); the busy timeout is
+left for other processes (the CLI, migrations). The pool holds a connection for every request thread
+(anyio's default limiter is 40) plus the watchdog, job and stream threads, so none waits for one.
+"""
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -10,12 +17,17 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session
 
 _IMMEDIATE = "rdss_immediate"
+POOL_SIZE = 48
+POOL_OVERFLOW = 32
 
 
 def make_engine(url: str, *, busy_timeout_ms: int = 5000) -> Engine:
     is_sqlite = url.startswith("sqlite")
     connect_args: dict[str, Any] = {"check_same_thread": False} if is_sqlite else {}
-    engine = create_engine(url, connect_args=connect_args, pool_pre_ping=not is_sqlite)
+    pool_args: dict[str, Any] = {}
+    if not (is_sqlite and (url in ("sqlite://", "sqlite:///:memory:") or "mode=memory" in url)):
+        pool_args = {"pool_size": POOL_SIZE, "max_overflow": POOL_OVERFLOW}
+    engine = create_engine(url, connect_args=connect_args, pool_pre_ping=not is_sqlite, **pool_args)
     if is_sqlite:
         _install_sqlite_pragmas(engine, busy_timeout_ms)
     return engine
@@ -45,6 +57,8 @@ class Database:
 
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
+        # Re-entrant so a (mistaken) nested writer fails as before (busy timeout) instead of deadlocking.
+        self._write_lock = threading.RLock()
 
     @contextmanager
     def read(self) -> Iterator[Session]:
@@ -53,8 +67,11 @@ class Database:
 
     @contextmanager
     def write(self) -> Iterator[Session]:
-        """A writer transaction (BEGIN IMMEDIATE on SQLite: takes the write lock up front, no upgrade deadlock)."""
-        with self.engine.connect() as conn:
+        """A writer transaction (BEGIN IMMEDIATE on SQLite: takes the write lock up front, no upgrade deadlock).
+
+        Writers of this process run one at a time; the commit happens before the lock is released.
+        """
+        with self._write_lock, self.engine.connect() as conn:
             conn.execution_options(**{_IMMEDIATE: True})
             with Session(bind=conn, expire_on_commit=False) as session, session.begin():
                 yield session

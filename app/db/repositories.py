@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import func, select, update
+from sqlalchemy import bindparam, func, select, update
 from sqlalchemy.orm import Session
 
 from app.db.tables import (
@@ -67,6 +67,26 @@ def add_grant(db: Session, token_id: str, session_id: str) -> None:
 
 def get_session(db: Session, session_id: str) -> SessionRow | None:
     return db.get(SessionRow, session_id)
+
+
+def advance_session(
+    db: Session, session_id: str, last_seq: int, added: int, first_time: datetime, now: datetime
+) -> None:
+    """After new readings: last seq, count, first reading time (kept once set), updated_at; one UPDATE."""
+    first_reading_time = SessionRow.__table__.c.first_reading_time
+    db.execute(
+        update(SessionRow)
+        .where(SessionRow.id == session_id)
+        .values(
+            last_seq=last_seq,
+            readings_count=SessionRow.readings_count + added,
+            first_reading_time=func.coalesce(
+                first_reading_time, bindparam("first_time", first_time, type_=first_reading_time.type)
+            ),
+            updated_at=now,
+        ),
+        execution_options={"synchronize_session": False},
+    )
 
 
 def list_sessions(

@@ -5,8 +5,10 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+import threading
 from dataclasses import dataclass
 from datetime import datetime
+from typing import Any
 
 from sqlalchemy.orm import Session
 
@@ -47,6 +49,48 @@ def authenticate(db: Session, raw: str | None) -> Principal:
     if row is None or not hmac.compare_digest(row.token_hash, digest) or row.revoked_at is not None:
         raise Unauthorized("invalid or revoked token")
     return Principal(token_id=row.id, role=row.role, label=row.label, session_id=row.session_id)
+
+
+class TokenCache:
+    """Valid tokens already authenticated by this process: digest -> Principal.
+
+    Saves a database read per request. Only this process revokes tokens (POST .../revoke), and it
+    clears the cache after the revocation commits; unknown or revoked tokens are never cached.
+    """
+
+    MAX_ENTRIES = 10_000
+
+    def __init__(self) -> None:
+        self._by_digest: dict[str, Principal] = {}
+        self._lock = threading.Lock()
+
+    def get(self, digest: str) -> Principal | None:
+        with self._lock:
+            return self._by_digest.get(digest)
+
+    def put(self, digest: str, principal: Principal) -> None:
+        with self._lock:
+            if len(self._by_digest) >= self.MAX_ENTRIES:
+                self._by_digest.clear()
+            self._by_digest[digest] = principal
+
+    def clear(self) -> None:
+        with self._lock:
+            self._by_digest.clear()
+
+
+def authenticate_cached(cache: TokenCache, db_read: Any, raw: str | None) -> Principal:
+    """``authenticate`` with the cache in front; ``db_read`` opens a read transaction on a miss."""
+    if not raw:
+        raise Unauthorized("missing bearer token")
+    digest = hash_token(raw)
+    principal = cache.get(digest)
+    if principal is not None:
+        return principal
+    with db_read() as db:
+        principal = authenticate(db, raw)
+    cache.put(digest, principal)
+    return principal
 
 
 def require_role(principal: Principal, *roles: str) -> None:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from app.db.engine import Database
 from app.runtime.broker import EventBroker
@@ -14,6 +15,15 @@ from app.runtime.jobs import JobRunner
 from app.runtime.offload import ComputePool
 from app.runtime.registry import Registry
 from app.settings import Settings
+
+if TYPE_CHECKING:
+    from app.services.auth import TokenCache
+
+
+def _token_cache() -> TokenCache:
+    from app.services.auth import TokenCache  # auth imports this module (new_id)
+
+    return TokenCache()
 
 
 @dataclass
@@ -25,6 +35,7 @@ class ServiceContext:
     jobs: JobRunner
     broker: EventBroker
     clock: Clock
+    tokens: TokenCache = field(default_factory=_token_cache)
 
 
 _id_lock = threading.Lock()

@@ -1,8 +1,9 @@
 """The ingest path, one batch at a time under the session's lock:
 
-validate (seq, idempotency, time) -> commit the readings (now they are acknowledged) -> safety monitor
--> controller in the compute pool with a timeout -> safety supervisor (caps, fallback, alarms) -> store
-the recommendation and alarms -> publish frames -> maybe schedule a fine-tune.
+validate (seq, idempotency, time) -> safety monitor
+-> controller in the compute pool with a timeout -> safety supervisor (caps, fallback, alarms) -> commit
+the readings, the recommendation and the alarms in one transaction (now the readings are acknowledged)
+-> publish frames -> maybe schedule a fine-tune.
 """
 
 from __future__ import annotations
@@ -66,8 +67,12 @@ def _classify(
                 field=f"readings.{i}.seq",
                 code="seq_out_of_order",
             )
-    with ctx.db.read() as db:
-        stored = repo.readings_by_seq(db, runtime.session_id, [r.seq for r in batch])
+    stored: dict[int, ReadingRow] = {}
+    # Every stored seq is <= last_seq (the runtime advances it after each commit), so a batch wholly
+    # after it cannot hold a duplicate and needs no lookup.
+    if runtime.last_seq is None or batch[0].seq <= runtime.last_seq:
+        with ctx.db.read() as db:
+            stored = repo.readings_by_seq(db, runtime.session_id, [r.seq for r in batch])
     new: list[ReadingInput] = []
     duplicates: list[ReadingInput] = []
     last_time = runtime.last_time
@@ -161,22 +166,8 @@ def _process(
             )
         )
     assert verdict is not None
-    # 1. Commit the readings: from here on they are acknowledged and survive a kill -9.
-    with ctx.db.write() as db:
-        db.add_all(rows)
-        session_row = repo.get_session(db, runtime.session_id)
-        assert session_row is not None
-        session_row.last_seq = new[-1].seq
-        session_row.readings_count += len(new)
-        if session_row.first_reading_time is None:
-            session_row.first_reading_time = new[0].time
-        session_row.updated_at = now
-    runtime.last_seq = new[-1].seq
-    runtime.last_time = new[-1].time
-    runtime.first_reading_time = runtime.first_reading_time or new[0].time
-    runtime.last_delivered_rate_ml_min = new[-1].delivered_rate_ml_min
 
-    # 2. Controller (only for the newest reading of the batch) and the safety supervisor.
+    # 1. Controller (only for the newest reading of the batch) and the safety supervisor.
     window = safety.encoder_window()
     outcome: Any = None
     if window.ready and verdict.run_controller:
@@ -190,16 +181,24 @@ def _process(
             outcome = exc
     decision = safety.decide(outcome, verdict, now_s=now_s)
 
-    # 3. Store the recommendation (when the window is full) and the alarms.
+    # 2. Commit the readings, the recommendation (when the window is full) and the alarms in one
+    # transaction (one fsync): from here on the readings are acknowledged and survive a kill -9. No
+    # answer or ack leaves before this commit; a crash before it loses only unacknowledged readings.
     rec_row = None
     if window.ready:
         rec_row = _recommendation_row(runtime, decision, outcome, new[-1], now, verdict.codes())
     with ctx.db.write() as db:
+        db.add_all(rows)
+        repo.advance_session(db, runtime.session_id, new[-1].seq, len(new), new[0].time, now)
         if rec_row is not None:
             db.add(rec_row)
         stored_alarms = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
+    runtime.last_seq = new[-1].seq
+    runtime.last_time = new[-1].time
+    runtime.first_reading_time = runtime.first_reading_time or new[0].time
+    runtime.last_delivered_rate_ml_min = new[-1].delivered_rate_ml_min
 
-    # 4. Push frames, then maybe schedule a fine-tune (after the solve: a swap never races this step).
+    # 3. Push frames, then maybe schedule a fine-tune (after the solve: a swap never races this step).
     if rec_row is not None:
         ctx.broker.publish(
             runtime.session_id,

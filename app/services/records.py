@@ -247,6 +247,8 @@ def token_revoke(ctx: ServiceContext, principal: Principal, token_id: str) -> No
         if row.revoked_at is None:
             row.revoked_at = now
             audit.record(db, principal, "token.revoke", at=now, details={"token_id": token_id})
+    # Committed: from now on the token must be looked up again (and is refused).
+    ctx.tokens.clear()
 
 
 def grant(ctx: ServiceContext, principal: Principal, session_id: str, token_id: str) -> None:

@@ -272,6 +272,14 @@ def _closed_or_missing(ctx: ServiceContext, session_id: str) -> Exception:
 
 def open_runtime_checked(ctx: ServiceContext, principal: Principal, session_id: str, *roles: str) -> Any:
     """Access check first (404/403 before revealing that a session is closed), then the live runtime."""
+    runtime = ctx.registry.get(session_id)
+    if runtime is not None and (
+        principal.role == "admin" or (principal.role == "device" and principal.session_id == session_id)
+    ):
+        # A live runtime means the session row exists, and these tokens see it without a grant lookup.
+        if roles:
+            require_role(principal, *roles)
+        return runtime
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id, *roles)
     return _open_runtime(ctx, session_id)
