@@ -21,7 +21,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from models.nets import MLP, export_layers, mlp_forward_numpy
-from models.uvae_ssm import DT_MIN, U_SCALE, as_batch, encoder_input
+from models.uvae_ssm import DT_MIN, U_SCALE, LatentMAPModel, as_batch, encoder_input
 
 BNSSM_FORMAT = "bnssm-1"
 RHO_INIT = -6.0  # softplus(-6) ~ 2.5e-3: start close to a deterministic network
@@ -89,12 +89,8 @@ class BayesianMLP(nn.Module):
         return sum((layer.kl_to_prior(prior_sigma) for layer in self.layers), torch.zeros(()))
 
 
-class BNSSM(nn.Module):
+class BNSSM(LatentMAPModel):
     """Deterministic AE (encoder, decoder) + Bayesian residual transition ``x + f_beta(x, u)``."""
-
-    dt_min = DT_MIN
-    y_mean: torch.Tensor  # buffers: MAP normalisation from the training subjects
-    y_std: torch.Tensor
 
     def __init__(
         self,
@@ -107,17 +103,18 @@ class BNSSM(nn.Module):
         y_mean: float = 80.0,
         y_std: float = 15.0,
     ) -> None:
-        super().__init__()
-        self.window = window
-        self.latent_dim = latent_dim
-        self.hidden = hidden
-        self.n_hidden_layers = n_hidden_layers
+        super().__init__(
+            window=window,
+            latent_dim=latent_dim,
+            hidden=hidden,
+            n_hidden_layers=n_hidden_layers,
+            y_mean=y_mean,
+            y_std=y_std,
+        )
         self.prior_sigma = prior_sigma
         self.encoder = MLP(2 * window, hidden, latent_dim, n_hidden_layers)
         self.decoder = MLP(latent_dim, hidden, 1, n_hidden_layers)
         self.transition_net = BayesianMLP(latent_dim + 1, hidden, latent_dim, n_hidden_layers)
-        self.register_buffer("y_mean", torch.tensor(float(y_mean)))
-        self.register_buffer("y_std", torch.tensor(float(y_std)))
         with torch.no_grad():
             self.transition_net.layers[-1].weight_mu.mul_(0.1)
             self.transition_net.layers[-1].bias_mu.zero_()
@@ -144,12 +141,6 @@ class BNSSM(nn.Module):
             n_hidden_layers=int(config["n_hidden_layers"]),
             prior_sigma=float(config["prior_sigma"]),
         )
-
-    def set_normalisation(self, y_mean: float, y_std: float) -> None:
-        if not np.isfinite(y_mean) or not np.isfinite(y_std) or y_std <= 0:
-            raise ValueError(f"normalisation needs finite mean and positive std, got {y_mean}, {y_std}")
-        self.y_mean.fill_(float(y_mean))
-        self.y_std.fill_(float(y_std))
 
     def encode(self, map_window: torch.Tensor, infusion_window: torch.Tensor) -> torch.Tensor:
         """Deterministic latent state ``[B, L]`` at the newest reading of the window."""

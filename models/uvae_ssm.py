@@ -52,12 +52,34 @@ def as_batch(values: np.ndarray | torch.Tensor, width: int, name: str) -> torch.
     return tensor
 
 
-class UVAESSM(nn.Module):
-    """Encoder -> Gaussian latent (reparameterised) -> residual transition -> Gaussian MAP decoder."""
+class LatentMAPModel(nn.Module):
+    """What the UVAE-SSM and the BNSSM share: window and layer sizes, and the MAP normalisation buffers."""
 
     dt_min = DT_MIN
     y_mean: torch.Tensor  # buffers: MAP normalisation from the training subjects
     y_std: torch.Tensor
+
+    def __init__(
+        self, *, window: int, latent_dim: int, hidden: int, n_hidden_layers: int, y_mean: float, y_std: float
+    ) -> None:
+        super().__init__()
+        self.window = window
+        self.latent_dim = latent_dim
+        self.hidden = hidden
+        self.n_hidden_layers = n_hidden_layers
+        self.register_buffer("y_mean", torch.tensor(float(y_mean)))
+        self.register_buffer("y_std", torch.tensor(float(y_std)))
+
+    def set_normalisation(self, y_mean: float, y_std: float) -> None:
+        """Set the MAP normalisation (from training subjects only)."""
+        if not np.isfinite(y_mean) or not np.isfinite(y_std) or y_std <= 0:
+            raise ValueError(f"normalisation needs finite mean and positive std, got {y_mean}, {y_std}")
+        self.y_mean.fill_(float(y_mean))
+        self.y_std.fill_(float(y_std))
+
+
+class UVAESSM(LatentMAPModel):
+    """Encoder -> Gaussian latent (reparameterised) -> residual transition -> Gaussian MAP decoder."""
 
     def __init__(
         self,
@@ -69,16 +91,17 @@ class UVAESSM(nn.Module):
         y_mean: float = 80.0,
         y_std: float = 15.0,
     ) -> None:
-        super().__init__()
-        self.window = window
-        self.latent_dim = latent_dim
-        self.hidden = hidden
-        self.n_hidden_layers = n_hidden_layers
+        super().__init__(
+            window=window,
+            latent_dim=latent_dim,
+            hidden=hidden,
+            n_hidden_layers=n_hidden_layers,
+            y_mean=y_mean,
+            y_std=y_std,
+        )
         self.encoder = MLP(2 * window, hidden, 2 * latent_dim, n_hidden_layers)
         self.transition_net = MLP(latent_dim + 1, hidden, latent_dim, n_hidden_layers)
         self.decoder = MLP(latent_dim, hidden, 2, n_hidden_layers)
-        self.register_buffer("y_mean", torch.tensor(float(y_mean)))
-        self.register_buffer("y_std", torch.tensor(float(y_std)))
         # A small last transition layer starts the dynamics near "state stays put".
         with torch.no_grad():
             self.transition_net.layers[-1].weight.mul_(0.1)
@@ -107,13 +130,6 @@ class UVAESSM(nn.Module):
             hidden=int(config["hidden"]),
             n_hidden_layers=int(config["n_hidden_layers"]),
         )
-
-    def set_normalisation(self, y_mean: float, y_std: float) -> None:
-        """Set the MAP normalisation (from training subjects only)."""
-        if not np.isfinite(y_mean) or not np.isfinite(y_std) or y_std <= 0:
-            raise ValueError(f"normalisation needs finite mean and positive std, got {y_mean}, {y_std}")
-        self.y_mean.fill_(float(y_mean))
-        self.y_std.fill_(float(y_std))
 
     # --- the three networks -------------------------------------------------------------------------
     def encode(
