@@ -14,8 +14,11 @@ Model, per subject (all volumes in ml, times in min):
 * Urine: clearance times the dilution of plasma by retained infusate, suppressed as blood volume falls.
 * Relative blood volume ``b = 1 + (V_u + V_h) / V0`` is mapped to MAP by a compensated-then-decompensated
   logistic curve, followed by a first-order lag.
-* Measurement: MAP = true MAP + slow AR(1) physiological variation + white noise, plus rare
-  flush (high) and sampling/damping (low) artefacts.
+* True MAP = the lagged hemodynamic MAP + slow AR(1) physiological variation (0.5-1.5 mmHg, time
+  constant 1-5 min): the variation is part of the state a model may follow, not measurement noise.
+* Measurement (cohort-2, the revised observation model of PHYSIOLOGY.md): the 6-s MAP is a mean over
+  6-10 beats, so beat-to-beat variability averages down to white noise of 0.3-0.8 mmHg (sheep) and
+  0.2-0.5 mmHg (humans); plus rare flush (high) and sampling/damping (low) artefacts.
 
 Everything is deterministic by seed: one ``numpy.random.SeedSequence`` per cohort, spawned per subject
 into independent streams for parameters, policy and sensor, so switching noise off keeps the animals.
@@ -31,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-GENERATOR_VERSION = "cohort-1.3.0"
+GENERATOR_VERSION = "cohort-2.0.0"
 DEFAULT_SEED = 2004
 DT_MIN = 0.1
 DURATION_MIN = 180.0
@@ -137,9 +140,9 @@ SHEEP_DISTRIBUTIONS: dict[str, ParamSpec] = {
     "map_depth_mmhg": ("normal", 80.0, 4.0, 70.0, 90.0),
     "overload_gain_mmhg": ("normal", 30.0, 5.0, 15.0, 45.0),
     "lag_min": ("lognormal", 1.2, 0.35, 0.5, 3.0),
-    "ar_sd_mmhg": ("normal", 2.2, 0.35, 1.5, 3.0),
+    "ar_sd_mmhg": ("normal", 1.0, 0.25, 0.5, 1.5),
     "ar_tau_min": ("lognormal", 2.5, 0.35, 1.0, 5.0),
-    "white_sd_mmhg": ("normal", 1.5, 0.25, 1.0, 2.0),
+    "white_sd_mmhg": ("normal", 0.55, 0.12, 0.3, 0.8),
 }
 
 HUMAN_DISTRIBUTIONS: dict[str, ParamSpec] = {
@@ -159,9 +162,9 @@ HUMAN_DISTRIBUTIONS: dict[str, ParamSpec] = {
     "map_depth_mmhg": ("normal", 60.0, 4.0, 50.0, 70.0),
     "overload_gain_mmhg": ("normal", 25.0, 5.0, 10.0, 40.0),
     "lag_min": ("lognormal", 1.2, 0.35, 0.5, 3.0),
-    "ar_sd_mmhg": ("normal", 1.2, 0.2, 0.8, 1.6),
+    "ar_sd_mmhg": ("normal", 0.8, 0.2, 0.5, 1.2),
     "ar_tau_min": ("lognormal", 2.5, 0.35, 1.0, 5.0),
-    "white_sd_mmhg": ("normal", 0.8, 0.15, 0.5, 1.1),
+    "white_sd_mmhg": ("normal", 0.35, 0.08, 0.2, 0.5),
 }
 
 # Urine suppression remembers hypovolemia (hormonal response, slow to resolve): the suppression follows
@@ -275,8 +278,8 @@ class PhysiologyPatient:
         self._rh = 0.0
         self.urine_ml_min = 0.0
         self._volume_memory = 1.0  # slow memory of the relative blood volume (urine suppression)
-        self.map_true_mmhg = float(params["map_baseline_mmhg"])
-        self._ar_mmhg = 0.0
+        self.map_hemodynamic_mmhg = float(params["map_baseline_mmhg"])  # the lagged pressure curve
+        self._ar_mmhg = 0.0  # slow physiological variation, part of the true state
         if noise:
             self._ar_mmhg = float(self._rng.normal(0.0, params["ar_sd_mmhg"]))
         self._artefact_left = 0
@@ -320,7 +323,7 @@ class PhysiologyPatient:
         a_h, bv_h, br_h, lag, ar, ar_innovation = self._coefficients_for(dt_min)
         # Distribution slows at low MAP (Hahn 2021); the infusion channel's K depends on MAP, so
         # its exact ZOH coefficients are recomputed each step with the current MAP held.
-        map_factor = min(max((self.map_true_mmhg - 60.0) / 50.0, 0.0), 1.0)
+        map_factor = min(max((self.map_hemodynamic_mmhg - 60.0) / 50.0, 0.0), 1.0)
         k_u = p["k_u_per_min"] * (1.0 - p["map_distribution_coupling"] * (1.0 - map_factor))
         a_u, bv_u, br_u = _zoh_coefficients(k_u, p["alpha_u"], dt_min)
         b = self.relative_blood_volume
@@ -339,16 +342,21 @@ class PhysiologyPatient:
         w_h = -hemorrhage_ml_min
         self._vh, self._rh = a_h * self._vh + (1.0 - a_h) * self._rh + bv_h * w_h, self._rh + br_h * w_h
         target = static_map_mmhg(self.relative_blood_volume, p)
-        self.map_true_mmhg += lag * (target - self.map_true_mmhg)
+        self.map_hemodynamic_mmhg += lag * (target - self.map_hemodynamic_mmhg)
         if self.noise:
             self._ar_mmhg = ar * self._ar_mmhg + ar_innovation * float(self._rng.standard_normal())
         self.map_mmhg = self._measure()
         return self.map_mmhg
 
+    @property
+    def map_true_mmhg(self) -> float:
+        """The true MAP: hemodynamic pressure plus the slow physiological variation (no sensor noise)."""
+        return self.map_hemodynamic_mmhg + self._ar_mmhg
+
     def _measure(self) -> float:
         value = self.map_true_mmhg
         if self.noise:
-            value += self._ar_mmhg + self.params["white_sd_mmhg"] * float(self._rng.standard_normal())
+            value += self.params["white_sd_mmhg"] * float(self._rng.standard_normal())
         if self.artefacts:
             value = self._apply_artefact(value)
         return value

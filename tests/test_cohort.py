@@ -153,3 +153,19 @@ def test_static_curve_is_monotone_in_volume() -> None:
     pressures = [static_map_mmhg(b, params) for b in volumes]
     assert np.all(np.diff(pressures) > 0)
     assert static_map_mmhg(1.0, params) == pytest.approx(params["map_baseline_mmhg"])
+
+
+def test_revised_observation_model_white_noise_and_slow_variation_in_true_state() -> None:
+    """cohort-2: the 6-s reading's error is small white noise; the slow AR(1) variation is in map_true."""
+    sheep = make_sheep_cohort(noise=True, artefacts=False)
+    human = make_human_cohort(noise=True, artefacts=False)
+    for cohort, (low, high) in ((sheep, (0.3, 0.8)), (human, (0.2, 0.5))):
+        for record in cohort.subjects[:6]:
+            error = record.map_mmhg - record.map_true_mmhg
+            assert low * 0.85 <= float(np.std(error)) <= high * 1.15, record.subject_id
+            # white: successive errors uncorrelated
+            assert abs(float(np.corrcoef(error[:-1], error[1:])[0, 1])) < 0.1, record.subject_id
+    quiet = make_sheep_cohort(noise=False, artefacts=False)
+    # the true state carries the slow variation: noisy and noiseless animals differ in map_true
+    deviation = sheep.subjects[0].map_true_mmhg - quiet.subjects[0].map_true_mmhg
+    assert 0.3 <= float(np.std(deviation)) <= 2.5
