@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 CONTROLLER_NAMES: dict[str, str] = {"srbf": "sRBF-MPC", "sq": "sQ-MPC", "q": "Q-MPC"}
+COST_MODES = ("paper", "tracking")
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,8 @@ class ControllerConfig:
     ftol: float = 1.0e-6  # SLSQP accuracy on the normalised cost
     max_outer: int = 2  # re-linearisations of the uncertainty terms per solve
     outer_tol_ml_min: float = 1.0  # re-linearise when the plan moved further than this from the reference
+    # "paper": Q, R, S exactly as the paper (R on the absolute rate); "tracking": offset-free (docs/control.md)
+    cost_mode: str = "paper"
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.n_basis < 1:
@@ -44,6 +47,8 @@ class ControllerConfig:
             raise ValueError("target and floor must be finite")
         if min(self.q, self.r, self.s) < 0.0 or self.q <= 0.0:
             raise ValueError("cost weights must be non-negative and q > 0")
+        if self.cost_mode not in COST_MODES:
+            raise ValueError(f"cost_mode must be one of {COST_MODES}, got {self.cost_mode!r}")
         if self.epsilon <= 0.0 or self.max_iter < 1 or self.max_outer < 1:
             raise ValueError("epsilon, max_iter and max_outer must be positive")
 
