@@ -1,8 +1,11 @@
 """BNSSM: deterministic autoencoder + Bayes-by-backprop transition, and the virtual patient generator.
 
 Structure (docs/CONTRACTS.md): encoder ``MLP(2N -> L)`` on the same input as the UVAE-SSM, decoder
-``MLP(L -> 1)`` with ``y = y_mean + y_std * o0``, transition ``x + BayesianMLP(concat(x, u / U_SCALE))``
-whose weights are mean-field Gaussians ``N(mu, softplus(rho)^2)`` (Blundell et al. 2015).
+``MLP(L -> 1)`` with ``y = y_mean + y_std * o0``, transition
+``x + BayesianMLP(concat(x, u / U_SCALE, h / U_SCALE))`` with ``h`` the hemorrhage rate in ml/min, a
+known input of the simulator (PHYSIOLOGY.md, "Hemorrhage in the training data"), whose weights are
+mean-field Gaussians ``N(mu, softplus(rho)^2)`` (Blundell et al. 2015). The likelihood is Gaussian with
+a learned observation std (``log_obs_std``), so that the KL term is weighed as in the dataset's ELBO.
 
 A virtual patient is one weight draw held for a whole trajectory (paper Fig. 1b). Patients step in
 numpy so that an 1800-step closed-loop run costs milliseconds, and expose their latent state so that
@@ -21,10 +24,10 @@ from torch import nn
 from torch.nn import functional as F
 
 from models.nets import MLP, export_layers, mlp_forward_numpy
-from models.uvae_ssm import DT_MIN, U_SCALE, LatentMAPModel, as_batch, encoder_input
+from models.uvae_ssm import DT_MIN, U_SCALE, LatentMAPModel, encoder_input, transition_input
 
-BNSSM_FORMAT = "bnssm-1"
-RHO_INIT = -6.0  # softplus(-6) ~ 2.5e-3: start close to a deterministic network
+BNSSM_FORMAT = "bnssm-2"
+RHO_INIT = -5.0  # softplus(-5) ~ 6.7e-3: start close to a deterministic network
 
 # One sampled weight set: per layer (W [T, out, in], b [T, out]).
 SampledWeights = list[tuple[torch.Tensor, torch.Tensor]]
@@ -114,7 +117,8 @@ class BNSSM(LatentMAPModel):
         self.prior_sigma = prior_sigma
         self.encoder = MLP(2 * window, hidden, latent_dim, n_hidden_layers)
         self.decoder = MLP(latent_dim, hidden, 1, n_hidden_layers)
-        self.transition_net = BayesianMLP(latent_dim + 1, hidden, latent_dim, n_hidden_layers)
+        self.transition_net = BayesianMLP(latent_dim + 2, hidden, latent_dim, n_hidden_layers)
+        self.log_obs_std = nn.Parameter(torch.tensor(-2.5))  # likelihood std in y_std units (learned)
         with torch.no_grad():
             self.transition_net.layers[-1].weight_mu.mul_(0.1)
             self.transition_net.layers[-1].bias_mu.zero_()
@@ -147,13 +151,20 @@ class BNSSM(LatentMAPModel):
         return self.encoder(encoder_input(map_window, infusion_window, self.y_mean, self.y_std))
 
     def transition(
-        self, x: torch.Tensor, u_ml_min: torch.Tensor, weights: SampledWeights | None = None
+        self,
+        x: torch.Tensor,
+        u_ml_min: torch.Tensor,
+        weights: SampledWeights | None = None,
+        h_ml_min: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """One step for ``T`` weight draws: ``x`` ``[T, B, L]`` (or ``[B, L]`` with posterior means)."""
+        """One step for ``T`` weight draws: ``x`` ``[T, B, L]`` (or ``[B, L]`` with posterior means).
+
+        ``h_ml_min`` is the hemorrhage rate over the interval (None: no bleeding).
+        """
         squeeze = x.dim() == 2
         x3 = x.unsqueeze(0) if squeeze else x
-        u = u_ml_min.reshape(*x3.shape[:-1], 1).to(x3.dtype) / U_SCALE
-        x_next = x3 + self.transition_net(torch.cat((x3, u), dim=-1), weights)
+        h = None if h_ml_min is None else h_ml_min.expand(x3.shape[:-1])
+        x_next = x3 + self.transition_net(transition_input(x3, u_ml_min.expand(x3.shape[:-1]), h), weights)
         return x_next.squeeze(0) if squeeze else x_next
 
     def decode(self, x: torch.Tensor) -> torch.Tensor:
@@ -164,14 +175,19 @@ class BNSSM(LatentMAPModel):
         return self.transition_net.kl_to_prior(self.prior_sigma)
 
     def rollout(
-        self, x0: torch.Tensor, future_infusion_ml_min: torch.Tensor, weights: SampledWeights | None = None
+        self,
+        x0: torch.Tensor,
+        future_infusion_ml_min: torch.Tensor,
+        weights: SampledWeights | None = None,
+        future_hemorrhage_ml_min: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``y[k+1..k+H]`` ``[T, B, H]`` from ``x0`` ``[T, B, L]`` (or ``[B, H]`` from ``[B, L]``)."""
         x = x0
         ys = []
         for j in range(future_infusion_ml_min.shape[-1]):
             u = future_infusion_ml_min[..., j].expand(x.shape[:-1])
-            x = self.transition(x, u, weights)
+            h = None if future_hemorrhage_ml_min is None else future_hemorrhage_ml_min[..., j].expand(x.shape[:-1])
+            x = self.transition(x, u, weights, h)
             ys.append(self.decode(x))
         return torch.stack(ys, dim=-1)
 
@@ -198,6 +214,7 @@ class VirtualPatient:
         self.draw_index = draw_index
         self.latent_dim = decoder[0][0].shape[1]
         self._state = np.zeros(self.latent_dim)
+        self.obs_std_mmhg = 0.0  # the BNSSM's learned likelihood std (set by the generator)
 
     @property
     def state(self) -> np.ndarray:
@@ -221,12 +238,13 @@ class VirtualPatient:
         self._state = mlp_forward_numpy(self._encoder, h)
         return self.map_of(self._state)
 
-    def step(self, infusion_ml_min: float) -> float:
-        """Advance one 0.1-min interval under ``infusion_ml_min``; returns the (noiseless) MAP at its end."""
+    def step(self, infusion_ml_min: float, hemorrhage_ml_min: float = 0.0) -> float:
+        """Advance one 0.1-min interval under the two rates; returns the (noiseless) MAP at its end."""
         u = float(infusion_ml_min)
-        if not math.isfinite(u):
-            raise ValueError(f"infusion rate must be finite, got {infusion_ml_min}")
-        h = np.append(self._state, u / U_SCALE)
+        bleed = float(hemorrhage_ml_min)
+        if not (math.isfinite(u) and math.isfinite(bleed)):
+            raise ValueError(f"rates must be finite, got infusion {infusion_ml_min}, hemorrhage {hemorrhage_ml_min}")
+        h = np.concatenate((self._state, (u / U_SCALE, bleed / U_SCALE)))
         self._state = self._state + mlp_forward_numpy(self._transition, h)
         return self.map_of(self._state)
 
@@ -255,6 +273,7 @@ class VirtualPatientGenerator:
         self._decoder = export_layers(bnssm.decoder)
         self._y_mean = float(bnssm.y_mean)
         self._y_std = float(bnssm.y_std)
+        self.obs_std_mmhg = float(torch.exp(bnssm.log_obs_std.detach())) * self._y_std
         self._posterior = [
             (
                 layer.weight_mu.detach().double().numpy().copy(),
@@ -281,24 +300,20 @@ class VirtualPatientGenerator:
                 )
                 for w_mu, w_sigma, b_mu, b_sigma in self._posterior
             ]
-            patients.append(
-                VirtualPatient(
-                    self._encoder, transition, self._decoder, self._y_mean, self._y_std, self.window, i
-                )
+            patient = VirtualPatient(
+                self._encoder, transition, self._decoder, self._y_mean, self._y_std, self.window, i
             )
+            patient.obs_std_mmhg = self.obs_std_mmhg
+            patients.append(patient)
         return patients
 
     def nominal(self) -> VirtualPatient:
         """The posterior-mean patient (no weight noise), useful as a reference trajectory."""
         transition = [(w_mu.copy(), b_mu.copy()) for w_mu, _, b_mu, _ in self._posterior]
-        return VirtualPatient(
-            self._encoder, transition, self._decoder, self._y_mean, self._y_std, self.window, -1
-        )
+        patient = VirtualPatient(self._encoder, transition, self._decoder, self._y_mean, self._y_std, self.window, -1)
+        patient.obs_std_mmhg = self.obs_std_mmhg
+        return patient
 
-
-def encode_batch(model: BNSSM, map_window: np.ndarray, infusion_window: np.ndarray) -> torch.Tensor:
-    """Convenience: encode numpy windows (``[N]`` or ``[B, N]``) with the BNSSM encoder."""
-    return model.encode(
-        as_batch(map_window, model.window, "map_window"),
-        as_batch(infusion_window, model.window, "infusion_window"),
-    )
+    def posterior_sigmas(self) -> np.ndarray:
+        """Every transition weight's and bias's posterior std, flattened (the model card's summary)."""
+        return np.concatenate([np.concatenate((ws.ravel(), bs.ravel())) for _, ws, _, bs in self._posterior])

@@ -26,7 +26,7 @@ DEFAULT_DIR = Path(__file__).resolve().parent / "checkpoints"
 CARD_FILE = "model_card.json"
 CARD_MARKDOWN = "model_card.md"
 MODEL_VERSION = "1.0.0"
-CHECKPOINT_FORMAT = "rdss-checkpoint-1"
+CHECKPOINT_FORMAT = "rdss-checkpoint-2"
 
 ModelKind = Literal["uvae_ssm", "bnssm"]
 FILE_NAMES: dict[str, str] = {"uvae_ssm": "uvae_ssm.pt", "bnssm": "bnssm.pt"}

@@ -49,6 +49,7 @@ class Series:
     map_mmhg: np.ndarray
     infusion_ml_min: np.ndarray
     artefact_mask: np.ndarray | None = None
+    hemorrhage_ml_min: np.ndarray | None = None  # the protocol's bleeding over each interval (None: none)
 
 
 @dataclass
@@ -58,6 +59,7 @@ class WindowSet:
     Encoder windows hold the artefact-repaired readings (``hold_last_valid``); ``y_now`` the recorded ones.
 
     ``map_win[i] = y[k-N+1..k]``, ``inf_win[i] = u[k-N..k-1]``, ``y_now[i] = y[k]``, ``u_now[i] = u[k]``,
+    ``h_now[i] = h[k]`` (the bleeding over the interval after reading k: the disturbance input),
     ``valid[i]`` is False where ``y[k]`` is an artefact, ``left[i]`` is how many further steps of the same
     subject follow (so a rollout of H steps from i needs ``left[i] >= H``).
     """
@@ -66,6 +68,7 @@ class WindowSet:
     inf_win: torch.Tensor
     y_now: torch.Tensor
     u_now: torch.Tensor
+    h_now: torch.Tensor
     valid: torch.Tensor
     left: torch.Tensor
     subject: np.ndarray
@@ -100,12 +103,13 @@ def hold_last_valid(map_mmhg: np.ndarray, artefact_mask: np.ndarray | None) -> n
 
 
 def build_windows(series: Sequence[Series], window: int) -> WindowSet:
-    maps, infs, ys, us, valid, left, subj = [], [], [], [], [], [], []
+    maps, infs, ys, us, hs, valid, left, subj = [], [], [], [], [], [], [], []
     for s in series:
         raw = np.asarray(s.map_mmhg, dtype=np.float64)
         y = hold_last_valid(raw, s.artefact_mask)
         u = np.asarray(s.infusion_ml_min, dtype=np.float64)
-        if y.shape != u.shape or y.ndim != 1:
+        h = np.zeros_like(u) if s.hemorrhage_ml_min is None else np.asarray(s.hemorrhage_ml_min, dtype=np.float64)
+        if y.shape != u.shape or y.ndim != 1 or h.shape != u.shape:
             raise ValueError(f"{s.subject_id}: MAP and infusion must be 1-D arrays of equal length")
         if y.size <= window + 1:
             raise ValueError(f"{s.subject_id}: {y.size} samples are too few for a window of {window}")
@@ -116,6 +120,7 @@ def build_windows(series: Sequence[Series], window: int) -> WindowSet:
         infs.append(u_view[ks - window])
         ys.append(y[ks])
         us.append(u[ks])
+        hs.append(h[ks])
         mask = (
             np.zeros(y.size, dtype=bool)
             if s.artefact_mask is None
@@ -129,6 +134,7 @@ def build_windows(series: Sequence[Series], window: int) -> WindowSet:
         inf_win=torch.tensor(np.concatenate(infs), dtype=torch.float32),
         y_now=torch.tensor(np.concatenate(ys), dtype=torch.float32),
         u_now=torch.tensor(np.concatenate(us), dtype=torch.float32),
+        h_now=torch.tensor(np.concatenate(hs), dtype=torch.float32),
         valid=torch.tensor(np.concatenate(valid)),
         left=torch.tensor(np.concatenate(left)),
         subject=np.concatenate(subj),
@@ -189,16 +195,18 @@ class TrainConfig:
     rollout_steps: int = 50
     rollout_starts_per_epoch: int = 2048
     windows_per_epoch: int | None = 4096  # sampled each epoch (None: all windows)
-    # BNSSM
+    # BNSSM: the KL is weighed as in the dataset's ELBO, 1 / (independent data points); overlapping
+    # windows share their readings, so the data points are the non-overlapping rollout segments
     bnn_mc_samples: int = 4
-    lambda_kl: float = 1e-7
-    prior_sigma: float = 0.1
+    kl_scale: float = 1.0  # multiplies 1 / n_segments (1.0: the plain ELBO)
+    prior_sigma: float = 1.0
+    rho_lr: float = 1e-2  # posterior stds move on a log scale: they need a larger step than the means
     # validation: animals drawn (seeded) from the training subjects, never the held-out ones
     n_validation_subjects: int = 2
     max_validation_samples: int = 1024  # fixed seeded subset of the validation windows, per stage
-    rest_baseline_min: float = (
-        0.0  # minutes of simulated rest before each record (0: off, see docs/models.md)
-    )
+    # minutes of instrumented baseline rest (no bleed, no fluid) before each record: a study records a
+    # baseline before the first bleed, and without it no window ever shows a steady normovolemic state
+    rest_baseline_min: float = 10.0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -337,17 +345,21 @@ def uvae_rollout_loss(
     steps: int,
     gen: torch.Generator | None,
     targets: torch.Tensor | None = None,
+    disturbance: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``w_t |x_hat_{k+j} - enc(window_{k+j})|^2 + w_o NLL(y_{k+j})`` averaged over j = 1..steps.
 
+    The NLL's variance is the decoder's plus the process noise accumulated over j steps. The disturbance
+    input is the record's bleeding (``data.h_now``) unless ``disturbance`` (one value per window) is given.
     ``targets`` may hold precomputed encoder means of every window of ``data`` (frozen encoder).
     """
     mu_x, std_x = model.encode(data.map_win[idx], data.inf_win[idx])
     x = model.sample_latent(mu_x, std_x, gen) if gen is not None else mu_x
     ahead = idx[:, None] + torch.arange(1, steps + 1)  # [B, steps]
+    d_all = data.h_now if disturbance is None else disturbance
     states = []
     for j in range(steps):
-        x = model.transition(x, data.u_now[ahead[:, j] - 1])
+        x = model.transition(x, data.u_now[ahead[:, j] - 1], d_all[ahead[:, j] - 1])
         states.append(x)
     xs = torch.stack(states, dim=1)  # [B, steps, L]
     if targets is None:
@@ -359,7 +371,9 @@ def uvae_rollout_loss(
     mu_y, sigma_y = model.decode(xs)
     w = data.valid[ahead].float()
     l_x = ((xs - target) ** 2).sum(-1).mean()
-    l_y = gaussian_nll(_norm(model, data.y_now[ahead]), _norm(model, mu_y), sigma_y / model.y_std, w)
+    steps_ahead = torch.arange(1, steps + 1, dtype=sigma_y.dtype)
+    sigma_total = torch.sqrt((sigma_y / model.y_std) ** 2 + steps_ahead * torch.exp(model.log_process_var))
+    l_y = gaussian_nll(_norm(model, data.y_now[ahead]), _norm(model, mu_y), sigma_total, w)
     return cfg.w_t * l_x + cfg.w_o * l_y
 
 
@@ -377,15 +391,22 @@ def bnssm_rollout_loss(
     cfg: TrainConfig,
     steps: int,
     gen: torch.Generator | None,
+    kl_weight: float = 0.0,
 ) -> torch.Tensor:
-    """Expected transition loss over ``T`` weight draws (one draw per trajectory) + ``lambda_KL * KL``."""
+    """Negative ELBO per data point: expected transition loss over ``T`` weight draws (one draw per
+    trajectory, Gaussian likelihood with the learned observation std) + ``kl_weight * KL``."""
     n_draws = cfg.bnn_mc_samples if gen is not None else 1
     weights = model.transition_net.sample_weights(n_draws, gen) if gen is not None else None
     x = model.encode(data.map_win[idx], data.inf_win[idx]).unsqueeze(0).expand(n_draws, -1, -1)
     ahead = idx[:, None] + torch.arange(1, steps + 1)  # [B, steps]
     states = []
     for j in range(steps):
-        x = model.transition(x, data.u_now[ahead[:, j] - 1].unsqueeze(0).expand(n_draws, -1), weights)
+        x = model.transition(
+            x,
+            data.u_now[ahead[:, j] - 1].unsqueeze(0).expand(n_draws, -1),
+            weights,
+            data.h_now[ahead[:, j] - 1].unsqueeze(0).expand(n_draws, -1),
+        )
         states.append(x)
     xs = torch.stack(states, dim=2)  # [T, B, steps, L]
     with torch.no_grad():
@@ -393,10 +414,11 @@ def bnssm_rollout_loss(
         target = model.encode(data.map_win[flat], data.inf_win[flat]).reshape(xs.shape[1:])
     w = data.valid[ahead].float().expand(n_draws, -1, -1)
     l_x = ((xs - target) ** 2).sum(-1).mean()
-    l_y = masked_mse(
-        _norm(model, model.decode(xs)), _norm(model, data.y_now[ahead]).expand(n_draws, -1, -1), w
+    obs_std = torch.exp(model.log_obs_std).expand(w.shape)
+    l_y = gaussian_nll(
+        _norm(model, data.y_now[ahead]).expand(n_draws, -1, -1), _norm(model, model.decode(xs)), obs_std, w
     )
-    return cfg.w_t * l_x + cfg.w_o * l_y + cfg.lambda_kl * model.kl()
+    return cfg.w_t * l_x + cfg.w_o * l_y + kl_weight * model.kl()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -437,6 +459,8 @@ class StageSpec:
     lr: float
     seed: int
     min_epochs: int = 0  # early stopping and LR decay only from here (KL annealing must finish)
+    fast_params: list[nn.Parameter] = field(default_factory=list)  # trained at ``fast_lr`` instead
+    fast_lr: float = 0.0
 
 
 def run_stage(
@@ -465,7 +489,12 @@ def run_stage(
     fixed_train = np.sort(rng.choice(train_pool, size=min(train_pool.size, 1024), replace=False))
     last_epoch = max(spec.epochs - 1, 0)
     before = _eval_loss(model, spec.loss_fn, fit, fixed_train, last_epoch, spec.batch_size)
-    optimiser = torch.optim.Adam(spec.params, lr=spec.lr, weight_decay=cfg.weight_decay)
+    fast_ids = {id(p) for p in spec.fast_params}
+    groups: list[dict[str, Any]] = [{"params": [p for p in spec.params if id(p) not in fast_ids], "lr": spec.lr}]
+    fast = [p for p in spec.params if id(p) in fast_ids]
+    if fast:  # no weight decay on log-scale parameters
+        groups.append({"params": fast, "lr": spec.fast_lr, "weight_decay": 0.0})
+    optimiser = torch.optim.Adam(groups, lr=spec.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimiser, factor=cfg.scheduler_factor, patience=cfg.scheduler_patience
     )
@@ -557,8 +586,9 @@ def split_validation(
 def _trained(model: UVAESSM | BNSSM, which: str) -> list[nn.Parameter]:
     if which == "all":
         return list(model.parameters())
-    if which == "transition":
-        return list(model.transition_net.parameters())
+    if which == "transition":  # the transition and the noise it carries (process or observation)
+        noise = model.log_process_var if isinstance(model, UVAESSM) else model.log_obs_std
+        return [*model.transition_net.parameters(), noise]
     raise ValueError(f"unknown parameter group {which!r}; expected 'all' or 'transition'")
 
 
@@ -624,11 +654,23 @@ def uvae_stage_specs(model: UVAESSM, cfg: TrainConfig) -> list[StageSpec]:
     ]
 
 
-def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig) -> list[StageSpec]:
-    """The BNSSM curriculum: AE (MSE), Bayesian transition consistency, 50-step rollout."""
+def bnssm_kl_weight(cfg: TrainConfig, n_fit_windows: int) -> float:
+    """The KL's weight per data point in the ELBO: ``w_o`` (the likelihood's weight) / independent points.
+
+    Overlapping windows share readings, so the independent data points are the non-overlapping
+    rollout segments: ``n_fit_windows / rollout_steps``.
+    """
+    n_segments = max(n_fit_windows / max(cfg.rollout_steps, 1), 1.0)
+    return cfg.kl_scale * cfg.w_o / n_segments
+
+
+def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig, n_fit_windows: int = 25_000) -> list[StageSpec]:
+    """The BNSSM curriculum: AE (MSE), Bayesian transition consistency, 50-step rollout (negative ELBO)."""
     enc_dec = list(model.encoder.parameters()) + list(model.decoder.parameters())
     stage2 = _trained(model, cfg.stage2_trains)
     stage3 = _trained(model, cfg.stage3_trains)
+    kl_weight = bnssm_kl_weight(cfg, n_fit_windows)
+    rhos = [p for layer in model.transition_net.layers for p in (layer.weight_rho, layer.bias_rho)]
 
     def ae(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
         return bnssm_ae_loss(model, data, idx)
@@ -637,12 +679,12 @@ def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig) -> list[StageSpec]:
         data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None
     ) -> torch.Tensor:
         return cfg.dynamics_ae_weight * bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(
-            model, data, idx, cfg, 1, gen
+            model, data, idx, cfg, 1, gen, kl_weight
         )
 
     def rollout(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
         return cfg.dynamics_ae_weight * bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(
-            model, data, idx, cfg, cfg.rollout_steps, gen
+            model, data, idx, cfg, cfg.rollout_steps, gen, kl_weight
         )
 
     return [
@@ -669,6 +711,8 @@ def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig) -> list[StageSpec]:
             cfg.windows_per_epoch,
             cfg.transition_lr,
             cfg.seed + 22,
+            fast_params=rhos,
+            fast_lr=cfg.rho_lr,
         ),
         StageSpec(
             "bnssm",
@@ -681,13 +725,15 @@ def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig) -> list[StageSpec]:
             cfg.rollout_starts_per_epoch,
             cfg.rollout_lr,
             cfg.seed + 23,
+            fast_params=rhos,
+            fast_lr=cfg.rho_lr,
         ),
     ]
 
 
 def _curriculum(
     model: UVAESSM | BNSSM,
-    specs: list[StageSpec],
+    make_specs: Callable[[WindowSet], list[StageSpec]],
     train_series: Sequence[Series],
     cfg: TrainConfig,
     progress: ProgressFn | None,
@@ -698,6 +744,7 @@ def _curriculum(
     fit_series, val_series = split_validation(train_series, cfg.n_validation_subjects, cfg.seed)
     fit = build_windows(fit_series, cfg.window)
     val = build_windows(val_series, cfg.window) if val_series else None
+    specs = make_specs(fit)
     report = TrainReport()
     for spec in specs:
         stage_report = run_stage(model, spec, fit, val, cfg, progress=progress, should_stop=should_stop)
@@ -722,7 +769,7 @@ def train_uvae_ssm(
     model = UVAESSM(
         window=cfg.window, latent_dim=cfg.latent_dim, hidden=cfg.hidden, n_hidden_layers=cfg.n_hidden_layers
     )
-    report = _curriculum(model, uvae_stage_specs(model, cfg), train_series, cfg, progress, should_stop)
+    report = _curriculum(model, lambda fit: uvae_stage_specs(model, cfg), train_series, cfg, progress, should_stop)
     return model, report
 
 
@@ -743,145 +790,10 @@ def train_bnssm(
         n_hidden_layers=cfg.n_hidden_layers,
         prior_sigma=cfg.prior_sigma,
     )
-    report = _curriculum(model, bnssm_stage_specs(model, cfg), train_series, cfg, progress, should_stop)
+    report = _curriculum(
+        model, lambda fit: bnssm_stage_specs(model, cfg, len(fit)), train_series, cfg, progress, should_stop
+    )
     return model, report
-
-
-# ------------------------------------------------------------------------------------------------
-# Online fine-tuning of the transition network (paper section II-B-2)
-# ------------------------------------------------------------------------------------------------
-FINE_TUNE_HORIZON = 20  # steps: the controller's prediction horizon
-
-
-@dataclass
-class FineTuneResult:
-    accepted: bool  # the fine-tuned network is not worse on the held-back slice
-    model: UVAESSM  # the fine-tuned copy if accepted, else an unchanged copy of the input
-    rmse_before_mmhg: float
-    rmse_after_mmhg: float
-    n_windows: int
-    epochs_run: int
-    reason: str
-    cancelled: bool
-
-
-def _holdback_rmse(model: UVAESSM, data: WindowSet, starts: np.ndarray, horizon: int) -> float:
-    """RMSE (mmHg) of the mean-latent ``horizon``-step predictions from ``starts`` over valid targets."""
-    with torch.no_grad():
-        idx = torch.as_tensor(starts)
-        x, _ = model.encode(data.map_win[idx], data.inf_win[idx])
-        sq, n = 0.0, 0.0
-        for j in range(1, horizon + 1):
-            x = model.transition(x, data.u_now[idx + j - 1])
-            mu_y, _ = model.decode(x)
-            w = data.valid[idx + j].float()
-            sq += float((((mu_y - data.y_now[idx + j]) ** 2) * w).sum())
-            n += float(w.sum())
-    return math.sqrt(sq / max(n, 1.0))
-
-
-def fine_tune_transition(
-    model: UVAESSM,
-    map_mmhg: np.ndarray,
-    infusion_ml_min: np.ndarray,
-    *,
-    epochs: int = 12,
-    lr: float = 2e-4,
-    holdback_fraction: float = 0.2,
-    seed: int = 0,
-    should_stop: StopFn | None = None,
-    artefact_mask: np.ndarray | None = None,
-    batch_size: int = 32,
-) -> FineTuneResult:
-    """Fine-tune a copy of ``model``'s transition network on recent data; keep it only if not worse.
-
-    ``map_mmhg[i]`` and ``infusion_ml_min[i]`` follow the cohort convention (the rate runs over the
-    interval after reading i), typically the latest 30 minutes (300 samples). The last
-    ``holdback_fraction`` of the readings are never trained on: the gate compares the 20-step-ahead
-    (mean-latent) prediction RMSE on them before and after. The loss is the stage-3 objective
-    (latent consistency + Gaussian NLL) over the controller's 20-step horizon; encoder and decoder are
-    frozen. ``model`` is never mutated and no global RNG is touched (safe beside inference threads).
-    """
-    if epochs < 0:
-        raise ValueError(f"epochs must be non-negative, got {epochs}")
-    if not 0.0 < holdback_fraction < 1.0:
-        raise ValueError(f"holdback_fraction must be in (0, 1), got {holdback_fraction}")
-    y = np.asarray(map_mmhg, dtype=np.float64)
-    u = np.asarray(infusion_ml_min, dtype=np.float64)
-    if y.shape != u.shape or y.ndim != 1:
-        raise ValueError("map_mmhg and infusion_ml_min must be 1-D arrays of equal length")
-    tuned = copy.deepcopy(model)
-    original = copy.deepcopy(model)
-    tuned.eval()
-    original.eval()
-    window = tuned.window
-    n_hold = round(holdback_fraction * y.size)
-    horizon = min(FINE_TUNE_HORIZON, max(1, n_hold // 2))
-    data_points = y.size - window  # windows k = N .. n-1
-    if n_hold < 2 or data_points - n_hold < horizon + 1:
-        return FineTuneResult(
-            False,
-            original,
-            math.nan,
-            math.nan,
-            max(data_points, 0),
-            0,
-            f"too little data: {y.size} samples",
-            False,
-        )
-    data = build_windows([Series("recent", y, u, artefact_mask)], window)
-    first_hold = y.size - n_hold  # sample index of the first held-back reading
-    # window i has newest reading k = i + N; training targets k+1..k+H stay before the held-back slice
-    k = np.arange(len(data)) + window
-    train_starts = np.flatnonzero(k + horizon < first_hold)
-    hold_starts = np.flatnonzero((k >= first_hold - 1) & (data.left.numpy() >= horizon))
-    if hold_starts.size == 0:
-        hold_starts = np.flatnonzero((k + horizon >= first_hold) & (data.left.numpy() >= horizon))
-    rmse_before = _holdback_rmse(original, data, hold_starts, horizon)
-    with torch.no_grad():  # the encoder is frozen: its targets are fixed
-        targets = tuned.encode(data.map_win, data.inf_win)[0]
-    cfg = TrainConfig()
-    params = list(tuned.transition_net.parameters())
-    for p in tuned.encoder.parameters():
-        p.requires_grad_(False)
-    for p in tuned.decoder.parameters():
-        p.requires_grad_(False)
-    optimiser = torch.optim.Adam(params, lr=lr)
-    rng = np.random.default_rng(seed)
-    gen = torch.Generator().manual_seed(seed)
-    epochs_run, cancelled = 0, False
-    tuned.train()
-    for _ in range(epochs):
-        if should_stop is not None and should_stop():
-            cancelled = True
-            break
-        order = rng.permutation(train_starts)
-        for start in range(0, order.size, batch_size):
-            if should_stop is not None and should_stop():
-                cancelled = True
-                break
-            idx = torch.as_tensor(order[start : start + batch_size])
-            loss = uvae_rollout_loss(tuned, data, idx, cfg, horizon, gen, targets)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            optimiser.step()
-        if cancelled:
-            break
-        epochs_run += 1
-    tuned.eval()
-    for p in tuned.parameters():
-        p.requires_grad_(True)
-    if cancelled:
-        return FineTuneResult(
-            False, original, rmse_before, math.nan, len(data), epochs_run, "cancelled", True
-        )
-    rmse_after = _holdback_rmse(tuned, data, hold_starts, horizon)
-    if not math.isfinite(rmse_after) or rmse_after > rmse_before:
-        reason = f"rejected: held-back RMSE {rmse_after:.3f} mmHg is worse than {rmse_before:.3f} mmHg"
-        return FineTuneResult(False, original, rmse_before, rmse_after, len(data), epochs_run, reason, False)
-    reason = f"accepted: held-back RMSE {rmse_before:.3f} -> {rmse_after:.3f} mmHg"
-    return FineTuneResult(True, tuned, rmse_before, rmse_after, len(data), epochs_run, reason, False)
 
 
 def series_from_records(
@@ -900,6 +812,8 @@ def series_from_records(
         y = np.asarray(r.map_mmhg, dtype=np.float64)
         u = np.asarray(r.infusion_ml_min, dtype=np.float64)
         mask = getattr(r, "artefact_mask", None)
+        bleed = getattr(r, "hemorrhage_ml_min", None)
+        h = np.zeros_like(u) if bleed is None else np.asarray(bleed, dtype=np.float64)
         n_rest = round(rest_baseline_min / 0.1)
         if n_rest > 0:
             from models.cohort import PhysiologyPatient
@@ -909,7 +823,9 @@ def series_from_records(
             rest = [patient.map_mmhg] + [patient.step(0.0, 0.0) for _ in range(n_rest - 1)]
             y = np.concatenate((rest, y))
             u = np.concatenate((np.zeros(n_rest), u))
+            h = np.concatenate((np.zeros(n_rest), h))
             base = np.zeros(r.map_mmhg.size, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
             mask = np.concatenate((np.zeros(n_rest, dtype=bool), base))
-        out.append(Series(r.subject_id, y, u, mask))
+        out.append(Series(r.subject_id, y, u, mask, h))
     return out
+

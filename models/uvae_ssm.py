@@ -5,7 +5,13 @@ Structure (docs/CONTRACTS.md; the controller's numpy exact-derivative code depen
 - encoder ``MLP(2N -> 2L)`` on ``concat((y - y_mean) / y_std, u / U_SCALE)`` for the window at step k
   (``map_window = y[k-N+1..k]``, ``infusion_window = u[k-N..k-1]``); output ``(mu_x, log_std_x)`` with
   ``std_x = exp(clamp(log_std_x, LOG_STD_MIN, LOG_STD_MAX))``;
-- residual transition ``x_next = x + transition_net(concat(x, u / U_SCALE))``;
+- residual transition ``x_next = x + transition_net(concat(x, u / U_SCALE, d / U_SCALE))`` with ``u`` the
+  infusion and ``d`` the disturbance rate in ml/min (blood loss positive). In training ``d`` is the study
+  protocol's recorded bleeding; at the bedside it is unmeasured and estimated online from MAP and
+  infusion only (``models.control.disturbance``), which makes predictions under a constant
+  disturbance unbiased and the controller offset-free (docs/models.md);
+- process noise ``v_k``: a learned per-step variance ``q`` (``log_process_var``, in y_std^2) that a
+  j-step prediction accumulates as ``j q``, so that the predictive sigma grows along the horizon;
 - probabilistic decoder ``MLP(L -> 2)``: ``mu_y = y_mean + y_std * o0``,
   ``sigma_y = y_std * (softplus(o1) + SIGMA_FLOOR)`` in mmHg.
 
@@ -29,7 +35,8 @@ SIGMA_FLOOR = 0.01  # in units of y_std: keeps the decoder likelihood finite
 LOG_STD_MIN = -7.0
 LOG_STD_MAX = 1.0
 
-UVAE_SSM_FORMAT = "uvae-ssm-1"
+UVAE_SSM_FORMAT = "uvae-ssm-2"
+MAX_SIGMA_STEPS = 100  # the longest horizon (10 min) the per-step sigma calibration covers
 
 
 def encoder_input(
@@ -50,6 +57,13 @@ def as_batch(values: np.ndarray | torch.Tensor, width: int, name: str) -> torch.
     if tensor.dim() != 2 or tensor.shape[-1] != width:
         raise ValueError(f"{name} must have {width} values per row, got shape {tuple(tensor.shape)}")
     return tensor
+
+
+def transition_input(x: torch.Tensor, u_ml_min: torch.Tensor, d_ml_min: torch.Tensor | None) -> torch.Tensor:
+    """``concat(x, u / U_SCALE, d / U_SCALE)``: the transition networks' input (``d`` None means 0)."""
+    u = u_ml_min.reshape(*x.shape[:-1], 1).to(x.dtype) / U_SCALE
+    d = torch.zeros_like(u) if d_ml_min is None else d_ml_min.reshape(*x.shape[:-1], 1).to(x.dtype) / U_SCALE
+    return torch.cat((x, u, d), dim=-1)
 
 
 class LatentMAPModel(nn.Module):
@@ -100,8 +114,13 @@ class UVAESSM(LatentMAPModel):
             y_std=y_std,
         )
         self.encoder = MLP(2 * window, hidden, 2 * latent_dim, n_hidden_layers)
-        self.transition_net = MLP(latent_dim + 1, hidden, latent_dim, n_hidden_layers)
+        self.transition_net = MLP(latent_dim + 2, hidden, latent_dim, n_hidden_layers)
         self.decoder = MLP(latent_dim, hidden, 2, n_hidden_layers)
+        # process noise per 0.1-min step, log of the variance in y_std^2 units (learned in stages 2-3)
+        self.log_process_var = nn.Parameter(torch.tensor(-9.0))
+        # split-conformal scale of the predictive sigma per horizon step (1..MAX_SIGMA_STEPS), fitted on
+        # the validation animals after training (models.calibration_sigma) and shipped in the checkpoint
+        self.register_buffer("sigma_scale", torch.ones(MAX_SIGMA_STEPS))
         # A small last transition layer starts the dynamics near "state stays put".
         with torch.no_grad():
             self.transition_net.layers[-1].weight.mul_(0.1)
@@ -140,10 +159,16 @@ class UVAESSM(LatentMAPModel):
         mu_x, log_std_x = out[..., : self.latent_dim], out[..., self.latent_dim :]
         return mu_x, torch.exp(torch.clamp(log_std_x, LOG_STD_MIN, LOG_STD_MAX))
 
-    def transition(self, x: torch.Tensor, u_ml_min: torch.Tensor) -> torch.Tensor:
-        """One 0.1-min step: ``x + f(x, u)`` with ``u`` the rate over the interval, ``[B, L]``."""
-        u = u_ml_min.reshape(*x.shape[:-1], 1).to(x.dtype) / U_SCALE
-        return x + self.transition_net(torch.cat((x, u), dim=-1))
+    def transition(
+        self, x: torch.Tensor, u_ml_min: torch.Tensor, d_ml_min: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """One 0.1-min step: ``x + f(x, u, d)``, rates over the interval (``d`` None: no disturbance)."""
+        return x + self.transition_net(transition_input(x, u_ml_min, d_ml_min))
+
+    def process_var_mmhg2(self, steps: int) -> np.ndarray:
+        """Accumulated process-noise variance of the predictions 1..steps ahead, mmHg^2."""
+        q = float(torch.exp(self.log_process_var.detach())) * float(self.y_std) ** 2
+        return q * np.arange(1, steps + 1, dtype=np.float64)
 
     def decode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Predictive MAP ``(mu_y, sigma_y)`` in mmHg, each of shape ``x.shape[:-1]``."""
@@ -161,13 +186,20 @@ class UVAESSM(LatentMAPModel):
         return mu_x + std_x * eps
 
     def rollout(
-        self, x0: torch.Tensor, future_infusion_ml_min: torch.Tensor
+        self,
+        x0: torch.Tensor,
+        future_infusion_ml_min: torch.Tensor,
+        future_disturbance_ml_min: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Decode ``y[k+1..k+H]`` from ``x0 = x_k`` under ``u[k..k+H-1]``; returns ``(mu, sigma)`` ``[B, H]``."""
+        """Decode ``y[k+1..k+H]`` from ``x0 = x_k`` under ``u[k..k+H-1]`` (and ``d``); ``(mu, sigma)`` ``[B, H]``.
+
+        ``sigma`` is the decoder's aleatoric std only; ``process_var_mmhg2`` adds the process noise.
+        """
         means, sigmas = [], []
         x = x0
         for j in range(future_infusion_ml_min.shape[-1]):
-            x = self.transition(x, future_infusion_ml_min[..., j])
+            d = None if future_disturbance_ml_min is None else future_disturbance_ml_min[..., j]
+            x = self.transition(x, future_infusion_ml_min[..., j], d)
             mu_y, sigma_y = self.decode(x)
             means.append(mu_y)
             sigmas.append(sigma_y)

@@ -34,7 +34,7 @@ from models.simulation import (
 )
 from models.simulation.engine import run_closed_loop
 from models.simulation.scenarios import DT_MIN, step_index
-from models.training import fine_tune_transition
+from models.fine_tune import fine_tune_transition
 from tests.conftest import T0, bearer, iso
 
 PATIENT_SEED = 7

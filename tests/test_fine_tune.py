@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.training import fine_tune_transition
+from models.fine_tune import fine_tune_transition
 from models.uvae_ssm import UVAESSM
 from tests.modeling_toy import toy_series
 

@@ -173,7 +173,7 @@ class RecordingFineTuner:
         self.calls: list[dict] = []
 
     def __call__(self, model, map_mmhg, infusion_ml_min, **kwargs):
-        from models.training import FineTuneResult
+        from models.fine_tune import FineTuneResult
 
         accepted = self.accept[len(self.calls)]
         self.calls.append({"model": model, "y": map_mmhg, "u": infusion_ml_min, **kwargs})

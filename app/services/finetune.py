@@ -201,7 +201,7 @@ def training_data(
 
 def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
     from models.safety import fine_tune_rejected_alarm
-    from models.training import fine_tune_transition
+    from models.fine_tune import fine_tune_transition
 
     try:
         with ctx.db.write() as db:

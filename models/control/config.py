@@ -34,7 +34,14 @@ class ControllerConfig:
     max_outer: int = 2  # re-linearisations of the uncertainty terms per solve
     outer_tol_ml_min: float = 1.0  # re-linearise when the plan moved further than this from the reference
     # "paper": Q, R, S exactly as the paper (R on the absolute rate); "tracking": offset-free (docs/control.md)
-    cost_mode: str = "paper"
+    cost_mode: str = "tracking"
+    # tracking mode: R on the distance from the steady-state rate, S on rate changes, a terminal weight
+    tracking_r: float = 0.02
+    tracking_s: float = 0.02
+    terminal_q: float = 30.0  # on the last step's error (approximates the cost beyond the horizon)
+    steady_state_steps: int = 60  # the settling horizon of the steady-state target calculation (6 min)
+    steady_state_every: int = 5  # recompute the steady-state rate every this many solves (it moves slowly)
+    estimate_disturbance: bool = True  # False: d = 0 (the paper's infusion-only prediction)
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.n_basis < 1:
@@ -45,7 +52,7 @@ class ControllerConfig:
             raise ValueError(f"u_max_ml_min must be positive and finite, got {self.u_max_ml_min}")
         if not (np.isfinite(self.target_mmhg) and np.isfinite(self.floor_mmhg)):
             raise ValueError("target and floor must be finite")
-        if min(self.q, self.r, self.s) < 0.0 or self.q <= 0.0:
+        if min(self.q, self.r, self.s, self.tracking_r, self.tracking_s, self.terminal_q) < 0.0 or self.q <= 0.0:
             raise ValueError("cost weights must be non-negative and q > 0")
         if self.cost_mode not in COST_MODES:
             raise ValueError(f"cost_mode must be one of {COST_MODES}, got {self.cost_mode!r}")
@@ -77,6 +84,10 @@ class ControlResult:
     iterations: int
     solve_ms: float
     bound: list[str] = field(default_factory=list)  # "u_max" | "u_min" | "chance_constraint"
+    cost_mode: str = "paper"
+    disturbance_ml_min: float = 0.0  # the disturbance estimate the prediction used (blood loss > 0)
+    disturbance_fitted: bool = False  # False: not enough history yet, the prior (0) was used
+    steady_state_rate_ml_min: float = float("nan")  # tracking mode: the rate holding the target
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready copy: lists instead of arrays, ``None`` where a prediction was impossible (NaN)."""

@@ -2,6 +2,8 @@
 
 Per solve (docs/control.md has the reasoning):
 
+0. estimate the unmeasured disturbance from the recent history (``disturbance.py``) and, in tracking
+   mode, the steady-state rate that holds the target under it;
 1. encode the window -> posterior ``(mu_x, std_x)`` of the latent state now;
 2. reference plan = the previous plan shifted by one step (warm start), else the running rate;
 3. sigma-point propagation with exact derivatives at the reference -> the uncertainty terms,
@@ -27,8 +29,10 @@ from scipy.optimize import minimize
 from threadpoolctl import threadpool_limits
 
 from models.control.config import CONTROLLER_NAMES, ControllerConfig, ControlResult
+from models.control.disturbance import DisturbanceConfig, DisturbanceEstimate, estimate_disturbance
 from models.control.network import NumpyUVAESSM
 from models.control.problem import (
+    CostTerms,
     Evaluation,
     Linearisation,
     evaluate,
@@ -66,6 +70,16 @@ def limit_blas_threads() -> None:
 
 
 @dataclass
+class _Context:
+    """What one solve knows besides the plan: the state, the disturbance and the cost's weights."""
+
+    mu_x: np.ndarray
+    std_x: np.ndarray
+    disturbance: float
+    terms: CostTerms
+
+
+@dataclass
 class _Plan:
     """A candidate answer: rates and the verified predictive moments along them."""
 
@@ -76,7 +90,13 @@ class _Plan:
 class MPCController:
     """One controller instance per patient session; ``solve`` may run on a worker thread."""
 
-    def __init__(self, kind: str, model: UVAESSM, config: ControllerConfig | None = None) -> None:
+    def __init__(
+        self,
+        kind: str,
+        model: UVAESSM,
+        config: ControllerConfig | None = None,
+        disturbance: DisturbanceConfig | None = None,
+    ) -> None:
         if kind not in CONTROLLER_NAMES:
             raise ValueError(f"unknown controller {kind!r}; choose one of {sorted(CONTROLLER_NAMES)}")
         self.kind = kind
@@ -88,9 +108,18 @@ class MPCController:
         self._basis_pinv = np.linalg.pinv(self.basis)
         self._lock = threading.Lock()
         self._model = NumpyUVAESSM(model)
+        self.disturbance_config = disturbance or DisturbanceConfig()
         self._warm_u: np.ndarray | None = None
         self._expect_active = False  # did the chance constraint (nearly) bind at the last solve?
+        self._disturbance = 0.0  # the last estimate: the next one's random-walk prior
+        self._steady_rate: float | None = None  # the last steady-state rate: the next search's start
+        self._steady_age = 0  # solves since the steady-state rate was computed
         limit_blas_threads()
+
+    @property
+    def history_length(self) -> int:
+        """Readings a solve wants (encoder window + disturbance fit); fewer still solve, with d = 0."""
+        return self._model.window + (self.disturbance_config.fit_steps if self.config.estimate_disturbance else 0)
 
     # --- public API ---------------------------------------------------------------------------------
     def update_model(self, model: UVAESSM) -> None:
@@ -104,33 +133,93 @@ class MPCController:
         with self._lock:
             self._warm_u = None
             self._expect_active = False
+            self._disturbance = 0.0
+            self._steady_rate = None
+            self._steady_age = 0
 
     def solve(
         self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float
     ) -> ControlResult:
-        """The recommended rate for the interval starting now (see CONTRACTS.md for the window layout)."""
-        y_win = np.asarray(map_window, dtype=np.float64).reshape(-1)
-        u_win = np.asarray(infusion_window, dtype=np.float64).reshape(-1)
+        """The recommended rate for the interval starting now (see CONTRACTS.md for the window layout).
+
+        The windows may be longer than the encoder's (``history_length`` readings: ``y[k-T+1..k]`` and
+        ``u[k-T..k-1]``); the encoder reads the newest ``window`` and the disturbance estimate the rest.
+        """
+        y_hist = np.asarray(map_window, dtype=np.float64).reshape(-1)
+        u_hist = np.asarray(infusion_window, dtype=np.float64).reshape(-1)
         with self._lock:
             model = self._model
-            if y_win.shape[0] != model.window or u_win.shape[0] != model.window:
+            if y_hist.shape[0] < model.window or u_hist.shape[0] != y_hist.shape[0]:
                 raise ValueError(
-                    f"windows must hold {model.window} values each, got {y_win.shape[0]} and {u_win.shape[0]}"
+                    f"windows must hold at least {model.window} values each and as many rates as readings, "
+                    f"got {y_hist.shape[0]} and {u_hist.shape[0]}"
                 )
+            y_win, u_win = y_hist[-model.window :], u_hist[-model.window :]
             started = time.perf_counter()
+            estimate = self._estimate(model, y_hist, u_hist)
             try:
-                result = self._solve(model, y_win, u_win, previous_rate_ml_min, started)
+                result = self._solve(model, y_win, u_win, previous_rate_ml_min, started, estimate)
             except Exception as exc:  # never no answer: a safe plan, and the reason
                 result = self._fallback(
-                    model, y_win, u_win, previous_rate_ml_min, started, f"{type(exc).__name__}: {exc}"
+                    model, y_win, u_win, previous_rate_ml_min, started, f"{type(exc).__name__}: {exc}", estimate
                 )
             self._warm_u = result.planned_ml_min.copy() if result.solver_status != "fallback" else None
             self._expect_active = self.enforce_chance and not (result.min_margin_mmhg > EXPECT_ACTIVE_MMHG)
+            if np.isfinite(result.steady_state_rate_ml_min):
+                self._steady_rate = result.steady_state_rate_ml_min
             return result
 
     # --- the solve ----------------------------------------------------------------------------------
+    def _estimate(self, model: NumpyUVAESSM, y_hist: np.ndarray, u_hist: np.ndarray) -> DisturbanceEstimate:
+        """The disturbance estimate (the prior if switched off, too little history or a failure)."""
+        if not self.config.estimate_disturbance:
+            return DisturbanceEstimate(0.0, 0.0, float("nan"), False)
+        try:
+            estimate = estimate_disturbance(model, y_hist, u_hist, self._disturbance, self.disturbance_config)
+        except Exception:  # an estimate is an improvement, never a reason to give no answer
+            return DisturbanceEstimate(self._disturbance, float("nan"), float("nan"), False)
+        self._disturbance = estimate.value_ml_min
+        return estimate
+
+    def _steady_state_rate(self, model: NumpyUVAESSM, mu_x: np.ndarray, disturbance: float, prev: float) -> float:
+        """The constant rate whose predicted MAP after ``steady_state_steps`` is the target (secant, clipped).
+
+        It moves slowly, so it is recomputed every ``steady_state_every`` solves (one secant step from
+        the last value) and reused in between.
+        """
+        cfg = self.config
+        steps = cfg.steady_state_steps
+        if self._steady_rate is not None and self._steady_age < cfg.steady_state_every - 1:
+            self._steady_age += 1
+            return self._steady_rate
+        self._steady_age = 0
+
+        def miss(rate: float) -> float:
+            plan = np.full(steps, rate)
+            roll = model.rollout(mu_x, plan, with_jacobian=False, disturbance_ml_min=disturbance)
+            return float(roll.mu_mmhg[0, -1]) - cfg.target_mmhg
+
+        a = float(np.clip(self._steady_rate if self._steady_rate is not None else prev, 0.0, cfg.u_max_ml_min))
+        b = min(a + 10.0, cfg.u_max_ml_min) if a < cfg.u_max_ml_min - 10.0 else a - 10.0
+        fa, fb = miss(a), miss(b)
+        for _ in range(2 if self._steady_rate is None else 1):
+            if not (np.isfinite(fa) and np.isfinite(fb)) or abs(fb - fa) < 1e-9:
+                break
+            c = float(np.clip(b - fb * (b - a) / (fb - fa), 0.0, cfg.u_max_ml_min))
+            a, fa = b, fb
+            b, fb = c, miss(c)
+            if abs(fb) < 0.05 or abs(b - a) < 0.05:
+                break
+        return float(np.clip(b, 0.0, cfg.u_max_ml_min)) if np.isfinite(fb) else prev
+
     def _solve(
-        self, model: NumpyUVAESSM, y_win: np.ndarray, u_win: np.ndarray, previous_rate: float, started: float
+        self,
+        model: NumpyUVAESSM,
+        y_win: np.ndarray,
+        u_win: np.ndarray,
+        previous_rate: float,
+        started: float,
+        estimate: DisturbanceEstimate,
     ) -> ControlResult:
         cfg = self.config
         if not (np.all(np.isfinite(y_win)) and np.all(np.isfinite(u_win))):
@@ -139,20 +228,23 @@ class MPCController:
         mu_x, std_x = model.encode(y_win, u_win)
         if not (np.all(np.isfinite(mu_x)) and np.all(np.isfinite(std_x))):
             raise FloatingPointError("the encoder returned a non-finite latent state")
+        d = estimate.value_ml_min
+        steady = self._steady_state_rate(model, mu_x, d, prev) if cfg.cost_mode == "tracking" else None
+        ctx = _Context(mu_x, std_x, d, CostTerms.of(cfg, steady))
         w_ref = self._warm_weights(prev)
         lin: Linearisation | None = None
         if self.enforce_chance and self._expect_active:
             lin = _linearise(
                 self.basis @ w_ref,
-                unscented_moments(model, mu_x, std_x, self.basis @ w_ref, with_jacobian=True),
+                unscented_moments(model, mu_x, std_x, self.basis @ w_ref, with_jacobian=True, disturbance_ml_min=d),
             )
         iterations, linearisations = 0, 0
         while True:
-            w_new, res_status, message, nit = self._slsqp(model, mu_x, w_ref, prev, lin)
+            w_new, res_status, message, nit = self._slsqp(model, ctx, w_ref, prev, lin)
             iterations += nit
             status = SLSQP_STATUS.get(res_status, "solver_error")
             u_new = np.clip(self.basis @ w_new, 0.0, cfg.u_max_ml_min)
-            verified = unscented_moments(model, mu_x, std_x, u_new, with_jacobian=False)
+            verified = unscented_moments(model, mu_x, std_x, u_new, with_jacobian=False, disturbance_ml_min=d)
             if not (np.all(np.isfinite(verified.mean_mmhg)) and np.all(np.isfinite(verified.sigma_mmhg))):
                 raise FloatingPointError("the model's prediction along the plan is non-finite")
             if not self.enforce_chance or linearisations >= cfg.max_outer:
@@ -181,36 +273,38 @@ class MPCController:
             w_ref = w_new
             lin = _linearise(
                 self.basis @ w_ref,
-                unscented_moments(model, mu_x, std_x, self.basis @ w_ref, with_jacobian=True),
+                unscented_moments(model, mu_x, std_x, self.basis @ w_ref, with_jacobian=True, disturbance_ml_min=d),
             )
             linearisations += 1
         plan = _Plan(u_new, verified)
         if status == "solver_error":
             # SLSQP stopped abnormally: keep its (projected) iterate only if it beats the safe plans
-            safe = self._best_safe_plan(model, mu_x, std_x, prev)
-            if self._merit(safe, prev) < self._merit(plan, prev):
+            safe = self._best_safe_plan(model, ctx, prev)
+            if self._merit(safe, prev, ctx.terms) < self._merit(plan, prev, ctx.terms):
                 return self._result(
-                    safe, prev, "fallback", f"SLSQP: {message}; used the best safe plan", iterations, started
-                )
-        return self._result(plan, prev, status, message, iterations, started)
+                    safe, prev, "fallback", f"SLSQP: {message}; used the best safe plan", iterations, started,
+                    estimate, steady,
+                )  # fmt: skip
+        return self._result(plan, prev, status, message, iterations, started, estimate, steady)
 
     def _slsqp(
-        self, model: NumpyUVAESSM, mu_x: np.ndarray, w_ref: np.ndarray, prev: float, lin: Linearisation | None
+        self, model: NumpyUVAESSM, ctx: _Context, w_ref: np.ndarray, prev: float, lin: Linearisation | None
     ) -> tuple[np.ndarray, int, str, int]:
         """One SLSQP solve from ``w_ref``; the chance constraint (soft, one slack) only if ``lin`` is given."""
         cfg = self.config
         basis = self.basis
         n_w = basis.shape[1]
         cache: dict[bytes, Evaluation] = {}
+        mu_x, d, terms = ctx.mu_x, ctx.disturbance, ctx.terms
 
         def evaluate_w(w: np.ndarray) -> Evaluation:
-            centre, dcentre = _centre(model, mu_x, basis @ w)
-            return evaluate(cfg, basis, w, prev, centre, dcentre, lin)
+            centre, dcentre = _centre(model, mu_x, basis @ w, d)
+            return evaluate(cfg, basis, w, prev, centre, dcentre, lin, terms)
 
-        centre_ref, dcentre_ref = _centre(model, mu_x, basis @ w_ref)
-        first = evaluate(cfg, basis, w_ref, prev, centre_ref, dcentre_ref, lin)
+        centre_ref, dcentre_ref = _centre(model, mu_x, basis @ w_ref, d)
+        first = evaluate(cfg, basis, w_ref, prev, centre_ref, dcentre_ref, lin, terms)
         # the Gauss-Newton Hessian at the start point defines the variables y: w = w_ref + T y
-        scaling = gauss_newton_scaling(cfg, basis, dcentre_ref)
+        scaling = gauss_newton_scaling(cfg, basis, dcentre_ref, terms)
         cache[np.zeros(n_w).tobytes()] = first
 
         def at(v: np.ndarray) -> Evaluation:
@@ -292,14 +386,14 @@ class MPCController:
         shifted = np.clip(shifted, 0.0, self.config.u_max_ml_min)
         return self._basis_pinv @ shifted
 
-    def _merit(self, plan: _Plan, prev: float) -> float:
-        cost = tracking_cost(self.config, plan.u, plan.moments.centre_mmhg, prev)
+    def _merit(self, plan: _Plan, prev: float, terms: CostTerms) -> float:
+        cost = tracking_cost(self.config, plan.u, plan.moments.centre_mmhg, prev, terms)
         if self.enforce_chance:
             margin = _margin(self.config, plan.moments)
             cost += self.config.slack_penalty * max(0.0, -float(np.min(margin)))
         return cost if np.isfinite(cost) else float("inf")
 
-    def _best_safe_plan(self, model: NumpyUVAESSM, mu_x: np.ndarray, std_x: np.ndarray, prev: float) -> _Plan:
+    def _best_safe_plan(self, model: NumpyUVAESSM, ctx: _Context, prev: float) -> _Plan:
         cfg = self.config
         candidates = [
             np.full(cfg.horizon, prev),
@@ -310,8 +404,16 @@ class MPCController:
             candidates.insert(
                 0, np.clip(np.append(self._warm_u[1:], self._warm_u[-1]), 0.0, cfg.u_max_ml_min)
             )
-        plans = [_Plan(u, unscented_moments(model, mu_x, std_x, u, with_jacobian=False)) for u in candidates]
-        return min(plans, key=lambda plan: self._merit(plan, prev))
+        plans = [
+            _Plan(
+                u,
+                unscented_moments(
+                    model, ctx.mu_x, ctx.std_x, u, with_jacobian=False, disturbance_ml_min=ctx.disturbance
+                ),
+            )
+            for u in candidates
+        ]
+        return min(plans, key=lambda plan: self._merit(plan, prev, ctx.terms))
 
     def _fallback(
         self,
@@ -321,24 +423,36 @@ class MPCController:
         previous_rate: float,
         started: float,
         reason: str,
+        estimate: DisturbanceEstimate,
     ) -> ControlResult:
         cfg = self.config
         prev = float(np.clip(previous_rate, 0.0, cfg.u_max_ml_min)) if np.isfinite(previous_rate) else 0.0
         try:
             mu_x, std_x = model.encode(y_win, u_win)
-            plan = self._best_safe_plan(model, mu_x, std_x, prev)
-            if not np.isfinite(self._merit(plan, prev)):
+            terms = CostTerms.of(cfg, None)
+            plan = self._best_safe_plan(model, _Context(mu_x, std_x, estimate.value_ml_min, terms), prev)
+            if not np.isfinite(self._merit(plan, prev, terms)):
                 raise FloatingPointError("no safe plan has a finite prediction")
-            return self._result(plan, prev, "fallback", f"{reason}; used the best safe plan", 0, started)
+            return self._result(
+                plan, prev, "fallback", f"{reason}; used the best safe plan", 0, started, estimate, None
+            )
         except Exception as exc:  # the model itself cannot predict: hold the running rate
             nan = np.full(cfg.horizon, np.nan)
             moments = PredictiveMoments(nan, nan.copy(), nan.copy(), None, None, None)
             plan = _Plan(np.full(cfg.horizon, prev), moments)
             message = f"{reason}; no prediction possible ({type(exc).__name__}), holding the running rate"
-            return self._result(plan, prev, "fallback", message, 0, started)
+            return self._result(plan, prev, "fallback", message, 0, started, estimate, None)
 
     def _result(
-        self, plan: _Plan, prev: float, status: str, message: str, iterations: int, started: float
+        self,
+        plan: _Plan,
+        prev: float,
+        status: str,
+        message: str,
+        iterations: int,
+        started: float,
+        estimate: DisturbanceEstimate,
+        steady: float | None,
     ) -> ControlResult:
         cfg = self.config
         u = np.clip(np.nan_to_num(plan.u, nan=prev), 0.0, cfg.u_max_ml_min)
@@ -376,12 +490,18 @@ class MPCController:
             iterations=iterations,
             solve_ms=(time.perf_counter() - started) * 1e3,
             bound=bound,
+            cost_mode=cfg.cost_mode,
+            disturbance_ml_min=float(estimate.value_ml_min),
+            disturbance_fitted=bool(estimate.fitted),
+            steady_state_rate_ml_min=float(steady) if steady is not None else float("nan"),
         )
 
 
-def _centre(model: NumpyUVAESSM, mu_x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _centre(
+    model: NumpyUVAESSM, mu_x: np.ndarray, u: np.ndarray, disturbance: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Decoder mean along the posterior-mean trajectory, and its exact Jacobian in ``u``."""
-    roll = model.rollout(mu_x, u, with_jacobian=True)
+    roll = model.rollout(mu_x, u, with_jacobian=True, disturbance_ml_min=disturbance)
     assert roll.dmu_du is not None
     return roll.mu_mmhg[0], roll.dmu_du[0]
 
@@ -409,6 +529,11 @@ def _margin(config: ControllerConfig, moments: PredictiveMoments) -> np.ndarray:
     return moments.mean_mmhg - config.z * moments.sigma_mmhg - config.floor_mmhg
 
 
-def make_controller(kind: str, model: UVAESSM, config: ControllerConfig | None = None) -> MPCController:
+def make_controller(
+    kind: str,
+    model: UVAESSM,
+    config: ControllerConfig | None = None,
+    disturbance: DisturbanceConfig | None = None,
+) -> MPCController:
     """``kind`` in ``{"srbf", "sq", "q"}`` (sRBF-MPC, sQ-MPC, Q-MPC)."""
-    return MPCController(kind, model, config)
+    return MPCController(kind, model, config, disturbance)

@@ -4,7 +4,8 @@ The controller evaluates tiny networks thousands of times per second; torch's pe
 dominates at these sizes, so the weights are exported once (``models.nets.export_layers``) and the
 roll-out runs in a numba kernel that carries exact derivatives through the ``tanh`` layers:
 
-* per step, the transition Jacobian ``[dx_next/dx, dx_next/du]`` by forward mode (``L + 1`` directions);
+* per step, the transition Jacobian ``[dx_next/dx, dx_next/du]`` by forward mode (``L + 1`` directions;
+  the disturbance input ``d`` is held at its estimate over the horizon, so it needs no tangent);
 * the decoder gradients ``d o0/dx``, ``d o1/dx`` by reverse mode (two outputs);
 * the trajectory sensitivity ``S_k = dx_k / du_{0..Nh-1}`` by ``S_{k+1} = A_k S_k + B_k e_k^T``.
 
@@ -20,7 +21,7 @@ import numba
 import numpy as np
 
 from models.nets import MLP, export_layers, mlp_forward_numpy
-from models.uvae_ssm import UVAESSM
+from models.uvae_ssm import MAX_SIGMA_STEPS, UVAESSM
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,7 @@ def _dense(h: np.ndarray, w_t: np.ndarray, b: np.ndarray, squash: bool) -> np.nd
 def _rollout_kernel(
     x0: np.ndarray,  # (P, L)
     u: np.ndarray,  # (Nh,) ml/min
+    d: np.ndarray,  # (Nh,) ml/min: the disturbance input (estimated, not a decision variable)
     tw_in: np.ndarray,  # transition weights, transposed: (in, out)
     tb_in: np.ndarray,
     tw_hid: np.ndarray,
@@ -127,9 +129,9 @@ def _rollout_kernel(
     width = tw_in.shape[1]
     n_mid = tw_hid.shape[0]
     n_mid_d = dw_hid.shape[0]
-    n_in = n_latent + 1
+    n_in = n_latent + 1  # tangent directions: the latent state and u (d is not differentiated)
     x = x0.copy()
-    inp = np.empty((n_points, n_in))
+    inp = np.empty((n_points, n_latent + 2))
     sens = np.zeros((n_points, horizon, n_latent))  # sens[p, j, i] = d x_i / d u_j
     sens_new = np.empty(n_latent)
     acts = np.empty((max(n_mid, n_mid_d) + 1, n_points, width))
@@ -148,6 +150,7 @@ def _rollout_kernel(
             for i in range(n_latent):
                 inp[p, i] = x[p, i]
             inp[p, n_latent] = u[k] / u_scale
+            inp[p, n_latent + 1] = d[k] / u_scale
         acts[0] = _dense(inp, tw_in, tb_in, True)
         for m in range(n_mid):
             acts[m + 1] = _dense(acts[m], tw_hid[m], tb_hid[m], True)
@@ -242,6 +245,11 @@ class NumpyUVAESSM:
         self.decoder = PackedMLP.from_mlp(model.decoder)
         if self.decoder.width != self.transition.width:
             raise ValueError("the transition and decoder networks must have the same hidden width")
+        if self.transition.w_in.shape[0] != self.latent_dim + 2:
+            raise ValueError("the transition network must take (x, u, d): a uvae-ssm-2 model")
+        # process noise: j-step predictions carry j * q (mmHg^2); calibration: per-step sigma scales
+        self.process_var_mmhg2 = model.process_var_mmhg2(MAX_SIGMA_STEPS)
+        self.sigma_scale = model.sigma_scale.detach().double().numpy().copy()
 
     def encode(
         self, map_window_mmhg: np.ndarray, infusion_window_ml_min: np.ndarray
@@ -255,21 +263,33 @@ class NumpyUVAESSM:
         std_x = np.exp(np.clip(out[self.latent_dim :], self.log_std_min, self.log_std_max))
         return mu_x, std_x
 
-    def rollout(self, x0: np.ndarray, u_ml_min: np.ndarray, *, with_jacobian: bool) -> Rollout:
-        """``mu``/``sigma`` of ``y[k+1..k+Nh]`` from each row of ``x0`` under the rates ``u[k..k+Nh-1]``."""
+    def rollout(
+        self,
+        x0: np.ndarray,
+        u_ml_min: np.ndarray,
+        *,
+        with_jacobian: bool,
+        disturbance_ml_min: float | np.ndarray = 0.0,
+    ) -> Rollout:
+        """``mu``/``sigma`` of ``y[k+1..k+Nh]`` from each row of ``x0`` under the rates ``u[k..k+Nh-1]``.
+
+        ``disturbance_ml_min`` (a constant or one value per step) is the disturbance input; ``sigma`` is
+        the decoder's aleatoric std (``models.control.uncertainty`` adds process noise and calibration).
+        """
         x0 = np.ascontiguousarray(np.atleast_2d(x0), dtype=np.float64)
         u = np.ascontiguousarray(u_ml_min, dtype=np.float64)
         n_points, horizon = x0.shape[0], u.shape[0]
+        d = np.ascontiguousarray(np.broadcast_to(np.asarray(disturbance_ml_min, dtype=np.float64), (horizon,)))
         mu = np.empty((n_points, horizon))
         sigma = np.empty((n_points, horizon))
         jac_shape = (n_points, horizon, horizon) if with_jacobian else (1, 1, 1)
         dmu = np.empty(jac_shape)
         dsigma = np.empty(jac_shape)
-        t, d = self.transition, self.decoder
+        t, dec = self.transition, self.decoder
         _rollout_kernel(
-            x0, u,
+            x0, u, d,
             t.w_in, t.b_in, t.w_hidden, t.b_hidden, t.w_out, t.b_out,
-            d.w_in, d.b_in, d.w_hidden, d.b_hidden, d.w_out, d.b_out,
+            dec.w_in, dec.b_in, dec.w_hidden, dec.b_hidden, dec.w_out, dec.b_out,
             self.y_mean, self.y_std, self.u_scale, self.sigma_floor, with_jacobian,
             mu, sigma, dmu, dsigma,
         )  # fmt: skip
@@ -294,11 +314,11 @@ def warm_up() -> None:
             np.zeros(n_out),
         )
 
-    t, d = packed(latent + 1, latent), packed(latent, 2)
+    t, d = packed(latent + 2, latent), packed(latent, 2)
     for with_jacobian in (True, False):
         out = [np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 3, 3)), np.empty((1, 3, 3))]
         _rollout_kernel(
-            np.zeros((1, latent)), np.zeros(3),
+            np.zeros((1, latent)), np.zeros(3), np.zeros(3),
             t.w_in, t.b_in, t.w_hidden, t.b_hidden, t.w_out, t.b_out,
             d.w_in, d.b_in, d.w_hidden, d.b_hidden, d.w_out, d.b_out,
             80.0, 15.0, 100.0, 0.01, with_jacobian, *out,

@@ -6,7 +6,13 @@ variable: it is obtained by exact shooting through the transition network (docs/
 
 Cost, normalised by ``Q * Nh`` so that SLSQP's tolerances mean the same thing at any target:
 
-    J = [Q sum (mean_j - target)^2 + R sum u_j^2 + S sum (u_j - u_{j-1})^2] / (Q Nh) + rho * s
+    J = [Q sum (mean_j - target)^2 + Q_T (mean_Nh - target)^2 + R sum (u_j - u_ref)^2
+         + S sum (u_j - u_{j-1})^2] / (Q Nh) + rho * s
+
+``paper`` mode is the paper's eq. 16 (``u_ref = 0``, ``Q_T = 0``): R pulls the rate towards zero, so
+MAP settles below target. ``tracking`` mode sets ``u_ref`` to the steady-state rate that holds the
+target under the current disturbance estimate (a steady-state target calculation) and adds a terminal
+weight, which makes the optimum offset-free (docs/control.md).
 
 with ``u_{-1}`` the rate running now and ``s >= 0`` one slack (mmHg) shared by the chance constraints
 
@@ -52,6 +58,22 @@ class Linearisation:
     d_sigma: np.ndarray
 
 
+@dataclass(frozen=True)
+class CostTerms:
+    """The cost's mode-dependent weights for one solve."""
+
+    r: float
+    u_ref_ml_min: float
+    s: float
+    q_terminal: float
+
+    @classmethod
+    def of(cls, config: ControllerConfig, steady_state_rate_ml_min: float | None) -> CostTerms:
+        if config.cost_mode == "paper" or steady_state_rate_ml_min is None:
+            return cls(config.r, 0.0, config.s, 0.0)
+        return cls(config.tracking_r, float(steady_state_rate_ml_min), config.tracking_s, config.terminal_q)
+
+
 @dataclass
 class Evaluation:
     """Everything SLSQP asks for at one iterate (computed once, shared by cost and constraints)."""
@@ -64,13 +86,17 @@ class Evaluation:
     dmargin_dw: np.ndarray | None  # (Nh, n_w)
 
 
-def tracking_cost(config: ControllerConfig, u: np.ndarray, centre: np.ndarray, previous_rate: float) -> float:
+def tracking_cost(
+    config: ControllerConfig, u: np.ndarray, centre: np.ndarray, previous_rate: float, terms: CostTerms
+) -> float:
     """The normalised cost without the slack (used by the solver and by the fallback's ranking)."""
     du = np.diff(u, prepend=previous_rate)
+    error = centre - config.target_mmhg
     raw = (
-        config.q * np.sum((centre - config.target_mmhg) ** 2)
-        + config.r * np.sum(u**2)
-        + config.s * np.sum(du**2)
+        config.q * np.sum(error**2)
+        + terms.q_terminal * error[-1] ** 2
+        + terms.r * np.sum((u - terms.u_ref_ml_min) ** 2)
+        + terms.s * np.sum(du**2)
     )
     return float(raw / (config.q * config.horizon))
 
@@ -83,6 +109,7 @@ def evaluate(
     centre: np.ndarray,
     dcentre_du: np.ndarray,
     lin: Linearisation | None,
+    terms: CostTerms,
 ) -> Evaluation:
     """Cost (and margins if ``lin``) with exact derivatives in ``w``, given the centre trajectory at ``u = M w``.
 
@@ -93,11 +120,19 @@ def evaluate(
     norm = 1.0 / (config.q * config.horizon)
     du = np.diff(u, prepend=previous_rate)
     error = centre - config.target_mmhg
-    cost = norm * (config.q * error @ error + config.r * u @ u + config.s * du @ du)
+    offset = u - terms.u_ref_ml_min
+    cost = norm * (
+        config.q * error @ error + terms.q_terminal * error[-1] ** 2 + terms.r * offset @ offset + terms.s * du @ du
+    )
     # d/du of sum (D u - e0 u_prev)^2 is 2 D^T du
     d_smooth = du.copy()
     d_smooth[:-1] -= du[1:]
-    grad_u = norm * (2.0 * config.q * (dcentre_du.T @ error) + 2.0 * config.r * u + 2.0 * config.s * d_smooth)
+    grad_u = norm * (
+        2.0 * config.q * (dcentre_du.T @ error)
+        + 2.0 * terms.q_terminal * error[-1] * dcentre_du[-1]
+        + 2.0 * terms.r * offset
+        + 2.0 * terms.s * d_smooth
+    )
     if lin is None:
         return Evaluation(u, centre, float(cost), basis.T @ grad_u, None, None)
     delta = u - lin.u_ref
@@ -109,7 +144,9 @@ def evaluate(
     )
 
 
-def gauss_newton_scaling(config: ControllerConfig, basis: np.ndarray, dcentre_du: np.ndarray) -> np.ndarray:
+def gauss_newton_scaling(
+    config: ControllerConfig, basis: np.ndarray, dcentre_du: np.ndarray, terms: CostTerms
+) -> np.ndarray:
     """``T`` with ``w = w_ref + T y`` making the cost's Gauss-Newton Hessian the identity in ``y``.
 
     SLSQP starts its quasi-Newton model from the identity; handing it variables in which the
@@ -118,7 +155,10 @@ def gauss_newton_scaling(config: ControllerConfig, basis: np.ndarray, dcentre_du
     norm = 2.0 / (config.q * config.horizon)
     g = dcentre_du @ basis
     dm = difference_matrix(config.horizon) @ basis
-    hessian = norm * (config.q * g.T @ g + config.r * basis.T @ basis + config.s * dm.T @ dm)
+    g_end = g[-1:]
+    hessian = norm * (
+        config.q * g.T @ g + terms.q_terminal * g_end.T @ g_end + terms.r * basis.T @ basis + terms.s * dm.T @ dm
+    )
     ridge = 1e-9 * max(float(np.trace(hessian)) / hessian.shape[0], 1e-12)
     try:
         chol = np.linalg.cholesky(hessian + ridge * np.eye(hessian.shape[0]))

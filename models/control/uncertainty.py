@@ -4,7 +4,11 @@ The predictive distribution of ``y[k+j]`` mixes two sources (law of total varian
 ``UVAESSM.predict``): the encoder posterior ``x_k ~ N(mu_x, diag(std_x^2))`` pushed through the
 transition, and the decoder's aleatoric ``sigma_y``:
 
-    mean_j = E[mu_y(x_j)],    var_j = Var[mu_y(x_j)] + E[sigma_y(x_j)^2].
+    mean_j = E[mu_y(x_j)],    var_j = Var[mu_y(x_j)] + E[sigma_y(x_j)^2] + j q,
+
+where ``j q`` is the learned process noise accumulated over j steps. The std is then multiplied by the
+checkpoint's per-step split-conformal scale ``c_j`` (fitted on the validation animals), so that the
+lower bound ``mean - z sigma`` is violated at its nominal rate at every horizon step.
 
 The paper estimates both with T = 50 Monte Carlo draws.  The controller uses the unscented transform
 instead: ``2L + 1`` deterministic sigma points (13 for L = 6) give the same two moments without
@@ -48,6 +52,13 @@ class PredictiveMoments:
     dcentre_du: np.ndarray | None
 
 
+def _noise_and_scale(model: NumpyUVAESSM, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Process-noise variance and calibration scale for steps 1..horizon (the last value beyond the table)."""
+    index = np.minimum(np.arange(horizon), model.sigma_scale.shape[0] - 1)
+    extra = np.maximum(np.arange(horizon) - index, 0) * (model.process_var_mmhg2[0] if horizon else 0.0)
+    return model.process_var_mmhg2[index] + extra, model.sigma_scale[index]
+
+
 def unscented_moments(
     model: NumpyUVAESSM,
     mu_x: np.ndarray,
@@ -56,14 +67,17 @@ def unscented_moments(
     *,
     with_jacobian: bool,
     kappa: float = SIGMA_POINT_KAPPA,
+    disturbance_ml_min: float = 0.0,
 ) -> PredictiveMoments:
     """Sigma-point estimate of the predictive mean and std, with exact derivatives if requested."""
     points, weights = sigma_points(mu_x, std_x, kappa)
-    roll = model.rollout(points, u_ml_min, with_jacobian=with_jacobian)
+    roll = model.rollout(points, u_ml_min, with_jacobian=with_jacobian, disturbance_ml_min=disturbance_ml_min)
+    process_var, scale = _noise_and_scale(model, roll.mu_mmhg.shape[1])
     mean = weights @ roll.mu_mmhg
     deviation = roll.mu_mmhg - mean[None, :]
-    var = weights @ (deviation**2) + weights @ (roll.sigma_mmhg**2)
-    sigma = np.sqrt(np.maximum(var, 1e-12))
+    var = weights @ (deviation**2) + weights @ (roll.sigma_mmhg**2) + process_var
+    raw_sigma = np.sqrt(np.maximum(var, 1e-12))
+    sigma = scale * raw_sigma
     if not with_jacobian:
         return PredictiveMoments(mean, sigma, roll.mu_mmhg[0].copy(), None, None, None)
     assert roll.dmu_du is not None and roll.dsigma_du is not None
@@ -71,7 +85,7 @@ def unscented_moments(
     # d var = sum_p w_p 2 (mu_p - mean) d mu_p + sum_p w_p 2 sigma_p d sigma_p (the d mean term sums to 0)
     dvar = 2.0 * np.einsum("p,pk,pkj->kj", weights, deviation, roll.dmu_du)
     dvar += 2.0 * np.einsum("p,pk,pkj->kj", weights, roll.sigma_mmhg, roll.dsigma_du)
-    dsigma = dvar / (2.0 * sigma[:, None])
+    dsigma = scale[:, None] * dvar / (2.0 * raw_sigma[:, None])
     return PredictiveMoments(mean, sigma, roll.mu_mmhg[0].copy(), dmean, dsigma, roll.dmu_du[0].copy())
 
 
@@ -83,11 +97,14 @@ def monte_carlo_moments(
     *,
     n_draws: int = 50,
     seed: int = 0,
+    disturbance_ml_min: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The paper's estimate: ``n_draws`` encoder-posterior draws through the horizon, ``(mean, std)``."""
+    """The paper's estimate: ``n_draws`` encoder-posterior draws through the horizon, ``(mean, std)``
+    (with the same process noise and calibration scale as ``unscented_moments``)."""
     rng = np.random.default_rng(seed)
     draws = mu_x[None, :] + std_x[None, :] * rng.standard_normal((n_draws, mu_x.shape[0]))
-    roll = model.rollout(draws, u_ml_min, with_jacobian=False)
+    roll = model.rollout(draws, u_ml_min, with_jacobian=False, disturbance_ml_min=disturbance_ml_min)
+    process_var, scale = _noise_and_scale(model, roll.mu_mmhg.shape[1])
     mean = roll.mu_mmhg.mean(axis=0)
-    var = roll.mu_mmhg.var(axis=0) + (roll.sigma_mmhg**2).mean(axis=0)
-    return mean, np.sqrt(var)
+    var = roll.mu_mmhg.var(axis=0) + (roll.sigma_mmhg**2).mean(axis=0) + process_var
+    return mean, scale * np.sqrt(var)

@@ -24,7 +24,7 @@ from models.simulation.scenarios import DT_MIN, step_index
 
 if TYPE_CHECKING:
     from models.control import ControlResult, MPCController
-    from models.training import FineTuneResult
+    from models.fine_tune import FineTuneResult
     from models.uvae_ssm import UVAESSM
 
 FineTuner = Callable[..., "FineTuneResult"]
@@ -52,13 +52,22 @@ class FineTuneEvent:
     epochs_run: int
     reason: str
     duration_s: float
+    gain_before_mmhg: float = float("nan")
+    gain_after_mmhg: float = float("nan")
+    gain_reference_mmhg: float = float("nan")
 
     def as_dict(self) -> dict[str, Any]:
+        def rounded(value: float) -> float | None:
+            return round(value, 4) if np.isfinite(value) else None
+
         return {
+            "gain_before_mmhg": rounded(self.gain_before_mmhg),
+            "gain_after_mmhg": rounded(self.gain_after_mmhg),
+            "gain_reference_mmhg": rounded(self.gain_reference_mmhg),
             "time_min": self.time_min,
             "accepted": self.accepted,
-            "rmse_before_mmhg": round(self.rmse_before_mmhg, 4),
-            "rmse_after_mmhg": round(self.rmse_after_mmhg, 4),
+            "rmse_before_mmhg": rounded(self.rmse_before_mmhg),
+            "rmse_after_mmhg": rounded(self.rmse_after_mmhg),
             "n_windows": self.n_windows,
             "epochs_run": self.epochs_run,
             "reason": self.reason,
@@ -104,7 +113,7 @@ def derive_seed(*parts: int) -> int:
 
 
 def _default_fine_tuner() -> FineTuner:
-    from models.training import fine_tune_transition
+    from models.fine_tune import fine_tune_transition
 
     return fine_tune_transition
 
@@ -138,12 +147,14 @@ def run_closed_loop(
         ft_steps = {step_index(t): t for t in scenario.fine_tune_times_min if k_on < step_index(t) < n}
     ft_len = step_index(scenario.fine_tune_window_min)
     tuner = fine_tuner or (_default_fine_tuner() if ft_steps else None)
+    history = max(int(getattr(controller, "history_length", window)), window)
 
     y = np.zeros(n + 1)
     y_true = np.zeros(n + 1)
     u = np.zeros(n + 1)
     bleed_mmhg = np.zeros(n + 1)
     bleed_ml = np.full(n + 1, np.nan)
+    disturbance = np.zeros(n + 1)  # the controller's disturbance estimate at each reading
     results: list[ControlResult] = []
     steps: list[int] = []
     events: list[FineTuneEvent] = []
@@ -166,6 +177,8 @@ def run_closed_loop(
                 lr=settings.lr,
                 holdback_fraction=settings.holdback_fraction,
                 seed=derive_seed(seed, k),
+                reference=model,
+                disturbance_ml_min=disturbance[lo:k].copy(),
             )
             events.append(
                 FineTuneEvent(
@@ -178,16 +191,19 @@ def run_closed_loop(
                     epochs_run=int(outcome.epochs_run),
                     reason=str(outcome.reason),
                     duration_s=time.perf_counter() - t0,
+                    gain_before_mmhg=float(getattr(outcome, "gain_before_mmhg", float("nan"))),
+                    gain_after_mmhg=float(getattr(outcome, "gain_after_mmhg", float("nan"))),
+                    gain_reference_mmhg=float(getattr(outcome, "gain_reference_mmhg", float("nan"))),
                 )
             )
             if outcome.accepted:
                 current = outcome.model
                 controller.update_model(current)
         if k >= k_on:
-            result = controller.solve(
-                y[k - window + 1 : k + 1].copy(), u[k - window : k].copy(), float(u[k - 1])
-            )
+            span = min(history, k)  # y[k-span+1..k] with u[k-span..k-1]
+            result = controller.solve(y[k - span + 1 : k + 1].copy(), u[k - span : k].copy(), float(u[k - 1]))
             u[k] = result.rate_ml_min
+            disturbance[k] = getattr(result, "disturbance_ml_min", 0.0)
             results.append(result)
             steps.append(k)
         bleed_mmhg[k] = scenario.hemorrhage_rate_mmhg_per_min(k)

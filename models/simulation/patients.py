@@ -3,8 +3,10 @@
 Two implementations, neither of which knows anything about controllers (the load-test client drives
 them step by step too):
 
-* ``VPGScenarioPatient``: one BNSSM weight draw (``models.bnssm.VirtualPatient``). The BNSSM has no
-  hemorrhage input, so a bleed is injected as a perturbation of its latent state (paper section IV):
+* ``VPGScenarioPatient``: one BNSSM weight draw (``models.bnssm.VirtualPatient``). By default
+  (``bleed="input"``) the bleed is the BNSSM's hemorrhage input in ml/min, calibrated per patient like
+  the cohort patient's (below). With ``bleed="latent"`` it is injected the paper's way, as a
+  perturbation of the latent state (paper section IV):
   after every model step ``x' = f(x, u)`` taken while a bleed is active, the state is moved down the
   MAP gradient by minimum-norm Newton steps ``x -= (MAP(x) - target) grad MAP(x) / |grad MAP(x)|^2``
   until ``MAP(x'') = MAP(x') - rate * dt`` (to 1e-6 mmHg; the nearest point if the decoder cannot go
@@ -24,6 +26,7 @@ the cohort patient uses the cohort generator's own measurement model (white nois
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -35,9 +38,10 @@ from models.simulation.scenarios import DT_MIN, HemorrhageEvent, Scenario, get_s
 if TYPE_CHECKING:
     from models.bnssm import BNSSM, VirtualPatient
 
-DEFAULT_SENSOR_NOISE_SD_MMHG = 1.5
+DEFAULT_SENSOR_NOISE_SD_MMHG = 0.5  # the revised observation model (PHYSIOLOGY.md): 0.3-0.8 mmHg, sheep
 # Sheep baselines (docs PHYSIOLOGY.md: 85-105 mmHg); the VPG's start window is drawn in this range.
 VPG_BASELINE_RANGE_MMHG = (88.0, 98.0)
+VPG_MAX_BLEED_ML_MIN = 300.0  # calibration bracket (the training bleeds run at up to ~70 ml/min)
 _INJECTION_NEWTON_ITERS = 8
 _INJECTION_TOL_MMHG = 1e-6
 
@@ -106,9 +110,14 @@ class VPGScenarioPatient:
         window: int = 20,
         sensor_noise_sd_mmhg: float = DEFAULT_SENSOR_NOISE_SD_MMHG,
         baseline_map_mmhg: float | None = None,
+        bleed: str = "input",
     ) -> None:
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
+        if bleed not in ("input", "latent"):
+            raise ValueError(f"bleed must be 'input' or 'latent', got {bleed!r}")
+        self.bleed_mode = bleed
+        self.bleeds: tuple[CalibratedBleed, ...] = ()
         self.vp = virtual_patient
         self.scenario = get_scenario(scenario)
         self.seed = seed
@@ -145,6 +154,12 @@ class VPGScenarioPatient:
         self._map_true = float(self.vp.reset(map_window, np.zeros(self.window)))
         self._k = 0
         self.injections = []
+        if self.bleed_mode == "input":
+            start = copy.deepcopy(self.vp)
+            self.bleeds = tuple(
+                calibrate_bleed(event, lambda: copy.deepcopy(start), _vp_step, _vp_map, VPG_MAX_BLEED_ML_MIN)
+                for event in self.scenario.hemorrhage
+            )
         return self._measure(self._map_true)
 
     def inject_drop(self, drop_mmhg: float) -> InjectionRecord:
@@ -181,6 +196,10 @@ class VPGScenarioPatient:
     def step(self, infusion_ml_min: float, dt_min: float = DT_MIN) -> float:
         _check_dt(dt_min)
         rate = _check_rate(infusion_ml_min)
+        if self.bleed_mode == "input":
+            self._map_true = float(self.vp.step(rate, self.hemorrhage_ml_min_at_step(self._k) or 0.0))
+            self._k += 1
+            return self._measure(self._map_true)
         fall_rate = self.scenario.hemorrhage_rate_mmhg_per_min(self._k, dt_min)
         self._map_true = float(self.vp.step(rate))
         if fall_rate > 0.0:
@@ -190,7 +209,10 @@ class VPGScenarioPatient:
         return self._measure(self._map_true)
 
     def hemorrhage_ml_min_at_step(self, k: int) -> float | None:
-        return None
+        """The bleed in ml/min (input mode), None in latent mode (the VPG then has no volume)."""
+        if self.bleed_mode == "latent":
+            return None
+        return _bleed_at(self.bleeds, k)
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -202,7 +224,13 @@ class VPGScenarioPatient:
                 {"start_min": e.start_min, "end_min": e.end_min, "rate_mmhg_per_min": e.rate_mmhg_per_min}
                 for e in self.scenario.hemorrhage
             ],
-            "injection": "latent Newton steps along -grad MAP, per-step drop rate*dt",
+            "bleed": self.bleed_mode,
+            "injection": (
+                "BNSSM hemorrhage input in ml/min, calibrated per patient to the scenario's MAP fall"
+                if self.bleed_mode == "input"
+                else "latent Newton steps along -grad MAP, per-step drop rate*dt"
+            ),
+            "bleeds_ml_min": [round(b.rate_ml_min, 3) for b in self.bleeds],
         }
 
 
@@ -212,6 +240,49 @@ class CalibratedBleed:
     rate_ml_min: float
     requested_fall_mmhg: float
     achieved_fall_mmhg: float  # from the untouched baseline, no infusion
+
+
+def _vp_step(patient: Any, bleed_ml_min: float) -> float:
+    return float(patient.step(0.0, bleed_ml_min))  # a virtual patient's MAP is noiseless
+
+
+def _vp_map(patient: Any) -> float:
+    return float(patient.map_of(patient.state))
+
+
+def _bleed_at(bleeds: tuple[CalibratedBleed, ...], k: int) -> float:
+    for bleed in bleeds:
+        if bleed.event.active_at_step(k):
+            return bleed.rate_ml_min
+    return 0.0
+
+
+def calibrate_bleed(
+    event: HemorrhageEvent,
+    fresh: Callable[[], Any],
+    step: Callable[[Any, float], float],
+    true_map: Callable[[Any], float],
+    upper_ml_min: float,
+) -> CalibratedBleed:
+    """The constant ml/min over ``event`` that lowers the true MAP by the event's mmHg/min x duration,
+    from a fresh copy of the patient at baseline with no infusion (Brent's method on the simulated fall)."""
+    n_steps = step_index(event.end_min) - step_index(event.start_min)
+    wanted = event.rate_mmhg_per_min * event.duration_min
+
+    def fall(rate_ml_min: float) -> float:
+        probe = fresh()
+        start = true_map(probe)
+        for _ in range(n_steps):
+            step(probe, rate_ml_min)
+        return start - true_map(probe)
+
+    if wanted <= 0.0:
+        return CalibratedBleed(event, 0.0, 0.0, 0.0)
+    fall_high = fall(upper_ml_min)
+    if fall_high <= wanted:
+        return CalibratedBleed(event, upper_ml_min, wanted, fall_high)
+    rate = float(brentq(lambda h: fall(h) - wanted, 0.0, upper_ml_min, xtol=1e-3))
+    return CalibratedBleed(event, rate, wanted, fall(rate))
 
 
 class CohortScenarioPatient:
@@ -239,25 +310,20 @@ class CohortScenarioPatient:
         self._patient = copy.deepcopy(self._template)
         self._k = 0
 
-    def _fall_over_event(self, rate_ml_min: float, n_steps: int) -> float:
-        probe = copy.deepcopy(self._template)
-        start = float(probe.map_true_mmhg)
-        for _ in range(n_steps):
-            probe.step(0.0, rate_ml_min, DT_MIN)
-        return start - float(probe.map_true_mmhg)
-
     def _calibrate(self, event: HemorrhageEvent) -> CalibratedBleed:
-        n_steps = step_index(event.end_min) - step_index(event.start_min)
-        wanted = event.rate_mmhg_per_min * event.duration_min
-        if wanted <= 0.0:
-            return CalibratedBleed(event, 0.0, 0.0, 0.0)
-        # Upper bracket: half the blood volume over the event, far beyond any protocol bleed.
+        from models.cohort import PhysiologyPatient
+
+        # on the noiseless physiology (the slow variation is part of the true MAP in cohort-2);
+        # upper bracket: half the blood volume over the event, far beyond any protocol bleed
+        quiet = PhysiologyPatient(self.params, seed=self.seed, noise=False)
         high = 0.5 * float(self._template.blood_volume_ml) / event.duration_min
-        fall_high = self._fall_over_event(high, n_steps)
-        if fall_high <= wanted:
-            return CalibratedBleed(event, high, wanted, fall_high)
-        rate = float(brentq(lambda h: self._fall_over_event(h, n_steps) - wanted, 0.0, high, xtol=1e-3))
-        return CalibratedBleed(event, rate, wanted, self._fall_over_event(rate, n_steps))
+        return calibrate_bleed(
+            event,
+            lambda: copy.deepcopy(quiet),
+            lambda patient, rate: patient.step(0.0, rate, DT_MIN),
+            lambda patient: float(patient.map_true_mmhg),
+            high,
+        )
 
     @property
     def weight_kg(self) -> float:
@@ -317,11 +383,13 @@ def make_scenario_patient(
     bnssm: BNSSM | None = None,
     species: str = "sheep",
     sensor_noise_sd_mmhg: float = DEFAULT_SENSOR_NOISE_SD_MMHG,
+    vpg_bleed: str = "input",
 ) -> ScenarioPatient:
     """A scenario patient, independent of any controller; call ``reset()`` then ``step(rate)``.
 
     ``kind="vpg"`` draws one virtual patient from the BNSSM (``bnssm`` or the shipped checkpoint) with
     ``seed``; ``kind="cohort"`` draws one cohort-generator subject of ``species`` with ``seed``.
+    ``vpg_bleed``: "input" (the BNSSM's hemorrhage input in ml/min) or "latent" (the paper's injection).
     """
     scenario = get_scenario(scenario)
     if seed < 0:
@@ -336,7 +404,7 @@ def make_scenario_patient(
         (vp,) = VirtualPatientGenerator(bnssm).draw(1, seed=seed)
         window = int(getattr(bnssm, "window", 20))
         return VPGScenarioPatient(
-            vp, scenario, seed=seed, window=window, sensor_noise_sd_mmhg=sensor_noise_sd_mmhg
+            vp, scenario, seed=seed, window=window, sensor_noise_sd_mmhg=sensor_noise_sd_mmhg, bleed=vpg_bleed
         )
     if kind == "cohort":
         from models.cohort import draw_subject_params
