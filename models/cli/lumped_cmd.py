@@ -22,8 +22,12 @@ def evaluate(
     ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Cohort seed (non-negative integer).")] = DEFAULT_SEED,
 ) -> None:
-    """Fit the lumped model per subject on its own record; score its open-loop prediction (percent of measured MAP).
+    """Score the lumped model two ways (percent of measured MAP), with the noise floor beside it.
 
+    In-sample (best case): each subject fitted on its own record with its hemorrhage known, open loop.
+    Population: one parameter set fitted on the 14 training sheep; on the held-out subjects only the
+    measured MAP and the infusion are known; protocol A (2-min-ahead from a Kalman-filtered state, as the
+    UVAE-SSM) and protocol B (free run from the start, infusion only).
     Animal: the 2 held-out sheep; human: the 6 evaluation sessions ("Subject1".."Subject6").
     """
     from models.lumped import lumped_report
@@ -39,13 +43,33 @@ def evaluate(
         return
     provenance = report["cohort"]
     table = Table(
-        title=f"Lumped model prediction, % of measured MAP ({provenance['generator_version']}, seed {seed})"
+        title=f"Lumped model prediction, RMSE / MAE / MDAPE % of measured MAP "
+        f"({provenance['generator_version']}, seed {seed})"
     )
-    for column in ("cohort", "subject", "RMSE %", "MAE %", "MDAPE %"):
+    columns = (
+        "cohort",
+        "subject",
+        "in-sample (best case)",
+        "population A (2 min ahead)",
+        "population B (free)",
+        "noise floor",
+    )
+    for column in columns:
         table.add_column(column)
+
+    def cell(scores: dict[str, float]) -> str:
+        return f"{scores['rmse']:.2f} / {scores['mae']:.2f} / {scores['mdape']:.2f}"
+
+    population = report["population"]
     for group in ("animal", "human"):
         for name, scores in report[group].items():
+            pop = population[group][name]
             table.add_row(
-                group, name, f"{scores['rmse']:.2f}", f"{scores['mae']:.2f}", f"{scores['mdape']:.2f}"
+                group,
+                name,
+                cell(scores),
+                cell(pop["ahead"]),
+                cell(pop["free"]),
+                cell(report["noise_floor"][group][name]),
             )
-    Console(width=120).print(table)
+    Console(width=160).print(table)
