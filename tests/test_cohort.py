@@ -169,3 +169,21 @@ def test_revised_observation_model_white_noise_and_slow_variation_in_true_state(
     # the true state carries the slow variation: noisy and noiseless animals differ in map_true
     deviation = sheep.subjects[0].map_true_mmhg - quiet.subjects[0].map_true_mmhg
     assert 0.3 <= float(np.std(deviation)) <= 2.5
+
+
+def test_data_card_describes_the_revised_observation_model_and_the_noise_floor() -> None:
+    from models.cli.cohort_cmd import data_card, data_card_markdown
+    from models.noise_floor import noise_floor_scores
+
+    sheep, human = make_sheep_cohort(), make_human_cohort()
+    card = data_card([sheep, human], noise=True, artefacts=True)
+    assert card["generator_version"] == GENERATOR_VERSION == "cohort-2.0.0"
+    assert "0.3-0.8" in card["observation_model"]["measurement"]
+    assert "true state" in card["observation_model"]["true_state"]
+    entry = card["cohorts"]["sheep-rafie"]["subjects"]["sheep-02"]
+    assert entry["noise_floor_pct"] == pytest.approx(noise_floor_scores(sheep.subject("sheep-02")), abs=1e-3)
+    assert 0.2 < entry["noise_floor_pct"]["rmse"] < 1.5
+    markdown = data_card_markdown(card)
+    assert "## Observation model" in markdown and "noise floor" in markdown
+    quiet = data_card([sheep, human], noise=False, artefacts=False)
+    assert "noise off" in quiet["observation_model"]["measurement"]

@@ -26,6 +26,7 @@ from models.cohort import (
     make_human_cohort,
     make_sheep_cohort,
 )
+from models.noise_floor import noise_floor_scores
 
 app = typer.Typer(help="Synthetic sheep and human cohorts: export them, validate them.", no_args_is_help=True)
 
@@ -53,6 +54,7 @@ def _subject_card(record: SubjectRecord) -> dict[str, Any]:
     infused_ml = float(np.sum(record.infusion_ml_min[:-1]) * DT_MIN)
     bled_ml = float(np.sum(record.hemorrhage_ml_min[:-1]) * DT_MIN)
     n_artefacts = 0 if record.artefact_mask is None else int(record.artefact_mask.sum())
+    floor = noise_floor_scores(record)
     return {
         "file": f"{record.subject_id}.csv",
         "species": record.species,
@@ -61,6 +63,7 @@ def _subject_card(record: SubjectRecord) -> dict[str, Any]:
         "infused_ml": round(infused_ml, 1),
         "bled_ml": round(bled_ml, 1),
         "artefact_samples": n_artefacts,
+        "noise_floor_pct": {name: round(value, 3) for name, value in floor.items()},
         "params": {name: round(value, 6) for name, value in record.params.items()},
     }
 
@@ -70,6 +73,27 @@ def _distribution_card(specs: dict[str, tuple[str, float, float, float, float]])
         name: {"kind": kind, "centre": centre, "spread": spread, "low": low, "high": high}
         for name, (kind, centre, spread, low, high) in specs.items()
     }
+
+
+OBSERVATION_MODEL = {
+    "true_state": (
+        "map_true_mmhg = lagged hemodynamic MAP + slow AR(1) physiological variation (SD ar_sd_mmhg "
+        "0.5-1.5 sheep / 0.5-1.2 human, time constant ar_tau_min 1-5 min): part of the true state, not "
+        "measurement noise"
+    ),
+    "measurement": (
+        "map_mmhg = map_true_mmhg + white noise of SD white_sd_mmhg (the 6-s mean over 6-10 beats: "
+        "0.3-0.8 mmHg sheep, 0.2-0.5 mmHg human)"
+    ),
+    "artefacts": (
+        "episodes of 2-6 samples, ~0.3 % of samples, half flush (180-300 mmHg), half sampling / closed "
+        "stopcock (0-25 mmHg); flagged in the data card's artefact count and excluded from scoring"
+    ),
+    "noise_floor": (
+        "every error table states its noise floor: map_true_mmhg scored as a prediction of map_mmhg "
+        "(models.noise_floor.noise_floor_scores)"
+    ),
+}
 
 
 def data_card(cohorts: list[Cohort], *, noise: bool, artefacts: bool) -> dict[str, Any]:
@@ -82,6 +106,9 @@ def data_card(cohorts: list[Cohort], *, noise: bool, artefacts: bool) -> dict[st
         "duration_min": DURATION_MIN,
         "columns": list(CSV_COLUMNS),
         "note": "synthetic data from models/cohort.py; not the Rafie 2004 or Drobin & Hahn 1999 records",
+        "observation_model": OBSERVATION_MODEL
+        if noise
+        else {"measurement": "noise off: map_mmhg = map_true_mmhg"},
         "distributions": {
             "sheep": _distribution_card(SHEEP_DISTRIBUTIONS),
             "human": _distribution_card(HUMAN_DISTRIBUTIONS),
@@ -106,6 +133,10 @@ def data_card_markdown(card: dict[str, Any]) -> str:
         f"- sampling: every {card['dt_min']} min for {card['duration_min']:.0f} min; columns: {', '.join(card['columns'])}",
         f"- {card['note']}",
         "",
+        "## Observation model",
+        "",
+        *(f"- **{key}**: {text}" for key, text in card["observation_model"].items()),
+        "",
     ]
     for name, cohort in card["cohorts"].items():
         lines += [f"## {name}", ""]
@@ -115,16 +146,17 @@ def data_card_markdown(card: dict[str, Any]) -> str:
         param_names = list(next(iter(subjects.values()))["params"])
         lines += [
             "",
-            "| subject | condition | infused ml | bled ml | artefact samples | "
+            "| subject | condition | infused ml | bled ml | artefact samples | noise floor RMSE / MDAPE % | "
             + " | ".join(param_names)
             + " |",
         ]
-        lines.append("|" + "---|" * (5 + len(param_names)))
+        lines.append("|" + "---|" * (6 + len(param_names)))
         for subject_id, entry in subjects.items():
             values = " | ".join(f"{entry['params'][p]:.4g}" for p in param_names)
             lines.append(
                 f"| {subject_id} | {entry['condition']} | {entry['infused_ml']:.0f} | {entry['bled_ml']:.0f} | "
-                f"{entry['artefact_samples']} | {values} |"
+                f"{entry['artefact_samples']} | {entry['noise_floor_pct']['rmse']:.2f} / "
+                f"{entry['noise_floor_pct']['mdape']:.2f} | {values} |"
             )
         lines.append("")
     lines += [
