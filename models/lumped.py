@@ -7,8 +7,16 @@ zero-order hold; then a *linear* volume-to-pressure gain and a first-order lag:
     MAP_k = MAP0 + p_k,   p_{k+1} = p_k + c (G (V_u + V_h)_{k+1} / weight - p_k),   c = 1 - exp(-dt / tau)
 
 It is deliberately simpler than the generator (no urine, no nonlinear pressure curve, no MAP-dependent
-distribution).  Each subject is fitted on its own record with ``scipy.optimize.least_squares``, and
-the prediction is open loop: from the known inputs only, never corrected by measurements.
+distribution).  Two ways of scoring it (issue 10, item 6):
+
+* in-sample, the lumped model's best case (``evaluate_record``): each subject fitted on its own record
+  with ``scipy.optimize.least_squares``, hemorrhage known, predicted open loop from the known inputs;
+* population (``fit_population``, ``lumped_population_report``): one shared parameter set fitted on the
+  training sheep, applied to held-out subjects with only the infusion known.  Protocol A, as the
+  UVAE-SSM: a Kalman filter on the linear lumped state space with an unmeasured-disturbance state
+  (``state_space``, ``kalman_filter``) estimates the state from the past readings, then the model
+  predicts 20 readings (2 min) ahead under the measured infusion (``predict_ahead``).  Protocol B: the
+  whole record open loop under the infusion only (``predict_free``).
 """
 
 from __future__ import annotations
@@ -466,7 +474,7 @@ def fit_filter_noise(
             return 1e12
         return -kalman_filter(params, _noise_from_vector(theta), y, u, w, ok)[1]
 
-    start = np.log(np.array(astuple_noise(FilterNoise())))
+    start = np.log(np.array(_noise_vector(FilterNoise())))
     result = minimize(
         negative_loglik,
         start,
@@ -476,7 +484,7 @@ def fit_filter_noise(
     return _noise_from_vector(result.x), float(-result.fun)
 
 
-def astuple_noise(noise: FilterNoise) -> tuple[float, ...]:
+def _noise_vector(noise: FilterNoise) -> tuple[float, ...]:
     return tuple(getattr(noise, f.name) for f in fields(noise))
 
 
