@@ -186,7 +186,11 @@ class BNSSM(LatentMAPModel):
         ys = []
         for j in range(future_infusion_ml_min.shape[-1]):
             u = future_infusion_ml_min[..., j].expand(x.shape[:-1])
-            h = None if future_hemorrhage_ml_min is None else future_hemorrhage_ml_min[..., j].expand(x.shape[:-1])
+            h = (
+                None
+                if future_hemorrhage_ml_min is None
+                else future_hemorrhage_ml_min[..., j].expand(x.shape[:-1])
+            )
             x = self.transition(x, u, weights, h)
             ys.append(self.decode(x))
         return torch.stack(ys, dim=-1)
@@ -243,7 +247,9 @@ class VirtualPatient:
         u = float(infusion_ml_min)
         bleed = float(hemorrhage_ml_min)
         if not (math.isfinite(u) and math.isfinite(bleed)):
-            raise ValueError(f"rates must be finite, got infusion {infusion_ml_min}, hemorrhage {hemorrhage_ml_min}")
+            raise ValueError(
+                f"rates must be finite, got infusion {infusion_ml_min}, hemorrhage {hemorrhage_ml_min}"
+            )
         h = np.concatenate((self._state, (u / U_SCALE, bleed / U_SCALE)))
         self._state = self._state + mlp_forward_numpy(self._transition, h)
         return self.map_of(self._state)
@@ -310,10 +316,45 @@ class VirtualPatientGenerator:
     def nominal(self) -> VirtualPatient:
         """The posterior-mean patient (no weight noise), useful as a reference trajectory."""
         transition = [(w_mu.copy(), b_mu.copy()) for w_mu, _, b_mu, _ in self._posterior]
-        patient = VirtualPatient(self._encoder, transition, self._decoder, self._y_mean, self._y_std, self.window, -1)
+        patient = VirtualPatient(
+            self._encoder, transition, self._decoder, self._y_mean, self._y_std, self.window, -1
+        )
         patient.obs_std_mmhg = self.obs_std_mmhg
         return patient
 
     def posterior_sigmas(self) -> np.ndarray:
         """Every transition weight's and bias's posterior std, flattened (the model card's summary)."""
         return np.concatenate([np.concatenate((ws.ravel(), bs.ravel())) for _, ws, _, bs in self._posterior])
+
+
+def posterior_summary(model: BNSSM) -> dict[str, Any]:
+    """The transition posterior in numbers for the model card: std percentiles, a log10 histogram and
+    the signal-to-noise ratio |mu| / sigma (weights the data pin down have a high SNR)."""
+    sigmas = VirtualPatientGenerator(model).posterior_sigmas()
+    means = np.concatenate(
+        [
+            np.concatenate(
+                (
+                    layer.weight_mu.detach().double().numpy().ravel(),
+                    layer.bias_mu.detach().double().numpy().ravel(),
+                )
+            )
+            for layer in model.transition_net.layers
+        ]
+    )
+    edges = np.linspace(-4.0, 0.5, 10)
+    counts, _ = np.histogram(np.log10(sigmas), bins=edges)
+    snr = np.abs(means) / sigmas
+    return {
+        "n_parameters": int(sigmas.size),
+        "sigma_percentiles": {
+            f"p{q}": round(float(np.percentile(sigmas, q)), 5) for q in (1, 5, 25, 50, 75, 95, 99)
+        },
+        "sigma_initial": round(float(F.softplus(torch.tensor(RHO_INIT))), 5),
+        "log10_sigma_histogram": {
+            "edges": [round(float(e), 2) for e in edges],
+            "counts": [int(c) for c in counts],
+        },
+        "snr_percentiles": {f"p{q}": round(float(np.percentile(snr, q)), 3) for q in (5, 50, 95)},
+        "observation_std_mmhg": round(float(torch.exp(model.log_obs_std.detach())) * float(model.y_std), 4),
+    }

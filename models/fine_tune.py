@@ -36,6 +36,7 @@ from models.uvae_ssm import UVAESSM
 FINE_TUNE_HORIZON = 20  # steps: the controller's 2-min prediction horizon
 GAIN_STEP_ML_MIN = 20.0
 GAIN_HORIZON_STEPS = 100  # 10 min
+MIN_REFERENCE_GAIN_MMHG = 0.05  # below this the reference "has no gain": the check is absolute instead
 
 
 @dataclass(frozen=True)
@@ -165,7 +166,7 @@ def fine_tune_transition(
         checks["valid_holdback"]["passed"] = False
         return _refused(
             original,
-            f"refused: too few valid held-back readings ({valid_hold} < {gate.min_valid_holdback})",
+            f"rejected: too few valid held-back readings ({valid_hold} < {gate.min_valid_holdback})",
             n_windows=data_points,
             checks=checks,
         )
@@ -204,7 +205,7 @@ def fine_tune_transition(
     if unmet:
         detail = "; ".join(f"{name} {checks[name]}" for name in unmet)
         return _refused(
-            original, f"refused: {' and '.join(unmet)} check failed ({detail})", rmse_before_mmhg=rmse_before,
+            original, f"rejected: {' and '.join(unmet)} check failed ({detail})", rmse_before_mmhg=rmse_before,
             checks=checks, **common,
         )  # fmt: skip
 
@@ -252,8 +253,13 @@ def fine_tune_transition(
         )  # fmt: skip
     rmse_after = _holdback_rmse(tuned, data, hold_starts, horizon, dist)
     gain_after = step_response_gain_mmhg(tuned, last_map, last_inf, rate_now, d_now)
-    ratio = gain_after / gain_reference if gain_reference > 1e-6 else math.nan
-    gain_ok = bool(math.isfinite(ratio) and 1.0 / gate.max_gain_ratio <= ratio <= gate.max_gain_ratio)
+    ratio = gain_after / gain_reference if gain_reference > MIN_REFERENCE_GAIN_MMHG else math.nan
+    if math.isfinite(ratio):
+        gain_ok = bool(1.0 / gate.max_gain_ratio <= ratio <= gate.max_gain_ratio)
+    else:  # a reference with (almost) no response: the update may not invent one either
+        gain_ok = bool(
+            math.isfinite(gain_after) and abs(gain_after - gain_reference) <= MIN_REFERENCE_GAIN_MMHG * 10
+        )
     checks["gain"] = {"ratio_to_reference": round(ratio, 4) if math.isfinite(ratio) else None,
                       "max_ratio": gate.max_gain_ratio, "passed": gain_ok}  # fmt: skip
     rmse_ok = bool(math.isfinite(rmse_after) and math.isfinite(rmse_before) and rmse_after <= rmse_before)
@@ -264,14 +270,14 @@ def fine_tune_transition(
     if not gain_ok:
         return _refused(
             original,
-            f"refused: step-response gain {gain_after:.2f} mmHg is outside x{gate.max_gain_ratio:g} of the "
+            f"rejected: step-response gain {gain_after:.2f} mmHg is outside x{gate.max_gain_ratio:g} of the "
             f"reference {gain_reference:.2f} mmHg",
             **result,
         )
     if not rmse_ok:
         return _refused(
             original,
-            f"refused: held-back RMSE {rmse_after:.3f} mmHg is worse than {rmse_before:.3f} mmHg",
+            f"rejected: held-back RMSE {rmse_after:.3f} mmHg is worse than {rmse_before:.3f} mmHg",
             **result,
         )
     reason = (

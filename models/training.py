@@ -195,10 +195,9 @@ class TrainConfig:
     rollout_steps: int = 50
     rollout_starts_per_epoch: int = 2048
     windows_per_epoch: int | None = 4096  # sampled each epoch (None: all windows)
-    # BNSSM: the KL is weighed as in the dataset's ELBO, 1 / (independent data points); overlapping
-    # windows share their readings, so the data points are the non-overlapping rollout segments
+    # BNSSM: the KL is weighed as in the dataset's ELBO, 1 / (number of training windows)
     bnn_mc_samples: int = 4
-    kl_scale: float = 1.0  # multiplies 1 / n_segments (1.0: the plain ELBO)
+    kl_scale: float = 1.0  # multiplies 1 / n_windows (1.0: the plain ELBO)
     prior_sigma: float = 1.0
     rho_lr: float = 1e-2  # posterior stds move on a log scale: they need a larger step than the means
     # validation: animals drawn (seeded) from the training subjects, never the held-out ones
@@ -206,7 +205,7 @@ class TrainConfig:
     max_validation_samples: int = 1024  # fixed seeded subset of the validation windows, per stage
     # minutes of instrumented baseline rest (no bleed, no fluid) before each record: a study records a
     # baseline before the first bleed, and without it no window ever shows a steady normovolemic state
-    rest_baseline_min: float = 10.0
+    rest_baseline_min: float = 30.0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -655,13 +654,12 @@ def uvae_stage_specs(model: UVAESSM, cfg: TrainConfig) -> list[StageSpec]:
 
 
 def bnssm_kl_weight(cfg: TrainConfig, n_fit_windows: int) -> float:
-    """The KL's weight per data point in the ELBO: ``w_o`` (the likelihood's weight) / independent points.
+    """The KL's weight per data point in the ELBO: ``w_o`` (the likelihood's weight) / ``N``.
 
-    Overlapping windows share readings, so the independent data points are the non-overlapping
-    rollout segments: ``n_fit_windows / rollout_steps``.
+    The loss is a mean over windows, so the ELBO ``sum_i E_q[log p(y_i | w)] - KL(q || p)`` divided by
+    the number of training windows ``N`` gives ``mean NLL + KL / N``.
     """
-    n_segments = max(n_fit_windows / max(cfg.rollout_steps, 1), 1.0)
-    return cfg.kl_scale * cfg.w_o / n_segments
+    return cfg.kl_scale * cfg.w_o / max(n_fit_windows, 1)
 
 
 def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig, n_fit_windows: int = 25_000) -> list[StageSpec]:

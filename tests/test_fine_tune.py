@@ -9,11 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from models.fine_tune import fine_tune_transition
+from models.fine_tune import FineTuneGate, fine_tune_transition
 from models.uvae_ssm import UVAESSM
 from tests.modeling_toy import toy_series
 
 torch.set_num_threads(1)  # tiny networks: threads only add contention on the shared 2-core machine
+
+# An untrained toy network has no meaningful step-response gain: these tests open the gain check and
+# test it on its own below.
+OPEN_GAIN = FineTuneGate(max_gain_ratio=float("inf"), anchor_weight=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +36,7 @@ def model() -> UVAESSM:
 
 def test_only_transition_parameters_change_and_the_input_is_untouched(model: UVAESSM, data) -> None:
     before = copy.deepcopy(model.state_dict())
-    result = fine_tune_transition(model, *data, epochs=12, lr=2e-3, seed=1)
+    result = fine_tune_transition(model, *data, epochs=12, lr=2e-3, seed=1, gate=OPEN_GAIN)
     for key, value in model.state_dict().items():
         assert torch.equal(value, before[key]), f"input model mutated at {key}"
     assert result.model is not model and result.epochs_run == 12 and result.n_windows == 280
@@ -44,9 +48,10 @@ def test_only_transition_parameters_change_and_the_input_is_untouched(model: UVA
 
 
 def test_the_gate_rejects_a_worse_network(model: UVAESSM, data) -> None:
-    good = fine_tune_transition(model, *data, epochs=30, lr=3e-3, seed=1)
+    good = fine_tune_transition(model, *data, epochs=30, lr=3e-3, seed=1, gate=OPEN_GAIN)
     assert good.accepted, good.reason
-    result = fine_tune_transition(good.model, *data, epochs=2, lr=1.0, seed=1)  # a destructive step size
+    # a destructive step size
+    result = fine_tune_transition(good.model, *data, epochs=2, lr=1.0, seed=1, gate=OPEN_GAIN)
     assert not result.accepted and "rejected" in result.reason
     assert result.rmse_after_mmhg > result.rmse_before_mmhg == pytest.approx(good.rmse_after_mmhg)
     for key, value in result.model.state_dict().items():
@@ -63,10 +68,10 @@ def test_cancellation_and_too_little_data(model: UVAESSM, data) -> None:
 
 
 def test_fine_tuning_in_a_thread_beside_inference_is_deterministic(model: UVAESSM, data) -> None:
-    reference = fine_tune_transition(model, *data, epochs=2, seed=3)
+    reference = fine_tune_transition(model, *data, epochs=2, seed=3, gate=OPEN_GAIN)
     results = []
     worker = threading.Thread(
-        target=lambda: results.append(fine_tune_transition(model, *data, epochs=2, seed=3))
+        target=lambda: results.append(fine_tune_transition(model, *data, epochs=2, seed=3, gate=OPEN_GAIN))
     )
     worker.start()
     for _ in range(20):
@@ -74,3 +79,55 @@ def test_fine_tuning_in_a_thread_beside_inference_is_deterministic(model: UVAESS
     worker.join()
     for key, value in reference.model.state_dict().items():
         assert torch.equal(value, results[0].model.state_dict()[key]), key
+
+
+def test_too_few_valid_held_back_readings_refuse_the_update(model: UVAESSM, data) -> None:
+    """Issue 12 item 3: a held-back slice of flagged readings cannot judge an update (it used to pass)."""
+    mask = np.zeros(data[0].size, dtype=bool)
+    mask[-60:] = True  # the whole held-back 20 % (60 readings) flagged
+    result = fine_tune_transition(model, *data, epochs=4, seed=1, artefact_mask=mask, gate=OPEN_GAIN)
+    assert not result.accepted and "too few valid held-back readings" in result.reason
+    assert result.checks["valid_holdback"] == {"value": 0, "min": 30, "passed": False}
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, result.model.state_dict()[key])
+
+
+def test_a_flat_infusion_or_a_moving_disturbance_is_refused(model: UVAESSM, data) -> None:
+    flat = np.full(data[1].size, 40.0)
+    result = fine_tune_transition(model, data[0], flat, epochs=2, seed=1, gate=OPEN_GAIN)
+    assert not result.accepted and "excitation" in result.reason
+    moving = np.linspace(0.0, 60.0, data[0].size)  # the controller's disturbance estimate ramps up
+    result = fine_tune_transition(model, *data, epochs=2, seed=1, gate=OPEN_GAIN, disturbance_ml_min=moving)
+    assert not result.accepted and "disturbance" in result.reason
+    assert result.checks["disturbance"]["passed"] is False
+
+
+def test_the_gain_check_refuses_an_update_that_collapses_the_infusion_gain(data) -> None:
+    """Issue 11 item 4: a fine-tune may not shrink the model's response to fluid beyond a factor."""
+    torch.manual_seed(0)
+    model = UVAESSM(window=20, latent_dim=6, hidden=16)
+    model.set_normalisation(60.0, 20.0)
+    with torch.no_grad():  # a model whose MAP clearly responds to the infusion
+        model.transition_net.layers[0].weight[:, 6] = 2.0
+    reference_gain = fine_tune_transition(model, *data, epochs=0, seed=1, gate=OPEN_GAIN).gain_reference_mmhg
+    assert abs(reference_gain) > 0.05
+    # a destructive update changes the gain far beyond x2: refused, with the gains recorded
+    result = fine_tune_transition(model, *data, epochs=3, lr=0.5, seed=1, gate=FineTuneGate(anchor_weight=0.0))
+    assert not result.accepted and "gain" in result.reason, result.reason
+    assert result.gain_before_mmhg == pytest.approx(result.gain_reference_mmhg)
+    assert not (0.5 <= result.gain_after_mmhg / result.gain_reference_mmhg <= 2.0)
+
+
+def test_the_anchor_keeps_the_update_close_to_the_reference(model: UVAESSM, data) -> None:
+    free = fine_tune_transition(model, *data, epochs=8, lr=3e-3, seed=1, gate=OPEN_GAIN)
+    anchored = fine_tune_transition(
+        model, *data, epochs=8, lr=3e-3, seed=1, gate=FineTuneGate(max_gain_ratio=float("inf"), anchor_weight=1e3)
+    )
+
+    def distance(tuned: UVAESSM) -> float:
+        return sum(
+            float(((a - b) ** 2).sum())
+            for a, b in zip(tuned.transition_net.parameters(), model.transition_net.parameters(), strict=True)
+        )
+
+    assert distance(anchored.model) < 0.5 * distance(free.model)

@@ -127,6 +127,24 @@ def train(
         "total_wall_s": round(wall, 1),
         "quick": quick,
     }
+    # the UVAE-SSM's per-step sigma calibration on the validation animals (training subjects never fitted)
+    from models.sigma_calibration import fit_sigma_scale
+    from models.training import series_from_records, split_validation
+
+    uvae_model, uvae_report, uvae_cfg = trained["uvae_ssm"]
+    records = cohort.in_split("train")
+    series = series_from_records(records, seed=seed)
+    _, validation = split_validation(series, uvae_cfg["n_validation_subjects"], uvae_cfg["seed"])
+    validation_ids = {s.subject_id for s in validation}
+    calibration_started = time.perf_counter()
+    calibration = fit_sigma_scale(uvae_model, [r for r in records if r.subject_id in validation_ids])
+    calibration["seconds"] = round(time.perf_counter() - calibration_started, 1)
+    uvae_report["sigma_calibration"] = calibration
+    from models.bnssm import posterior_summary
+
+    trained["bnssm"][1]["posterior"] = posterior_summary(trained["bnssm"][0])
+    wall = time.perf_counter() - started
+    machine["total_wall_s"] = round(wall, 1)
     seconds = {}
     for kind, (model, report, cfg) in trained.items():
         save_model(

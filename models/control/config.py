@@ -41,7 +41,8 @@ class ControllerConfig:
     terminal_q: float = 30.0  # on the last step's error (approximates the cost beyond the horizon)
     steady_state_steps: int = 60  # the settling horizon of the steady-state target calculation (6 min)
     steady_state_every: int = 5  # recompute the steady-state rate every this many solves (it moves slowly)
-    estimate_disturbance: bool = True  # False: d = 0 (the paper's infusion-only prediction)
+    # None: by mode (tracking estimates the disturbance, paper predicts from the infusion only, d = 0)
+    estimate_disturbance: bool | None = None
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.n_basis < 1:
@@ -52,12 +53,21 @@ class ControllerConfig:
             raise ValueError(f"u_max_ml_min must be positive and finite, got {self.u_max_ml_min}")
         if not (np.isfinite(self.target_mmhg) and np.isfinite(self.floor_mmhg)):
             raise ValueError("target and floor must be finite")
-        if min(self.q, self.r, self.s, self.tracking_r, self.tracking_s, self.terminal_q) < 0.0 or self.q <= 0.0:
+        if (
+            min(self.q, self.r, self.s, self.tracking_r, self.tracking_s, self.terminal_q) < 0.0
+            or self.q <= 0.0
+        ):
             raise ValueError("cost weights must be non-negative and q > 0")
         if self.cost_mode not in COST_MODES:
             raise ValueError(f"cost_mode must be one of {COST_MODES}, got {self.cost_mode!r}")
         if self.epsilon <= 0.0 or self.max_iter < 1 or self.max_outer < 1:
             raise ValueError("epsilon, max_iter and max_outer must be positive")
+
+    @property
+    def uses_disturbance(self) -> bool:
+        return (
+            self.cost_mode == "tracking" if self.estimate_disturbance is None else self.estimate_disturbance
+        )
 
     @property
     def z(self) -> float:

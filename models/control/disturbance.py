@@ -64,7 +64,11 @@ def estimate_disturbance(
     y = np.asarray(map_history_mmhg, dtype=np.float64)
     u = np.asarray(infusion_history_ml_min, dtype=np.float64)
     n, m = model.window, cfg.fit_steps
-    prior = float(np.clip(prior_ml_min, cfg.lower_ml_min, cfg.upper_ml_min)) if math.isfinite(prior_ml_min) else 0.0
+    prior = (
+        float(np.clip(prior_ml_min, cfg.lower_ml_min, cfg.upper_ml_min))
+        if math.isfinite(prior_ml_min)
+        else 0.0
+    )
     if y.shape != u.shape or y.ndim != 1:
         raise ValueError("the MAP and infusion histories must be 1-D and of equal length")
     if y.size < n + m or not (np.all(np.isfinite(y[-(n + m) :])) and np.all(np.isfinite(u[-(n + m) :]))):

@@ -119,7 +119,7 @@ class MPCController:
     @property
     def history_length(self) -> int:
         """Readings a solve wants (encoder window + disturbance fit); fewer still solve, with d = 0."""
-        return self._model.window + (self.disturbance_config.fit_steps if self.config.estimate_disturbance else 0)
+        return self._model.window + (self.disturbance_config.fit_steps if self.config.uses_disturbance else 0)
 
     # --- public API ---------------------------------------------------------------------------------
     def update_model(self, model: UVAESSM) -> None:
@@ -161,7 +161,13 @@ class MPCController:
                 result = self._solve(model, y_win, u_win, previous_rate_ml_min, started, estimate)
             except Exception as exc:  # never no answer: a safe plan, and the reason
                 result = self._fallback(
-                    model, y_win, u_win, previous_rate_ml_min, started, f"{type(exc).__name__}: {exc}", estimate
+                    model,
+                    y_win,
+                    u_win,
+                    previous_rate_ml_min,
+                    started,
+                    f"{type(exc).__name__}: {exc}",
+                    estimate,
                 )
             self._warm_u = result.planned_ml_min.copy() if result.solver_status != "fallback" else None
             self._expect_active = self.enforce_chance and not (result.min_margin_mmhg > EXPECT_ACTIVE_MMHG)
@@ -172,7 +178,7 @@ class MPCController:
     # --- the solve ----------------------------------------------------------------------------------
     def _estimate(self, model: NumpyUVAESSM, y_hist: np.ndarray, u_hist: np.ndarray) -> DisturbanceEstimate:
         """The disturbance estimate (the prior if switched off, too little history or a failure)."""
-        if not self.config.estimate_disturbance:
+        if not self.config.uses_disturbance:
             return DisturbanceEstimate(0.0, 0.0, float("nan"), False)
         try:
             estimate = estimate_disturbance(model, y_hist, u_hist, self._disturbance, self.disturbance_config)
@@ -181,7 +187,9 @@ class MPCController:
         self._disturbance = estimate.value_ml_min
         return estimate
 
-    def _steady_state_rate(self, model: NumpyUVAESSM, mu_x: np.ndarray, disturbance: float, prev: float) -> float:
+    def _steady_state_rate(
+        self, model: NumpyUVAESSM, mu_x: np.ndarray, disturbance: float, prev: float
+    ) -> float:
         """The constant rate whose predicted MAP after ``steady_state_steps`` is the target (secant, clipped).
 
         It moves slowly, so it is recomputed every ``steady_state_every`` solves (one secant step from
@@ -199,7 +207,9 @@ class MPCController:
             roll = model.rollout(mu_x, plan, with_jacobian=False, disturbance_ml_min=disturbance)
             return float(roll.mu_mmhg[0, -1]) - cfg.target_mmhg
 
-        a = float(np.clip(self._steady_rate if self._steady_rate is not None else prev, 0.0, cfg.u_max_ml_min))
+        a = float(
+            np.clip(self._steady_rate if self._steady_rate is not None else prev, 0.0, cfg.u_max_ml_min)
+        )
         b = min(a + 10.0, cfg.u_max_ml_min) if a < cfg.u_max_ml_min - 10.0 else a - 10.0
         fa, fb = miss(a), miss(b)
         for _ in range(2 if self._steady_rate is None else 1):
@@ -236,7 +246,9 @@ class MPCController:
         if self.enforce_chance and self._expect_active:
             lin = _linearise(
                 self.basis @ w_ref,
-                unscented_moments(model, mu_x, std_x, self.basis @ w_ref, with_jacobian=True, disturbance_ml_min=d),
+                unscented_moments(
+                    model, mu_x, std_x, self.basis @ w_ref, with_jacobian=True, disturbance_ml_min=d
+                ),
             )
         iterations, linearisations = 0, 0
         while True:
@@ -273,7 +285,9 @@ class MPCController:
             w_ref = w_new
             lin = _linearise(
                 self.basis @ w_ref,
-                unscented_moments(model, mu_x, std_x, self.basis @ w_ref, with_jacobian=True, disturbance_ml_min=d),
+                unscented_moments(
+                    model, mu_x, std_x, self.basis @ w_ref, with_jacobian=True, disturbance_ml_min=d
+                ),
             )
             linearisations += 1
         plan = _Plan(u_new, verified)

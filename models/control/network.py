@@ -279,7 +279,9 @@ class NumpyUVAESSM:
         x0 = np.ascontiguousarray(np.atleast_2d(x0), dtype=np.float64)
         u = np.ascontiguousarray(u_ml_min, dtype=np.float64)
         n_points, horizon = x0.shape[0], u.shape[0]
-        d = np.ascontiguousarray(np.broadcast_to(np.asarray(disturbance_ml_min, dtype=np.float64), (horizon,)))
+        d = np.ascontiguousarray(
+            np.broadcast_to(np.asarray(disturbance_ml_min, dtype=np.float64), (horizon,))
+        )
         mu = np.empty((n_points, horizon))
         sigma = np.empty((n_points, horizon))
         jac_shape = (n_points, horizon, horizon) if with_jacobian else (1, 1, 1)

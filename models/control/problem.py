@@ -122,7 +122,10 @@ def evaluate(
     error = centre - config.target_mmhg
     offset = u - terms.u_ref_ml_min
     cost = norm * (
-        config.q * error @ error + terms.q_terminal * error[-1] ** 2 + terms.r * offset @ offset + terms.s * du @ du
+        config.q * error @ error
+        + terms.q_terminal * error[-1] ** 2
+        + terms.r * offset @ offset
+        + terms.s * du @ du
     )
     # d/du of sum (D u - e0 u_prev)^2 is 2 D^T du
     d_smooth = du.copy()
@@ -157,7 +160,10 @@ def gauss_newton_scaling(
     dm = difference_matrix(config.horizon) @ basis
     g_end = g[-1:]
     hessian = norm * (
-        config.q * g.T @ g + terms.q_terminal * g_end.T @ g_end + terms.r * basis.T @ basis + terms.s * dm.T @ dm
+        config.q * g.T @ g
+        + terms.q_terminal * g_end.T @ g_end
+        + terms.r * basis.T @ basis
+        + terms.s * dm.T @ dm
     )
     ridge = 1e-9 * max(float(np.trace(hessian)) / hessian.shape[0], 1e-12)
     try:
