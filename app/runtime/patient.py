@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from models.control import ControllerConfig, ControlResult, MPCController, make_controller
+from models.control import Controller, ControllerConfig, ControlResult, make_controller
 from models.safety import Mode, SafetyConfig, SessionSafety
 from models.uvae_ssm import UVAESSM
 
@@ -83,7 +83,7 @@ class PatientRuntime:
     model: UVAESSM
     model_version: str
     model_version_id: str
-    controller: MPCController
+    controller: Controller
     safety: SessionSafety
     last_seq: int | None = None
     last_time: datetime | None = None

@@ -10,7 +10,7 @@ from pydantic import Field, model_validator
 from app.schemas import examples as ex
 from app.schemas.base import Label, Out, Strict, with_examples
 
-ControllerKind = Literal["srbf", "sq", "q"]
+ControllerKind = Literal["srbf", "sq", "q", "pi"]  # "pi": PI titration, the bedside reference
 ModeName = Literal["advisory", "closed_loop"]
 
 

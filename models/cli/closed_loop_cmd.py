@@ -36,17 +36,41 @@ def _parse_controllers(value: str) -> list[str]:
     return [k for k in CONTROLLER_KINDS if k in kinds]
 
 
+def _parse_families(value: str) -> list[str]:
+    from models.simulation.multiseed import PATIENT_FAMILIES
+
+    families = [v.strip().lower() for v in value.split(",") if v.strip()]
+    bad = [f for f in families if f not in PATIENT_FAMILIES]
+    if not families or bad:
+        fail(f"--patient must be one of {', '.join(PATIENT_FAMILIES)} (comma-separated), got {value!r}")
+    return list(dict.fromkeys(families))
+
+
 def closed_loop(
     scenario: Annotated[str, typer.Option("--scenario", help="all, or 1/2/3/4 (comma-separated)")] = "all",
     as_json: Annotated[bool, typer.Option("--json", help="print the metrics as JSON on stdout")] = False,
     figures: Annotated[
         Path | None, typer.Option("--figures", help="folder for the Fig. 8 analogue PNG")
     ] = None,
-    patient: Annotated[str, typer.Option("--patient", help="vpg (BNSSM virtual patients) or cohort")] = "vpg",
+    patient: Annotated[
+        str,
+        typer.Option("--patient", help="vpg (BNSSM virtual patients), cohort or baroreflex; --seeds: a list"),
+    ] = "vpg",
     seed: Annotated[
         int, typer.Option("--seed", help="run seed (patient draws, sensor noise, fine-tunes)")
     ] = 0,
-    controllers: Annotated[str, typer.Option("--controllers", help="subset of srbf,sq,q")] = "srbf,sq,q",
+    seeds: Annotated[
+        int | None,
+        typer.Option("--seeds", help="multi-seed report over seeds 0..N-1, paired against PI (N >= 2)"),
+    ] = None,
+    controllers: Annotated[
+        str, typer.Option("--controllers", help="subset of pi,srbf,sq,q (--seeds always adds pi)")
+    ] = "srbf,sq,q",
+    cost: Annotated[str, typer.Option("--cost", help="MPC cost mode: paper or tracking")] = "paper",
+    workers: Annotated[int, typer.Option("--workers", help="processes for the --seeds jobs")] = 1,
+    markdown: Annotated[
+        Path | None, typer.Option("--markdown", help="write the --seeds tables as markdown to FILE")
+    ] = None,
     no_fine_tune: Annotated[bool, typer.Option("--no-fine-tune", help="keep the nominal UVAE-SSM")] = False,
     duration_min: Annotated[
         float | None, typer.Option("--duration-min", help="stop each run early (quick checks; default 180)")
@@ -55,14 +79,43 @@ def closed_loop(
         Path | None, typer.Option("--checkpoints", help="checkpoint folder (default: the shipped one)")
     ] = None,
 ) -> None:
-    """Run scenarios 1-4 with Q-MPC, sQ-MPC and sRBF-MPC in closed loop (paper section IV, Table IV)."""
+    """Run scenarios 1-4 with the MPCs (and PI) in closed loop (paper section IV, Table IV).
+
+    With ``--seeds N``: every controller and PI on the same patients of seeds 0..N-1, mean ± sd and the
+    paired difference to PI with a 95 % t interval (docs/closed_loop.md, "Multi-seed protocol").
+    """
+    from models.control.config import COST_MODES
+
     names = _parse_scenarios(scenario)
     kinds = _parse_controllers(controllers)
     check_seed(seed)
-    if patient not in ("vpg", "cohort"):
-        fail(f"--patient must be 'vpg' or 'cohort', got {patient!r}")
+    if cost not in COST_MODES:
+        fail(f"--cost must be one of {', '.join(COST_MODES)}, got {cost!r}")
     if duration_min is not None and not (30.0 < duration_min <= 180.0):
         fail(f"--duration-min must be in (30, 180], got {duration_min}")
+    if seeds is not None:
+        if seeds < 2:
+            fail(f"--seeds must be >= 2 (a paired interval needs two seeds), got {seeds}")
+        if not 1 <= workers <= 64:
+            fail(f"--workers must be in 1..64, got {workers}")
+        _multi_seed(
+            names,
+            kinds,
+            _parse_families(patient),
+            n_seeds=seeds,
+            cost_mode=cost,
+            workers=workers,
+            markdown=markdown,
+            fine_tune=not no_fine_tune,
+            duration_min=duration_min,
+            checkpoints=checkpoints,
+            as_json=as_json,
+        )
+        return
+    if patient not in ("vpg", "cohort", "baroreflex"):
+        fail(f"--patient must be 'vpg', 'cohort' or 'baroreflex', got {patient!r}")
+    if markdown is not None:
+        fail("--markdown needs --seeds N")
     if figures is not None:
         writable_dir(figures)
 
@@ -70,6 +123,7 @@ def closed_loop(
 
     from models import cohort
     from models.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm
+    from models.control import ControllerConfig
     from models.simulation.engine import FineTuneSettings
     from models.simulation.patients import DEFAULT_SENSOR_NOISE_SD_MMHG
     from models.simulation.report import (
@@ -120,6 +174,7 @@ def closed_loop(
             fine_tune=FineTuneSettings(enabled=not no_fine_tune),
             duration_min=duration_min,
             progress=on_step,
+            config=ControllerConfig(cost_mode=cost),
         )
     wall_s = time.perf_counter() - started
 
@@ -155,8 +210,12 @@ def closed_loop(
         "bnssm": bnssm_card.version if bnssm_card is not None else None,
         "training_cohort": cohort_info,
         "cohort_generator": cohort.GENERATOR_VERSION if patient == "cohort" else None,
+        "patient_generator": _family_generator(patient, bnssm_card.version if bnssm_card else None),
         "fine_tune": not no_fine_tune,
-        "sensor_noise_sd_mmhg": DEFAULT_SENSOR_NOISE_SD_MMHG if patient == "vpg" else "cohort generator's",
+        "cost_mode": cost,
+        "sensor_noise_sd_mmhg": DEFAULT_SENSOR_NOISE_SD_MMHG
+        if patient == "vpg"
+        else "the patient model's own",
         "metrics_on": "noiseless patient MAP at t >= 30 min, percent of the 80 mmHg target",
         "duration_min": duration_min or 180.0,
         "wall_s": round(wall_s, 1),
@@ -164,7 +223,7 @@ def closed_loop(
     }
     provenance = (
         f"patient={patient} seed={seed}; UVAE-SSM {uvae_card.version}"
-        + (f", BNSSM {bnssm_card.version}" if bnssm_card is not None else f", {cohort.GENERATOR_VERSION}")
+        + f", patients {_family_generator(patient, bnssm_card.version if bnssm_card else None)}"
         + "; trained on "
         + (" ".join(f"{k}={v}" for k, v in cohort_info.items()) or "a cohort the model card does not name")
     )
@@ -175,6 +234,102 @@ def closed_loop(
         print_json({**table, "meta": meta})
         return
     _print_table(table, meta, provenance)
+
+
+def _family_generator(family: str, bnssm_version: str | None) -> str:
+    """Which generator produced a patient family (every figure names it)."""
+    from models import cohort
+    from models.simulation import circulation
+
+    if family == "vpg":
+        return f"BNSSM draws ({bnssm_version})"
+    if family == "cohort":
+        return f"cohort generator {cohort.GENERATOR_VERSION} (sheep)"
+    return f"baroreflex circulation {circulation.GENERATOR_VERSION} (sheep)"
+
+
+def _multi_seed(
+    names: list[str],
+    kinds: list[str],
+    families: list[str],
+    *,
+    n_seeds: int,
+    cost_mode: str,
+    workers: int,
+    markdown: Path | None,
+    fine_tune: bool,
+    duration_min: float | None,
+    checkpoints: Path | None,
+    as_json: bool,
+) -> None:
+    import torch
+
+    from models.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm
+    from models.simulation.multiseed import plan_jobs, render_markdown, run_jobs, summarise
+
+    torch.set_num_threads(1)
+    try:
+        uvae, uvae_card = load_uvae_ssm(checkpoints)
+        bnssm, bnssm_card = load_bnssm(checkpoints) if "vpg" in families else (None, None)
+    except CheckpointError as exc:
+        fail(str(exc))
+    specs = plan_jobs(
+        families, names, kinds, n_seeds, cost_mode=cost_mode, fine_tune=fine_tune, duration_min=duration_min
+    )
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    started = time.perf_counter()
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        transient=as_json,
+    ) as bar:
+        task = bar.add_task("closed-loop runs", total=len(specs))
+        outcomes = run_jobs(
+            specs,
+            uvae=uvae if workers == 1 else None,
+            bnssm=bnssm if workers == 1 else None,
+            workers=workers,
+            checkpoints=checkpoints,
+            progress=lambda done, _n: bar.update(task, completed=done),
+        )
+    summary = summarise(outcomes)
+    bnssm_version = bnssm_card.version if bnssm_card is not None else None
+    meta: dict[str, Any] = {
+        "n_seeds": n_seeds,
+        "seeds": list(range(n_seeds)),
+        "design": "paired: per (family, seed, scenario) one patient, run with every controller",
+        "reference": "PI",
+        "paired_vs_pi": "per seed controller minus PI; mean and 95 % CI from the t distribution, n - 1 df",
+        "patient_generators": {f: _family_generator(f, bnssm_version) for f in families},
+        "patient_seed": "SeedSequence([seed, ord(c) for c in scenario]) (models.simulation.report)",
+        "uvae_ssm": uvae_card.version,
+        "bnssm": bnssm_version,
+        "training_cohort": uvae_card.cohort,
+        "cost_mode": cost_mode,
+        "fine_tune": fine_tune,
+        "pi_fine_tune": False,
+        "metrics_on": "noiseless patient MAP at t >= 30 min, percent of the 80 mmHg target",
+        "duration_min": duration_min or 180.0,
+        "workers": workers,
+        "wall_s": round(time.perf_counter() - started, 1),
+        "provenance": (
+            f"controller model UVAE-SSM {uvae_card.version} trained on "
+            + " ".join(f"{k}={v}" for k, v in uvae_card.cohort.items())
+        ),
+    }
+    if markdown is not None:
+        markdown.parent.mkdir(parents=True, exist_ok=True)
+        markdown.write_text(render_markdown(summary, meta))
+        meta["markdown"] = str(markdown)
+    if as_json:
+        print_json({"families": summary, "meta": meta})
+        return
+    typer.echo(render_markdown(summary, meta))
 
 
 def _print_table(table: dict[str, Any], meta: dict[str, Any], provenance: str) -> None:
@@ -216,6 +371,41 @@ def _print_table(table: dict[str, Any], meta: dict[str, Any], provenance: str) -
     console.print(f"wall time {meta['wall_s']} s")
 
 
+def tune_pi(
+    as_json: Annotated[bool, typer.Option("--json", help="print the chosen gains as JSON on stdout")] = False,
+    cohort_seed: Annotated[
+        int, typer.Option("--cohort-seed", help="sheep cohort seed (training split)")
+    ] = 2004,
+    grid: Annotated[int, typer.Option("--grid", help="grid points per gain before Nelder-Mead")] = 4,
+    max_evals: Annotated[
+        int, typer.Option("--max-evals", help="Nelder-Mead evaluations (0: grid only)")
+    ] = 12,
+    duration_min: Annotated[
+        float | None, typer.Option("--duration-min", help="stop each run early (quick checks; default 180)")
+    ] = None,
+) -> None:
+    """Tune the PI titration's (kp, ki) on closed-loop runs of the training sheep (docs/control.md)."""
+    check_seed(cohort_seed)
+    if grid < 2 or max_evals < 0:
+        fail(f"--grid must be >= 2 and --max-evals >= 0, got {grid} and {max_evals}")
+    if duration_min is not None and not (30.0 < duration_min <= 180.0):
+        fail(f"--duration-min must be in (30, 180], got {duration_min}")
+    from models.simulation.pi_tuning import tune_pi as run_tuning
+
+    started = time.perf_counter()
+    result = run_tuning(cohort_seed=cohort_seed, grid=grid, max_evals=max_evals, duration_min=duration_min)
+    payload = {**result.as_dict(), "wall_s": round(time.perf_counter() - started, 1)}
+    if as_json:
+        print_json(payload)
+        return
+    typer.echo(
+        f"kp={payload['kp']} ki={payload['ki']} score={payload['score']} "
+        f"(RMSE {payload['mean_rmse_pct']} %, overshoot {payload['mean_overshoot_pct']} %, "
+        f"{payload['n_runs']} runs, {payload['evaluations']} evaluations)"
+    )
+
+
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the top-level app."""
     app.command("closed-loop")(closed_loop)
+    app.command("tune-pi")(tune_pi)

@@ -343,4 +343,8 @@ def make_scenario_patient(
 
         params = draw_subject_params(np.random.default_rng(seed), species)
         return CohortScenarioPatient(params, scenario, seed=seed)
-    raise ValueError(f"unknown patient kind {kind!r}; use 'vpg' or 'cohort'")
+    if kind == "baroreflex":  # a lumped circulation with a baroreflex (models.simulation.circulation)
+        from models.simulation.circulation import BaroreflexScenarioPatient
+
+        return BaroreflexScenarioPatient.from_seed(scenario, seed=seed)
+    raise ValueError(f"unknown patient kind {kind!r}; use 'vpg', 'cohort' or 'baroreflex'")

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -20,9 +20,11 @@ from models.simulation.scenarios import DT_MIN, get_scenario
 
 if TYPE_CHECKING:
     from models.bnssm import BNSSM
+    from models.control import ControllerConfig, MPCController
     from models.uvae_ssm import UVAESSM
 
-CONTROLLER_KINDS: dict[str, str] = {"q": "Q-MPC", "sq": "sQ-MPC", "srbf": "sRBF-MPC"}
+# Table order: the PI reference, then Q-MPC, sQ-MPC, sRBF-MPC.
+CONTROLLER_KINDS: dict[str, str] = {"pi": "PI", "q": "Q-MPC", "sq": "sQ-MPC", "srbf": "sRBF-MPC"}
 TARGET_MMHG = 80.0
 FLOOR_MMHG = 60.0
 DEFAULT_SEED = 0
@@ -134,8 +136,12 @@ def run_scenarios(
     sensor_noise_sd_mmhg: float = DEFAULT_SENSOR_NOISE_SD_MMHG,
     duration_min: float | None = None,
     progress: ReportProgress | None = None,
+    config: ControllerConfig | None = None,
 ) -> list[ScenarioResult]:
-    """Every (scenario, controller) run; within a scenario all controllers face the same patient draw."""
+    """Every (scenario, controller) run; within a scenario all controllers face the same patient draw.
+
+    ``config`` (e.g. the cost mode) goes to every controller; PI runs skip the fine-tunes (no model).
+    """
     from models.control import make_controller
 
     results = []
@@ -154,21 +160,28 @@ def run_scenarios(
                 bnssm=bnssm,
                 sensor_noise_sd_mmhg=sensor_noise_sd_mmhg,
             )
-            controller = make_controller(kind, uvae)
+            controller = make_controller(kind, uvae, config)
             label = CONTROLLER_KINDS[kind]
+            settings = FineTuneSettings(enabled=False) if kind == "pi" else fine_tune
 
             def report(step: int, n: int, _s: str = scenario.name, _c: str = label) -> None:
                 if progress is not None:
                     progress(_s, _c, step, n)
 
+            # The engine is typed for the MPC; any controller with solve/reset/update_model/name runs in it.
             runs[controller.name] = run_closed_loop(
-                patient, controller, uvae, seed=seed, fine_tune=fine_tune, progress=report
+                patient,
+                cast("MPCController", controller),
+                uvae,
+                seed=seed,
+                fine_tune=settings,
+                progress=report,
             )
         results.append(ScenarioResult(scenario.name, patient_seed, runs))
     return results
 
 
-COLOURS = {"Q-MPC": "tab:blue", "sQ-MPC": "tab:orange", "sRBF-MPC": "tab:green"}
+COLOURS = {"PI": "tab:gray", "Q-MPC": "tab:blue", "sQ-MPC": "tab:orange", "sRBF-MPC": "tab:green"}
 
 
 def plot_fig8(results: list[ScenarioResult], path: Path, *, provenance: str) -> Path:
