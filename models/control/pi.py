@@ -29,9 +29,12 @@ import numpy as np
 from models.control.config import ControllerConfig, ControlResult
 
 PI_NAME = "PI"
-# From `python -m models tune-pi --json` (cohort-2.0.0 seed 2004, train split, scenarios 1-4, 180 min).
-DEFAULT_KP_ML_MIN_PER_MMHG = 4.0
-DEFAULT_KI_ML_MIN2_PER_MMHG = 0.4
+# From `python -m models tune-pi --json` (cohort-2.0.0 seed 2004, train split, scenarios 1-4, 180 min,
+# grid 4 + 12 Nelder-Mead evaluations): score 12.33 = RMSE 6.56 % + overshoot 5.77 %, 56 runs.
+# ki sits on the search range's lower edge (0.02): on these animals integral action mostly buys
+# overshoot once spontaneous refill starts, so the tuned law is nearly proportional.
+DEFAULT_KP_ML_MIN_PER_MMHG = 4.7943
+DEFAULT_KI_ML_MIN2_PER_MMHG = 0.02
 BUMPLESS_TOL_ML_MIN = 1e-6
 
 
