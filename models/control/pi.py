@@ -3,7 +3,7 @@
 A proportional-integral law on the latest measured MAP, in position form,
 
     e_k = target - y_k,      u_k = clip(kp e_k + I_k, 0, u_max),
-    I_{k+1} = clip(I_k + ki e_k dt, 0, u_max)   only while that does not deepen a saturation,
+    I_{k+1} = clip(I_k + ki e_k dt, -u_max, u_max)   only while that does not deepen a saturation,
 
 with dt the window cadence (0.1 min). Anti-windup is conditional integration (the integrator is frozen
 while the output sits on a bound and the error pushes further into it) plus back-calculation on the
@@ -93,16 +93,18 @@ class PIController:
         with self._lock:
             if self._last_output is not None and abs(prev - self._last_output) > BUMPLESS_TOL_ML_MIN:
                 # Back-calculation: the rate that ran was not ours; continue from it.
-                self._integral = min(max(prev - gains.kp * self._last_error, 0.0), cfg.u_max_ml_min)
+                self._integral = min(
+                    max(prev - gains.kp * self._last_error, -cfg.u_max_ml_min), cfg.u_max_ml_min
+                )
             raw = gains.kp * error + self._integral
             rate = min(max(raw, 0.0), cfg.u_max_ml_min)
-            if gains.max_step_ml_min is not None and self._last_output is not None:
+            if gains.max_step_ml_min is not None:  # relative to the rate running now
                 rate = min(max(rate, prev - gains.max_step_ml_min), prev + gains.max_step_ml_min)
             saturated_high = raw > cfg.u_max_ml_min and error > 0.0
             saturated_low = raw < 0.0 and error < 0.0
             if not (saturated_high or saturated_low):  # conditional integration
                 self._integral = min(
-                    max(self._integral + gains.ki * error * cfg.dt_min, 0.0), cfg.u_max_ml_min
+                    max(self._integral + gains.ki * error * cfg.dt_min, -cfg.u_max_ml_min), cfg.u_max_ml_min
                 )
             self._last_output = rate
             self._last_error = error

@@ -229,10 +229,13 @@ def summarise(outcomes: Sequence[JobOutcome], digits: int = 3) -> dict[str, Any]
     out: dict[str, Any] = {}
     for (family, scenario, name), per_seed in table.items():
         seeds = sorted(per_seed)
-        entry: dict[str, Any] = {"n": len(seeds), "seeds": seeds, "mean": {}, "sd": {}}
+        entry: dict[str, Any] = {"n": len(seeds), "seeds": seeds, "mean": {}, "sd": {}, "n_finite": {}}
         for key in REPORT_METRICS:
-            m, s = mean_sd([per_seed[i][key] for i in seeds])
+            values = [per_seed[i][key] for i in seeds]
+            m, s = mean_sd(values)
             entry["mean"][key], entry["sd"][key] = _round(m, digits), _round(s, digits)
+            # e.g. time to target is NaN for a seed that never reached it: the mean is over the rest
+            entry["n_finite"][key] = int(np.isfinite(np.asarray(values, dtype=np.float64)).sum())
         reference = table.get((family, scenario, reference_name or ""), {})
         if reference_name is not None and name != reference_name:
             paired: dict[str, Any] = {}
@@ -291,9 +294,11 @@ def render_markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
         for scenario in sorted(scenarios):
             for name, entry in scenarios[scenario].items():
                 row = [scenario, name]
-                row += [
-                    _pm(entry["mean"][k], entry["sd"][k], digits.get(k, 2)) for k in MARKDOWN_MEAN_COLUMNS
-                ]
+                for k in MARKDOWN_MEAN_COLUMNS:
+                    text = _pm(entry["mean"][k], entry["sd"][k], digits.get(k, 2))
+                    if entry["n_finite"][k] < entry["n"]:
+                        text += f" ({entry['n_finite'][k]}/{entry['n']} seeds)"
+                    row.append(text)
                 paired = entry.get("paired_vs_pi")
                 row += [
                     "reference" if paired is None else _paired_text(paired[k], digits.get(k, 2))
