@@ -54,7 +54,9 @@ def test_pi_result_has_the_mpc_shape_and_reads_only_the_last_map() -> None:
     assert a.controller == "PI" and a.solver_status == "optimal" and a.constraint_enforced is False
     np.testing.assert_array_equal(a.planned_ml_min, np.full(20, a.rate_ml_min))
     as_dict = a.to_dict()
-    assert as_dict["mean_mmhg"] == [None] * 20 and as_dict["min_margin_mmhg"] is None
+    # no prediction: empty arrays (NaN would read as a broken model to the safety supervisor)
+    assert as_dict["mean_mmhg"] == [] and as_dict["lower_mmhg"] == [] and as_dict["min_margin_mmhg"] is None
+    assert a.constraint_satisfied is False
     json.dumps(as_dict, allow_nan=False)
     pi.update_model(object())  # a fine-tune swap is a no-op
 
@@ -299,12 +301,9 @@ def test_pool_gives_the_same_numbers_as_one_process() -> None:
     two = run_jobs(specs, uvae=None, bnssm=None, workers=2)
 
     def strip(o: JobOutcome) -> tuple:
-        return (
-            o.spec,
-            o.controller_name,
-            o.patient_seed,
-            {k: v for k, v in o.metrics.items() if k != "solve_ms"},
-        )
+        # solve time is wall clock; NaN (target never reached) compares as None
+        kept = {k: (None if math.isnan(v) else v) for k, v in o.metrics.items() if k != "solve_ms"}
+        return (o.spec, o.controller_name, o.patient_seed, kept)
 
     assert [strip(o) for o in one] == [strip(o) for o in two]
     # paired design: PI and Q-MPC of a seed faced the same patient
@@ -385,3 +384,31 @@ def test_single_seed_cli_accepts_pi_and_the_baroreflex_family() -> None:
     payload = json.loads(result.stdout)
     assert list(payload["2"]) == ["PI"] and payload["meta"]["cost_mode"] == "paper"
     assert payload["meta"]["scenarios"]["2"]["fine_tunes"]["PI"] == []
+
+
+# --- the service -----------------------------------------------------------------------------------
+
+
+def test_a_session_can_run_the_pi_titration(client, admin, clock) -> None:
+    from datetime import timedelta
+
+    from tests.conftest import T0, new_session, post, reading
+
+    s = new_session(client, admin, controller="pi")
+    assert s["controller"] == "pi"
+    body: dict = {}
+    for seq in range(WINDOW):
+        clock.set(T0 + timedelta(seconds=6 * seq))
+        r = post(client, s["id"], admin, [reading(seq, 70.0 + 0.5 * (seq % 3), 0.0)])
+        assert r.status_code == 200, r.text
+        body = r.json()
+    rec = body["recommendation"]
+    assert rec is not None, body
+    assert rec["controller"] == "PI" and rec["constraint_enforced"] is False
+    assert rec["fallback"] is False and rec["horizon"] == [], rec  # the safety layer accepts it
+    last_map = 70.0 + 0.5 * ((WINDOW - 1) % 3)
+    expected = DEFAULT_KP_ML_MIN_PER_MMHG * (80.0 - last_map)  # first solve: the integral is still 0
+    assert rec["controller_rate_ml_min"] == pytest.approx(expected, rel=1e-6)
+    assert rec["rate_ml_min"] <= rec["controller_rate_ml_min"]  # the caps still apply on top
+    latest = client.get(f"/v1/sessions/{s['id']}/recommendations/latest", headers=admin)
+    assert latest.status_code == 200 and latest.json()["id"] == rec["id"]

@@ -113,18 +113,20 @@ class PIController:
             bound.append("u_max")
         if rate <= 1e-9:
             bound.append("u_min")
-        nan = np.full(cfg.horizon, np.nan)
+        # PI makes no prediction: the prediction arrays are empty (not NaN, which the safety
+        # supervisor rightly reads as a broken model), the plan is the rate held over the horizon.
+        none = np.zeros(0)
         return ControlResult(
             controller=self.name,
             rate_ml_min=float(rate),
             planned_ml_min=np.full(cfg.horizon, float(rate)),
-            mean_mmhg=nan.copy(),
-            sigma_mmhg=nan.copy(),
-            lower_mmhg=nan.copy(),
-            margin_mmhg=nan.copy(),
+            mean_mmhg=none,
+            sigma_mmhg=none.copy(),
+            lower_mmhg=none.copy(),
+            margin_mmhg=none.copy(),
             min_margin_mmhg=float("nan"),
             constraint_enforced=False,
-            constraint_satisfied=y >= cfg.floor_mmhg,
+            constraint_satisfied=False,  # nothing predicted, nothing verified
             solver_status="optimal",
             solver_message=f"PI kp={gains.kp:g} ki={gains.ki:g} on MAP {y:.1f} mmHg",
             iterations=0,
