@@ -129,9 +129,14 @@ def test_pi_tuning_scores_and_searches_the_training_sheep() -> None:
     assert result.cohort["split"] == "train" and result.cohort["seed"] == 2004
 
 
-def test_shipped_gains_are_the_tuned_constants() -> None:
-    gains = PIGains()
-    assert (gains.kp, gains.ki) == (DEFAULT_KP_ML_MIN_PER_MMHG, DEFAULT_KI_ML_MIN2_PER_MMHG)
+@pytest.mark.slow
+def test_the_tuning_command_reproduces_the_shipped_gains() -> None:
+    # ~10 min on a loaded 2-core machine: the full `tune-pi` search behind the constants in pi.py
+    from models.simulation.pi_tuning import tune_pi
+
+    result = tune_pi()
+    assert round(result.kp, 4) == DEFAULT_KP_ML_MIN_PER_MMHG
+    assert round(result.ki, 4) == DEFAULT_KI_ML_MIN2_PER_MMHG
 
 
 def test_tune_pi_cli_rejects_bad_input() -> None:
