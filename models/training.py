@@ -653,13 +653,14 @@ def uvae_stage_specs(model: UVAESSM, cfg: TrainConfig) -> list[StageSpec]:
     ]
 
 
-def bnssm_kl_weight(cfg: TrainConfig, n_fit_windows: int) -> float:
-    """The KL's weight per data point in the ELBO: ``w_o`` (the likelihood's weight) / ``N``.
+def bnssm_kl_weight(cfg: TrainConfig, n_fit_windows: int, steps: int) -> float:
+    """The KL's weight per likelihood term in the ELBO: ``w_o`` (the likelihood's weight) / terms.
 
-    The loss is a mean over windows, so the ELBO ``sum_i E_q[log p(y_i | w)] - KL(q || p)`` divided by
-    the number of training windows ``N`` gives ``mean NLL + KL / N``.
+    The loss is a mean over windows and rollout steps, so the ELBO
+    ``sum_{i,j} E_q[log p(y_{i+j} | w)] - KL(q || p)`` divided by its number of likelihood terms
+    (``N`` windows x ``steps``) gives ``mean NLL + KL / (N steps)``.
     """
-    return cfg.kl_scale * cfg.w_o / max(n_fit_windows, 1)
+    return cfg.kl_scale * cfg.w_o / max(n_fit_windows * steps, 1)
 
 
 def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig, n_fit_windows: int = 25_000) -> list[StageSpec]:
@@ -667,7 +668,6 @@ def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig, n_fit_windows: int = 25_00
     enc_dec = list(model.encoder.parameters()) + list(model.decoder.parameters())
     stage2 = _trained(model, cfg.stage2_trains)
     stage3 = _trained(model, cfg.stage3_trains)
-    kl_weight = bnssm_kl_weight(cfg, n_fit_windows)
     rhos = [p for layer in model.transition_net.layers for p in (layer.weight_rho, layer.bias_rho)]
 
     def ae(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
@@ -677,12 +677,12 @@ def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig, n_fit_windows: int = 25_00
         data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None
     ) -> torch.Tensor:
         return cfg.dynamics_ae_weight * bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(
-            model, data, idx, cfg, 1, gen, kl_weight
+            model, data, idx, cfg, 1, gen, bnssm_kl_weight(cfg, n_fit_windows, 1)
         )
 
     def rollout(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
         return cfg.dynamics_ae_weight * bnssm_ae_loss(model, data, idx) + bnssm_rollout_loss(
-            model, data, idx, cfg, cfg.rollout_steps, gen, kl_weight
+            model, data, idx, cfg, cfg.rollout_steps, gen, bnssm_kl_weight(cfg, n_fit_windows, cfg.rollout_steps)
         )
 
     return [
