@@ -34,6 +34,7 @@ class AlarmType(StrEnum):
     MEASURED_BELOW_FLOOR = "measured_below_floor"
     SOLVER_FALLBACK = "solver_fallback"
     FINE_TUNE_REJECTED = "fine_tune_rejected"
+    PROFOUND_HYPOTENSION = "profound_hypotension"
 
 
 class ReasonCode(StrEnum):
@@ -54,6 +55,7 @@ class ReasonCode(StrEnum):
     WARMING_UP = "warming_up"
     WINDOW_DEGRADED = "window_degraded"
     STALE_STREAM = "stale_stream"
+    PROFOUND_HYPOTENSION = "profound_hypotension"  # a sustained, consistent MAP below 30 mmHg: physiology
     # caps, applied after the controller in this order
     CAP_NEGATIVE = "cap_negative"
     CAP_U_MAX = "cap_u_max"
@@ -67,6 +69,7 @@ class ReasonCode(StrEnum):
     NON_FINITE_OUTPUT = "non_finite_output"
     FLAGGED_INPUT = "flagged_input"
     NO_CONTROLLER_RESULT = "no_controller_result"
+    RESCUE_PROFOUND_HYPOTENSION = "rescue_profound_hypotension"  # the rescue rate, not the model's
     # alarm-only conditions
     PREDICTED_FLOOR_BREACH = "predicted_floor_breach"
     MEASURED_BELOW_FLOOR = "measured_below_floor"
@@ -86,6 +89,13 @@ ARTEFACT_CODES: tuple[ReasonCode, ...] = (
     ReasonCode.FLAT_LINE,
     ReasonCode.LEVEL_SHIFT,
     ReasonCode.SUSPECT_JUMP,
+)
+
+# Alarms about the patient, not the signal: an episode stays open until the condition has been clear
+# for FallbackConfig.alarm_clear_after_s, so a MAP hovering at the floor is one episode, while a new
+# breach after recovery opens a new one (and the app notifies again).
+EPISODE_ALARM_TYPES: frozenset[AlarmType] = frozenset(
+    {AlarmType.MEASURED_BELOW_FLOOR, AlarmType.PREDICTED_FLOOR_BREACH, AlarmType.PROFOUND_HYPOTENSION}
 )
 
 SOLVER_FAILURE_CODES: frozenset[ReasonCode] = frozenset(

@@ -33,6 +33,11 @@ class QualityConfig:
     level_shift_confirm_count: int = 5
     large_jump_mmhg: float = 30.0  # a jump this big is only accepted as a level after ...
     large_shift_confirm_count: int = 10  # ... this many readings (flush/sampling episodes last 2-6)
+    # Profound hypotension (docs/safety.md): readings in [zeroing_below, plausible_low) are physiology
+    # once this many in a row follow on from the last reading within jump_threshold per sample ...
+    profound_confirm_count: int = 3
+    # ... or, without such an approach (a fast fall, a session that starts that low), this many.
+    profound_sustained_count: int = 10
     stale_after_intervals: float = 2.0
     window: int = 20
     max_gap_fill_samples: int = 3
@@ -54,6 +59,12 @@ class QualityConfig:
             self.large_shift_confirm_count >= self.level_shift_confirm_count,
             "large_shift_confirm_count",
             "must be >= level_shift_confirm_count",
+        )
+        _require(self.profound_confirm_count >= 2, "profound_confirm_count", "must be >= 2")
+        _require(
+            self.profound_sustained_count >= self.profound_confirm_count,
+            "profound_sustained_count",
+            "must be >= profound_confirm_count",
         )
         _finite_positive(self.stale_after_intervals, "stale_after_intervals")
         _require(self.window >= 1, "window", "must be >= 1")
@@ -101,6 +112,8 @@ class FallbackConfig:
     floor_mmhg: float = 60.0
     accepted_statuses: tuple[str, ...] = ("optimal", "iteration_limit", "constraint_unmet")
     breach_rate_tolerance_ml_min: float = 0.5
+    rescue_rate_ml_min: float | None = None  # profound hypotension: None = the cap ceiling (u_max)
+    alarm_clear_after_s: float = 60.0  # a patient alarm's episode ends after this long clear
 
     def __post_init__(self) -> None:
         _require(
@@ -110,6 +123,17 @@ class FallbackConfig:
         )
         _require(math.isfinite(self.floor_mmhg), "floor_mmhg", "must be finite")
         _require(self.breach_rate_tolerance_ml_min >= 0, "breach_rate_tolerance_ml_min", "must be >= 0")
+        _require(
+            self.rescue_rate_ml_min is None
+            or (math.isfinite(self.rescue_rate_ml_min) and self.rescue_rate_ml_min > 0),
+            "rescue_rate_ml_min",
+            f"must be None or a finite rate > 0, got {self.rescue_rate_ml_min!r}",
+        )
+        _require(
+            math.isfinite(self.alarm_clear_after_s) and self.alarm_clear_after_s >= 0,
+            "alarm_clear_after_s",
+            f"must be a finite number >= 0, got {self.alarm_clear_after_s!r}",
+        )
         object.__setattr__(self, "policy", FallbackPolicy(self.policy))
         object.__setattr__(self, "accepted_statuses", tuple(self.accepted_statuses))
 

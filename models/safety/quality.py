@@ -40,6 +40,9 @@ class QualityVerdict:
     valid_until_s: float
     map_mmhg: float = math.nan
     suspect_since_s: float | None = None  # a stuck run was detected late: data since then is suspect too
+    rescue: bool = False  # a profound-hypotension episode is open: the supervisor gives the rescue rate
+    last_good_mmhg: float | None = None  # the newest MAP the model may use (for the below-floor hold)
+    latest_map_mmhg: float | None = None  # the newest physiological MAP: usable, or a profound low
 
     def codes(self) -> list[str]:
         return [flag.code.value for flag in self.flags]
@@ -56,6 +59,7 @@ class QualityVerdict:
             "anchor_s": self.anchor_s,
             "valid_until_s": self.valid_until_s,
             "suspect_since_s": self.suspect_since_s,
+            "rescue": self.rescue,
         }
 
 
@@ -167,6 +171,13 @@ class SignalQualityMonitor:
     _flat_value: float | None = field(default=None, init=False)
     _flat_run: int = field(default=0, init=False)
     _flat_start_s: float = field(default=math.nan, init=False)
+    # profound hypotension: the current run of low readings, whether it followed on from the reading
+    # before it, and the open episode (see _profound)
+    _low_run: list[float] = field(default_factory=list, init=False)
+    _low_run_approached: bool = field(default=False, init=False)
+    _prev_value: float | None = field(default=None, init=False)
+    _prev_time_s: float | None = field(default=None, init=False)
+    profound: bool = field(default=False, init=False)
 
     def __post_init__(self) -> None:
         self._slots = deque(maxlen=self.cfg.window)
@@ -208,6 +219,9 @@ class SignalQualityMonitor:
             jump_flag, usable = self._jump(value)
             if jump_flag is not None:
                 flags.append(jump_flag)
+        profound_flag = self._profound(value, reading.time_s, usable, flat is not None)
+        if profound_flag is not None:
+            flags.append(profound_flag)
 
         if usable:
             self._slots.append(_Slot(value, rate, False))
@@ -221,15 +235,21 @@ class SignalQualityMonitor:
         self.last_seq = reading.seq
 
         window = self.encoder_window()
+        run_controller = usable and window.ready
+        if self.profound and run_controller:
+            self.profound = False  # back in the model's range and the window refilled: the model resumes
         return QualityVerdict(
             seq=reading.seq,
             usable=usable,
             flags=tuple(flags),
-            run_controller=usable and window.ready,
+            run_controller=run_controller,
             anchor_s=reading.time_s,
             valid_until_s=valid_until(reading.time_s, cfg),
             map_mmhg=value,
             suspect_since_s=self._flat_start_s if flat is not None else None,
+            rescue=self.profound,
+            last_good_mmhg=self.last_good_mmhg,
+            latest_map_mmhg=self._prev_value,
         )
 
     def encoder_window(self) -> EncoderWindow:
@@ -360,6 +380,56 @@ class SignalQualityMonitor:
                 f"MAP {value:.1f} mmHg is {value - baseline:+.1f} mmHg from the recent median: held out",
             ),
             False,
+        )
+
+    def _profound(self, value: float, time_s: float, usable: bool, flat: bool) -> Reason | None:
+        """Tell profound hypotension (physiology) from a low artefact; the flag while an episode is open.
+
+        A low value (zeroing_below <= MAP < plausible_low) joins the run of low readings. The run is
+        physiology once it holds ``profound_confirm_count`` readings that follow on from the reading
+        before the run and from each other within ``jump_threshold_mmhg`` per sample (a fall through
+        30 mmHg), or ``profound_sustained_count`` readings without that approach; never while every
+        value is identical (a stuck transducer). An isolated low, a sampling low of 2-6 samples after a
+        normal pressure, a zeroing (< 5 mmHg) or non-finite value does not qualify.
+        """
+        cfg = self.cfg
+        low = math.isfinite(value) and cfg.zeroing_below_mmhg <= value < cfg.plausible_low_mmhg
+        prev, prev_t = self._prev_value, self._prev_time_s
+        recent = prev_t is not None and time_s - prev_t <= (cfg.max_gap_fill_samples + 1.5) * cfg.sample_interval_s
+        follows = recent and prev is not None and abs(value - prev) <= cfg.jump_threshold_mmhg
+        if low or usable:
+            self._prev_value, self._prev_time_s = value, time_s
+        if not low:
+            if usable or flat:
+                self._low_run.clear()
+            still_low = prev is not None and prev < cfg.plausible_low_mmhg
+            return self._profound_reason(value) if self.profound and not usable and still_low else None
+        if not self._low_run:
+            self._low_run_approached = follows
+        elif not follows:
+            self._low_run, self._low_run_approached = [], False
+        self._low_run.append(value)
+        del self._low_run[: -cfg.profound_sustained_count]
+        if not self.profound:
+            run = self._low_run
+            needed = cfg.profound_confirm_count if self._low_run_approached else cfg.profound_sustained_count
+            varied = max(run) - min(run) > cfg.flat_tolerance_mmhg
+            if len(run) >= needed and varied:
+                self.profound = True
+                self._baseline.clear()  # judge the way back up against the low pressures, not the old ones
+                self._pending.clear()
+        if self.profound:
+            self._baseline.append(value)
+            return self._profound_reason(value)
+        return None
+
+    def _profound_reason(self, value: float) -> Reason:
+        shown = f"MAP {value:.1f} mmHg" if math.isfinite(value) else "the newest reading is not usable"
+        return Reason(
+            ReasonCode.PROFOUND_HYPOTENSION,
+            Level.URGENT,
+            f"profound hypotension: sustained MAP below {self.cfg.plausible_low_mmhg:.0f} mmHg with a "
+            f"consistent trend ({shown}); treated as physiology, not an artefact",
         )
 
     def _accept_level_shift(self) -> None:

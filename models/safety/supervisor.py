@@ -18,6 +18,7 @@ from models.safety.alarms import AlarmSpec, alarm_key
 from models.safety.caps import CapBinding, VolumeLedger, apply_caps, effective_ceiling_ml_min
 from models.safety.codes import (
     ARTEFACT_CODES,
+    EPISODE_ALARM_TYPES,
     SOLVER_FAILURE_CODES,
     AlarmType,
     FallbackPolicy,
@@ -53,6 +54,9 @@ class SessionSafetyState:
     last_enacted_s: float | None = None
     ledger: VolumeLedger = field(default_factory=VolumeLedger)
     active_alarm_keys: set[str] = field(default_factory=set)
+    alarm_last_seen_s: dict[str, float] = field(default_factory=dict)  # when each open key last held
+    last_recommended_rate_ml_min: float | None = None  # the previous decision's rate
+    latest_map_mmhg: float | None = None  # the newest physiological MAP (usable, or a profound low)
     # (time, rate) each time the enacted rate was set: to find the rate in force before suspect data began
     enacted_history: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=256))
 
@@ -186,6 +190,35 @@ def _predicted_breach(result: Any, rate: float, ceiling: float, cfg: SafetyConfi
 
 
 def _fallback_base(
+    cfg: SafetyConfig,
+    state: SessionSafetyState,
+    suspect_since_s: float | None = None,
+    map_mmhg: float | None = None,
+) -> tuple[float, str]:
+    base, how = _policy_base(cfg, state, suspect_since_s)
+    floor = cfg.fallback.floor_mmhg
+    if map_mmhg is None or not math.isfinite(map_mmhg) or map_mmhg >= floor:
+        return base, how
+    # Below the floor a fallback never cuts the fluid: at least what was last recommended or enacted.
+    candidates = [
+        (rate, what)
+        for rate, what in (
+            (state.last_recommended_rate_ml_min, "recommended"),
+            (state.last_enacted_rate_ml_min, "enacted"),
+        )
+        if rate is not None and math.isfinite(rate) and rate > base
+    ]
+    if not candidates:
+        return base, how
+    rate, what = max(candidates)
+    return (
+        rate,
+        f"MAP {map_mmhg:.1f} mmHg is below the {floor:.0f} mmHg floor: holding the last {what} rate "
+        f"{rate:.1f} ml/min (a fallback below the floor never reduces the rate)",
+    )
+
+
+def _policy_base(
     cfg: SafetyConfig, state: SessionSafetyState, suspect_since_s: float | None = None
 ) -> tuple[float, str]:
     last = state.last_enacted_rate_ml_min
@@ -214,15 +247,51 @@ def _alarm_for(
 
 
 def _edge_trigger(
-    state: SessionSafetyState, conditions: Sequence[AlarmSpec], *, keep: set[str] | None = None
+    state: SessionSafetyState,
+    conditions: Sequence[AlarmSpec],
+    *,
+    now_s: float,
+    clear_after_s: float,
+    keep: set[str] | None = None,
 ) -> tuple[tuple[AlarmSpec, ...], tuple[str, ...]]:
-    """New alarms are conditions not already active; active keys without a condition are cleared."""
+    """New alarms are conditions not already active; active keys without a condition are cleared.
+
+    A patient alarm (EPISODE_ALARM_TYPES) stays open until its condition has been absent for
+    ``clear_after_s``: one episode while MAP hovers at the floor, a new one after a real recovery.
+    """
     current = {a.key for a in conditions}
+    for key in current:
+        state.alarm_last_seen_s[key] = now_s
     new = tuple(a for a in conditions if a.key not in state.active_alarm_keys)
-    kept = keep or set()
+    kept = set(keep or set())
+    episode_types = {t.value for t in EPISODE_ALARM_TYPES}
+    for key in state.active_alarm_keys - current:
+        seen = state.alarm_last_seen_s.get(key, -math.inf)
+        if key.split(":", 1)[0] in episode_types and now_s - seen < clear_after_s:
+            kept.add(key)
     cleared = tuple(sorted(k for k in state.active_alarm_keys if k not in current and k not in kept))
     state.active_alarm_keys = current | (state.active_alarm_keys & kept)
+    for key in cleared:
+        state.alarm_last_seen_s.pop(key, None)
     return new, cleared
+
+
+def _rescue_rate(cfg: SafetyConfig, volume_ml: float) -> float:
+    configured = cfg.fallback.rescue_rate_ml_min
+    return configured if configured is not None else effective_ceiling_ml_min(cfg.caps, volume_ml)
+
+
+def _rescue_reason(cfg: SafetyConfig, map_mmhg: float | None) -> Reason:
+    shown = f"{map_mmhg:.1f}" if map_mmhg is not None and math.isfinite(map_mmhg) else "?"
+    rate = cfg.fallback.rescue_rate_ml_min
+    what = f"rescue rate {rate:.1f} ml/min" if rate is not None else "rescue rate = the maximum allowed"
+    return Reason(
+        ReasonCode.RESCUE_PROFOUND_HYPOTENSION,
+        Level.URGENT,
+        f"rescue: profound hypotension (MAP {shown} mmHg, below the {cfg.fallback.floor_mmhg:.0f} mmHg "
+        f"floor and outside the model's range); {what} until MAP is back in range and the encoder "
+        "window refills",
+    )
 
 
 def _stale_level(mode: Mode) -> Level:
@@ -249,7 +318,8 @@ def supervise(
     window: EncoderWindow | None = None,
     earlier: Sequence[QualityVerdict] = (),
 ) -> SafetyDecision:
-    """The final decision for one reading. Mutates ``state.active_alarm_keys`` only.
+    """The final decision for one reading. Mutates the state's alarm episodes, last recommended rate
+    and latest MAP only.
 
     ``earlier``: verdicts of readings that arrived in the same batch before ``verdict`` (no decision of
     their own); an artefact among them still raises the artefact alarm.
@@ -263,8 +333,15 @@ def supervise(
     status: str | None = None
     seq = verdict.seq
 
+    physiological = verdict.map_mmhg if verdict.usable else verdict.latest_map_mmhg
+    if physiological is not None and math.isfinite(physiological):
+        state.latest_map_mmhg = physiological
+    floor = cfg.fallback.floor_mmhg
+    rescue = verdict.rescue and state.latest_map_mmhg is not None and state.latest_map_mmhg < floor
+    # In an open profound-hypotension episode the low readings are physiology, not artefacts.
+    artefact_codes = [c for c in ARTEFACT_CODES if not (verdict.rescue and c == ReasonCode.IMPLAUSIBLE_LOW)]
     for source in (verdict, *reversed(earlier)):  # the newest reading's own flag names the alarm first
-        artefact = next((c for c in ARTEFACT_CODES if source.has(c)), None)
+        artefact = next((c for c in artefact_codes if source.has(c)), None)
         if artefact is not None:
             flag = next(f for f in source.flags if f.code == artefact)
             conditions.append(_alarm_for(flag, AlarmType.ARTEFACT, Level.WARNING, issued, source.seq))
@@ -277,6 +354,8 @@ def supervise(
         stale = _stale_reason(issued - _finite_or(verdict.anchor_s, issued), cfg, state.mode)
         fallback = stale
         conditions.append(_alarm_for(stale, AlarmType.STALE_DATA, stale.level, issued, seq))
+    elif rescue:
+        fallback = _rescue_reason(cfg, state.latest_map_mmhg)
     elif not verdict.usable:
         fallback = Reason(
             ReasonCode.FLAGGED_INPUT, Level.WARNING, "newest reading flagged: not fed to the model"
@@ -302,6 +381,17 @@ def supervise(
         status = str(getattr(outcome, "solver_status", "")) or None
         fallback, suggested = _judge_result(outcome, cfg)
 
+    if verdict.rescue or verdict.has(ReasonCode.PROFOUND_HYPOTENSION):
+        profound = next(
+            (f for f in verdict.flags if f.code == ReasonCode.PROFOUND_HYPOTENSION),
+            Reason(
+                ReasonCode.PROFOUND_HYPOTENSION,
+                Level.URGENT,
+                "profound hypotension episode still open: MAP back above 30 mmHg, window refilling",
+            ),
+        )
+        conditions.append(_alarm_for(profound, AlarmType.PROFOUND_HYPOTENSION, Level.URGENT, issued, seq))
+
     if fallback is not None and fallback.code in SOLVER_FAILURE_CODES:
         conditions.append(_alarm_for(fallback, AlarmType.SOLVER_FALLBACK, Level.WARNING, issued, seq))
 
@@ -318,9 +408,20 @@ def supervise(
             last_enacted_ml_min=state.last_enacted_rate_ml_min,
             volume_in_period_ml=volume,
         )
+    elif fallback is not None and fallback.code == ReasonCode.RESCUE_PROFOUND_HYPOTENSION:
+        reasons.append(fallback)
+        # An emergency, not a model move: u_max, the session max and the volume cap apply, the
+        # per-step increase limit does not (in advisory mode it would pin the rescue at +25 ml/min).
+        capped = apply_caps(
+            _rescue_rate(cfg, volume),
+            cfg.caps,
+            last_enacted_ml_min=state.last_enacted_rate_ml_min,
+            volume_in_period_ml=volume,
+            limit_step=False,
+        )
     else:
         assert fallback is not None
-        base, how = _fallback_base(cfg, state, verdict.suspect_since_s)
+        base, how = _fallback_base(cfg, state, verdict.suspect_since_s, state.latest_map_mmhg)
         reasons.append(Reason(fallback.code, fallback.level, f"fallback: {fallback.detail}; {how}"))
         capped = apply_caps(
             base,
@@ -330,7 +431,6 @@ def supervise(
             limit_step=False,
         )
 
-    floor = cfg.fallback.floor_mmhg
     if verdict.usable and math.isfinite(verdict.map_mmhg) and verdict.map_mmhg < floor:
         below = Reason(
             ReasonCode.MEASURED_BELOW_FLOOR,
@@ -341,9 +441,12 @@ def supervise(
         conditions.append(_alarm_for(below, AlarmType.MEASURED_BELOW_FLOOR, Level.URGENT, issued, seq))
 
     reasons.extend(Reason(b.code, Level.INFO, b.detail) for b in capped.bindings)
-    alarms, cleared = _edge_trigger(state, conditions)
+    alarms, cleared = _edge_trigger(
+        state, conditions, now_s=issued, clear_after_s=cfg.fallback.alarm_clear_after_s
+    )
     rate = _finite_or(capped.rate_ml_min, 0.0)
     rate = min(max(rate, 0.0), cfg.caps.u_max_ml_min)
+    state.last_recommended_rate_ml_min = rate
     return SafetyDecision(
         rate_ml_min=rate,
         suggested_rate_ml_min=suggested,
@@ -380,7 +483,7 @@ def stale_decision(
     )
     until = min(valid_until(anchor, cfg.quality), issued)
     stale = _stale_reason(issued - anchor, cfg, state.mode)
-    base, how = _fallback_base(cfg, state)
+    base, how = _fallback_base(cfg, state, map_mmhg=state.latest_map_mmhg)
     capped = apply_caps(
         base,
         cfg.caps,
@@ -392,8 +495,15 @@ def stale_decision(
     reasons.extend(Reason(b.code, Level.INFO, b.detail) for b in capped.bindings)
     alarm = _alarm_for(stale, AlarmType.STALE_DATA, stale.level, issued, based_on_seq)
     # Other open conditions stay open: nothing new is known about them while the stream is silent.
-    alarms, cleared = _edge_trigger(state, [alarm], keep=set(state.active_alarm_keys))
+    alarms, cleared = _edge_trigger(
+        state,
+        [alarm],
+        now_s=issued,
+        clear_after_s=cfg.fallback.alarm_clear_after_s,
+        keep=set(state.active_alarm_keys),
+    )
     rate = min(max(_finite_or(capped.rate_ml_min, 0.0), 0.0), cfg.caps.u_max_ml_min)
+    state.last_recommended_rate_ml_min = rate
     return SafetyDecision(
         rate_ml_min=rate,
         suggested_rate_ml_min=None,
