@@ -421,7 +421,9 @@ def supervise(
         )
     else:
         assert fallback is not None
-        base, how = _fallback_base(cfg, state, verdict.suspect_since_s, state.latest_map_mmhg)
+        # A detected stuck run: the low MAP is the suspect data itself, so the go-back rule wins.
+        known_map = state.latest_map_mmhg if verdict.suspect_since_s is None else None
+        base, how = _fallback_base(cfg, state, verdict.suspect_since_s, known_map)
         reasons.append(Reason(fallback.code, fallback.level, f"fallback: {fallback.detail}; {how}"))
         capped = apply_caps(
             base,
