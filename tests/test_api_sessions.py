@@ -30,6 +30,7 @@ def test_create_uses_the_paper_defaults_and_the_shipped_model(
         "stop_min": 150.0,
         "window_min": 30.0,
         "epochs": 12,
+        "seed": None,
     }
     assert s["model_version"].startswith("uvae-ssm-")
     assert client.get(f"/v1/sessions/{s['id']}", headers=admin).json() == s

@@ -34,7 +34,9 @@ def test_a_consistent_fall_below_30_is_rescued_with_an_urgent_alarm() -> None:
     assert confirmed.fallback_reason == ReasonCode.RESCUE_PROFOUND_HYPOTENSION
     profound = [a for a in confirmed.alarms if a.type == AlarmType.PROFOUND_HYPOTENSION]
     assert len(profound) == 1 and profound[0].level == Level.URGENT
-    assert any(r.code == ReasonCode.RESCUE_PROFOUND_HYPOTENSION and "rescue" in r.detail for r in confirmed.reasons)
+    assert any(
+        r.code == ReasonCode.RESCUE_PROFOUND_HYPOTENSION and "rescue" in r.detail for r in confirmed.reasons
+    )
     # every later low reading keeps the rescue going at u_max (the step limit does not apply to it)
     rescue = decisions[first_low + 2 :]
     assert all(d.fallback_reason == ReasonCode.RESCUE_PROFOUND_HYPOTENSION for d in rescue)
@@ -96,7 +98,9 @@ def test_a_solver_failure_below_the_floor_never_reduces_the_rate() -> None:
     # Advisory: the clinician ran 88.4 of the recommended 100 ml/min; MAP 55 is below the 60 floor.
     safety, _, t = warm_session(level=55.0, rate=88.4)
     verdict = safety.observe(Reading(20, t + DT_S, 55.5, 88.4), now_s=t + DT_S)
-    top = safety.decide(FakeControlResult(rate_ml_min=100.0, lower_mmhg=np.full(20, 50.0)), verdict, now_s=t + DT_S)
+    top = safety.decide(
+        FakeControlResult(rate_ml_min=100.0, lower_mmhg=np.full(20, 50.0)), verdict, now_s=t + DT_S
+    )
     assert top.rate_ml_min == 100.0
     verdict = safety.observe(Reading(21, t + 2 * DT_S, 55.0, 88.4), now_s=t + 2 * DT_S)
     failed = safety.decide(RuntimeError("solver crashed"), verdict, now_s=t + 2 * DT_S)
@@ -124,7 +128,7 @@ def test_a_new_breach_after_recovery_raises_a_new_below_floor_alarm() -> None:
     recovered = [70.0 + 0.3 * (k % 3) for k in range(20)]  # two minutes above the floor
     rebleed = [56.0 + 0.3 * (k % 3) for k in range(5)]
     # ramp between levels so the jump check does not hold the readings out
-    values = [66.0, 61.0] + below + hover + [64.0, 67.0] + recovered + [65.0, 60.0] + rebleed
+    values = [66.0, 61.0, *below, *hover, 64.0, 67.0, *recovered, 65.0, 60.0, *rebleed]
     decisions = _stream(safety, values, start_seq=20, t_start=t + DT_S, rate=20.0)
     raised = [
         i for i, d in enumerate(decisions) for a in d.alarms if a.type == AlarmType.MEASURED_BELOW_FLOOR

@@ -70,7 +70,7 @@ def get_session(db: Session, session_id: str) -> SessionRow | None:
 
 
 def advance_session(
-    db: Session, session_id: str, last_seq: int, added: int, first_time: datetime, now: datetime
+    db: Session, session_id: str, last_seq: int, added: int, first_time: datetime | None, now: datetime
 ) -> None:
     """After new readings: last seq, count, first reading time (kept once set), updated_at; one UPDATE."""
     first_reading_time = SessionRow.__table__.c.first_reading_time
@@ -308,6 +308,16 @@ def unacknowledged_alarm_levels(db: Session, session_id: str, alarm_type: str) -
         AlarmRow.session_id == session_id, AlarmRow.type == alarm_type, AlarmRow.acknowledged_at.is_(None)
     )
     return set(db.scalars(query).all())
+
+
+def unacknowledged_alarms(db: Session, session_id: str, level: str) -> Sequence[AlarmRow]:
+    """This session's alarms at ``level`` that nobody has acknowledged yet (oldest first)."""
+    query = (
+        select(AlarmRow)
+        .where(AlarmRow.session_id == session_id, AlarmRow.level == level, AlarmRow.acknowledged_at.is_(None))
+        .order_by(AlarmRow.created_at, AlarmRow.id)
+    )
+    return db.scalars(query).all()
 
 
 def silenced_until(db: Session, session_id: str, alarm_type: str, now: datetime) -> datetime | None:

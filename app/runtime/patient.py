@@ -73,7 +73,13 @@ class PatientSettings:
             volume_period_min=s.get("volume_period_min", 60.0),
             policy=s.get("fallback", "hold_last"),
             safe_rate_ml_min=s.get("safe_rate_ml_min", 0.0),
+            rescue_rate_ml_min=s.get("rescue_rate_ml_min"),
         )
+
+    @property
+    def readings_clock(self) -> bool:
+        """The session's clock is its readings' own times (replay, simulators), not the server's."""
+        return self.safety.get("clock", "server") == "readings"
 
 
 @dataclass
@@ -89,6 +95,10 @@ class PatientRuntime:
     last_time: datetime | None = None
     first_reading_time: datetime | None = None
     last_delivered_rate_ml_min: float | None = None
+    # readings clock: (newest placed reading time, server time it arrived), Unix seconds
+    clock_anchor: tuple[float, float] | None = None
+    escalations: dict[str, int] = field(default_factory=dict)  # alarm id -> re-notifications sent
+    urgent_open: bool = True  # may have unacknowledged urgent alarms (checked by the watchdog)
     open: bool = True
     lock: threading.RLock = field(default_factory=threading.RLock)
     solve_lock: threading.Lock = field(default_factory=threading.Lock)
@@ -96,6 +106,14 @@ class PatientRuntime:
     @property
     def mode(self) -> Mode:
         return self.safety.mode
+
+    def session_now_s(self, server_now_s: float) -> float:
+        """Now on the session's clock. Readings clock: the newest reading's time, advancing in real
+        time since it arrived (so a stopped replay still goes stale)."""
+        if not self.settings.readings_clock or self.clock_anchor is None:
+            return server_now_s
+        reading_s, arrived_s = self.clock_anchor
+        return reading_s + max(0.0, server_now_s - arrived_s)
 
     def solve(
         self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float

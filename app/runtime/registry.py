@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Sequence
+from datetime import UTC, datetime
 from typing import Any
 
 from app.runtime import weights
@@ -70,7 +71,7 @@ class Registry:
         safety_cfg = settings.safety_config(self.absolute_u_max_ml_min, self.future_tolerance_s)
         safety = SessionSafety.restore(
             safety_cfg,
-            to_safety_readings(recent),
+            to_safety_readings(recent, server_clock=not settings.readings_clock),
             mode=Mode(row.mode),
             last_enacted_rate_ml_min=last_enacted_rate_ml_min,
         )
@@ -89,13 +90,21 @@ class Registry:
             first_reading_time=row.first_reading_time,
             last_delivered_rate_ml_min=last.delivered_rate_ml_min if last is not None else None,
         )
+        placed = safety.monitor.last_time_s
+        if placed is not None and last is not None:
+            runtime.last_time = datetime.fromtimestamp(
+                placed, tz=UTC
+            )  # a flagged future time is not the clock
+            runtime.clock_anchor = (placed, last.received_at.timestamp())
         with self._lock:
             self._sessions[row.id] = runtime
         return runtime
 
 
-def to_safety_readings(rows: Sequence[Any]) -> list[Reading]:
-    """Stored rows -> safety readings; an unknown delivered rate is the previous one (as at ingest)."""
+def to_safety_readings(rows: Sequence[Any], *, server_clock: bool = True) -> list[Reading]:
+    """Stored rows -> safety readings; an unknown delivered rate is the previous one (as at ingest).
+
+    On a readings-clock session the replay runs on the readings' own times, as the ingest did."""
     out, rate = [], 0.0
     for row in rows:
         rate = rate if row.delivered_rate_ml_min is None else row.delivered_rate_ml_min
@@ -105,7 +114,7 @@ def to_safety_readings(rows: Sequence[Any]) -> list[Reading]:
                 time_s=row.time.timestamp(),
                 map_mmhg=row.map_mmhg,
                 delivered_rate_ml_min=rate,
-                received_s=row.received_at.timestamp(),
+                received_s=row.received_at.timestamp() if server_clock else None,
             )
         )
     return out

@@ -29,6 +29,7 @@ FINE_TUNE_DEFAULTS: dict[str, Any] = {
     "stop_min": 150.0,
     "window_min": 30.0,
     "epochs": 12,
+    "seed": None,
 }
 SAFETY_DEFAULTS: dict[str, Any] = {
     "max_rate_ml_min": None,
@@ -37,6 +38,9 @@ SAFETY_DEFAULTS: dict[str, Any] = {
     "volume_period_min": 60.0,
     "fallback": "hold_last",
     "safe_rate_ml_min": 0.0,
+    "rescue_rate_ml_min": None,
+    "escalate_after_min": 2.0,
+    "clock": "server",
 }
 
 SESSION_CREATE_MINIMAL: dict[str, Any] = {"patient_label": "bed 4", "weight_kg": 40.0}

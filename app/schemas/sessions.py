@@ -29,6 +29,12 @@ class FineTuneSchedule(Strict):
         default=30.0, ge=2, le=600, description="Train on the latest this many minutes of data."
     )
     epochs: int = Field(default=12, ge=1, le=200, description="Epochs per fine-tune (the paper's 12).")
+    seed: int | None = Field(
+        default=None,
+        ge=0,
+        le=2**31 - 1,
+        description="Fine-tune seed (with the trigger seq) for reproducible runs; null = derived from the session id.",
+    )
 
     model_config = with_examples(ex.FINE_TUNE_DEFAULTS, {**ex.FINE_TUNE_DEFAULTS, "enabled": False})
 
@@ -57,6 +63,25 @@ class SafetySettings(Strict):
     )
     safe_rate_ml_min: float = Field(
         default=0.0, ge=0, le=1000, description="Rate used by the safe_rate fallback."
+    )
+    rescue_rate_ml_min: float | None = Field(
+        default=None,
+        gt=0,
+        le=1000,
+        description="Rate recommended in profound hypotension (MAP < 30 mmHg, confirmed); null = u_max.",
+    )
+    escalate_after_min: float = Field(
+        default=2.0,
+        gt=0,
+        le=60,
+        description="An unacknowledged urgent alarm is notified again (escalated) after each this many minutes.",
+    )
+    clock: Literal["server", "readings"] = Field(
+        default="server",
+        description=(
+            "server: reading times are checked against the server clock (bedside). readings: the "
+            "session's clock is its readings' own times (replay, simulators, load tests); set at creation."
+        ),
     )
 
     model_config = with_examples(ex.SAFETY_DEFAULTS)

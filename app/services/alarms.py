@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import math
 from datetime import UTC, datetime, timedelta
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy.orm import Session
 
@@ -13,10 +14,18 @@ from app.errors import NotFound
 from app.services import audit, serialize
 from app.services.auth import Principal, can_see, require_role, require_session_access
 from app.services.context import ServiceContext, new_id
+from models.safety.codes import EPISODE_ALARM_TYPES
 
-# Events are stored every time; conditions (low MAP, stale data, artefacts, ...) are stored once until a
-# clinician acknowledges them, so a pressure hovering at the floor does not bury the bedside in copies.
+if TYPE_CHECKING:
+    from app.runtime.patient import PatientRuntime
+
+# Events are stored every time; signal conditions (stale data, artefacts, ...) are stored once until a
+# clinician acknowledges them, so a flickering signal does not bury the bedside in copies. Patient
+# alarms (low MAP, predicted breach, profound hypotension) come from the safety layer once per episode
+# (it keeps an episode open while MAP hovers at the floor and closes it after a clear period), so every
+# one is a new episode and is stored and notified even while an older one is unacknowledged.
 EVENT_ALARM_TYPES = frozenset({"fine_tune_rejected"})
+EPISODE_TYPES = frozenset(t.value for t in EPISODE_ALARM_TYPES)
 LEVEL_RANK = {"info": 0, "warning": 1, "urgent": 2}
 
 
@@ -26,7 +35,7 @@ def _value(field: Any) -> str:
 
 def already_raised(db: Session, session_id: str, alarm_type: str, level: str) -> bool:
     """True while an unacknowledged alarm of this condition type, at this level or higher, is open."""
-    if alarm_type in EVENT_ALARM_TYPES:
+    if alarm_type in EVENT_ALARM_TYPES or alarm_type in EPISODE_TYPES:
         return False
     open_levels = repo.unacknowledged_alarm_levels(db, session_id, alarm_type)
     return any(LEVEL_RANK.get(lvl, 0) >= LEVEL_RANK.get(level, 0) for lvl in open_levels)
@@ -65,6 +74,65 @@ def publish(
         if push:
             frame = {"type": "alarm", "seq": row.after_seq, "alarm": serialize.jsonable(serialize.alarm(row))}
             ctx.broker.publish(row.session_id, {**frame, **(extra or {})})
+
+
+def note_stored(runtime: PatientRuntime, stored: list[tuple[AlarmRow, bool]]) -> None:
+    """Remember that the watchdog has urgent alarms to escalate (saves it a query per second)."""
+    if any(row.level == "urgent" for row, _ in stored):
+        runtime.urgent_open = True
+
+
+def escalate_due(ctx: ServiceContext, runtime: PatientRuntime, now: datetime) -> None:
+    """Re-notify each unacknowledged urgent alarm after every ``safety.escalate_after_min`` (session
+    setting): an audit entry ``alarm.escalate`` and an alarm frame with ``escalation`` on the stream.
+
+    Runs on the server clock (people answer alarms in real time, whatever clock the readings run on).
+    Silenced types are escalated in the audit log but not pushed, like any alarm.
+    """
+    if not runtime.urgent_open:
+        return
+    interval_s = 60.0 * float(runtime.settings.safety.get("escalate_after_min", 2.0))
+    with ctx.db.read() as db:
+        rows = repo.unacknowledged_alarms(db, runtime.session_id, "urgent")
+    if not rows:
+        runtime.urgent_open = False
+        runtime.escalations.clear()
+        return
+    due = []
+    for row in rows:
+        waited_s = (now - row.created_at).total_seconds()
+        count = math.floor(waited_s / interval_s) if interval_s > 0 else 0
+        if count > runtime.escalations.get(row.id, 0):
+            due.append((row, count, waited_s))
+    if not due:
+        return
+    pushes = []
+    with ctx.db.write() as db:
+        for row, count, waited_s in due:
+            runtime.escalations[row.id] = count
+            details = {
+                "alarm_id": row.id,
+                "type": row.type,
+                "escalation": count,
+                "unacknowledged_s": round(waited_s, 1),
+            }
+            audit.record(
+                db,
+                None,
+                "alarm.escalate",
+                at=now,
+                session_id=row.session_id,
+                model_version=runtime.model_version,
+                details=details,
+            )
+            push = repo.silenced_until(db, row.session_id, row.type, now) is None
+            pushes.append(
+                (row, push, {"escalation": {"count": count, "unacknowledged_s": details["unacknowledged_s"]}})
+            )
+    for row, push, extra in pushes:
+        if push:
+            frame = {"type": "alarm", "seq": row.after_seq, "alarm": serialize.jsonable(serialize.alarm(row))}
+            ctx.broker.publish(row.session_id, {**frame, **extra})
 
 
 def list_page(

@@ -21,6 +21,10 @@ from app.services.context import ServiceContext, new_id
 
 log = logging.getLogger(__name__)
 TERMINAL = ("SUCCEEDED", "FAILED", "CANCELLED")
+# The held-back slice of fine_tune_transition (its default holdback_fraction) and the fewest valid
+# (unflagged) readings in it that make its RMSE gate mean anything.
+HOLDBACK_FRACTION = 0.2
+MIN_VALID_HELD_BACK = 30
 RESTART_REASON = "the server stopped while this job was pending or running; start a new fine-tune"
 
 
@@ -29,10 +33,11 @@ def session_seed(session_id: str) -> int:
     return int(hashlib.sha256(session_id.encode()).hexdigest()[:7], 16)
 
 
-def job_seed(session_id: str, trigger_seq: int) -> int:
+def job_seed(session_id: str, trigger_seq: int, seed: int | None = None) -> int:
+    """The job's seed: from the session's ``fine_tune.seed`` if set (reproducible runs), else its id."""
     from models.simulation.engine import derive_seed
 
-    return derive_seed(session_seed(session_id), trigger_seq)
+    return derive_seed(session_seed(session_id) if seed is None else int(seed), trigger_seq)
 
 
 def schedule_slots(fine_tune: dict[str, Any]) -> list[float]:
@@ -122,7 +127,7 @@ def _create_and_submit(
         "epochs": epochs,
         "window_min": window_min,
         "trigger_seq": trigger_seq,
-        "seed": job_seed(runtime.session_id, trigger_seq),
+        "seed": job_seed(runtime.session_id, trigger_seq, runtime.settings.fine_tune.get("seed")),
     }
     row = JobRow(
         id=new_id("job"),
@@ -222,6 +227,19 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
         params = row.params
         n = max(2, round(float(params["window_min"]) * 60.0 / interval_s))
         y, u, mask = training_data(ctx, row.session_id, int(params["trigger_seq"]), n)
+        refusal = held_back_refusal(y, mask)
+        if refusal is not None:
+            refused: dict[str, Any] = {
+                "accepted": False,
+                "rmse_before_mmhg": None,
+                "rmse_after_mmhg": None,
+                "n_windows": 0,
+                "epochs_run": 0,
+                "reason": refusal,
+                "n_readings": int(y.size),
+            }
+            _reject(ctx, runtime, job_id, refused, fine_tune_rejected_alarm)
+            return
         result = fine_tune_transition(
             base,
             y,
@@ -231,7 +249,7 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
             should_stop=should_stop,
             artefact_mask=mask,
         )
-        summary = {
+        summary: dict[str, Any] = {
             "accepted": bool(result.accepted),
             "rmse_before_mmhg": float(result.rmse_before_mmhg),
             "rmse_after_mmhg": float(result.rmse_after_mmhg),
@@ -243,7 +261,7 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
         if result.cancelled or should_stop():
             _finish(ctx, job_id, "CANCELLED", result=summary)
             return
-        if not result.accepted:
+        if not _swappable(result):
             _reject(ctx, runtime, job_id, summary, fine_tune_rejected_alarm)
             return
         _swap(ctx, runtime, job_id, result.model, summary, version_before, parent_id)
@@ -252,12 +270,43 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
         _finish(ctx, job_id, "FAILED", error=f"{type(exc).__name__}: {exc}")
 
 
+def held_back_refusal(y: np.ndarray, mask: np.ndarray | None) -> str | None:
+    """Why the gate could not judge a fine-tune on this data, or None: when readings of the held-back
+    slice (the last HOLDBACK_FRACTION) are flagged, at least MIN_VALID_HELD_BACK must remain unflagged,
+    or a "0.000 -> 0.000" RMSE on carried-forward values would pass it (defence in depth beside the
+    gate in models/training.py, which owns the full rule)."""
+    n_hold = round(HOLDBACK_FRACTION * y.size)
+    flagged = 0 if mask is None else int(np.count_nonzero(np.asarray(mask, dtype=bool)[y.size - n_hold :]))
+    valid = n_hold - flagged
+    # Clean but short data is the science gate's call; flags eating the slice are refused here.
+    if flagged == 0 or valid >= MIN_VALID_HELD_BACK:
+        return None
+    return (
+        f"refused: too few valid held-back readings ({valid} of {n_hold} unflagged, "
+        f"need {MIN_VALID_HELD_BACK}); the current model stays in use"
+    )
+
+
+def _swappable(result: Any) -> bool:
+    """Swap only an accepted result with a finite, real comparison behind it (never a refused one)."""
+    if not bool(result.accepted) or bool(getattr(result, "refused", False)):
+        return False
+    if "refused" in str(result.reason).lower() or int(result.n_windows) <= 0:
+        return False
+    before, after = float(result.rmse_before_mmhg), float(result.rmse_after_mmhg)
+    return bool(np.isfinite(before) and np.isfinite(after))
+
+
 def _reject(
     ctx: ServiceContext, runtime: PatientRuntime, job_id: str, summary: dict[str, Any], make_alarm: Any
 ) -> None:
     now = ctx.clock.now()
+    before, after = summary["rmse_before_mmhg"], summary["rmse_after_mmhg"]
     spec = make_alarm(
-        summary["reason"], summary["rmse_before_mmhg"], summary["rmse_after_mmhg"], now_s=now.timestamp()
+        summary["reason"],
+        float("nan") if before is None else before,
+        float("nan") if after is None else after,
+        now_s=now.timestamp(),
     )
     with ctx.db.write() as db:
         row = repo.get_job(db, job_id)

@@ -21,10 +21,13 @@ from app.services import alarms, finetune, serialize
 from app.services.alarms import utc_from_s
 from app.services.auth import Principal
 from app.services.context import ServiceContext, new_id
+from app.services.session_clock import session_now
 from app.services.sessions import open_runtime_checked
-from models.safety import Reading, SafetyDecision
+from app.services.timecheck import check_seq, check_time
+from models.safety import Reading, ReasonCode, SafetyDecision
 
 INGEST_ROLES = ("admin", "clinician", "device")
+RESCUE_CONTROLLER = "safety-rescue"  # what produced a profound-hypotension rescue: not the model
 
 
 @dataclass(frozen=True)
@@ -75,7 +78,12 @@ def _classify(
             stored = repo.readings_by_seq(db, runtime.session_id, [r.seq for r in batch])
     new: list[ReadingInput] = []
     duplicates: list[ReadingInput] = []
-    last_time = runtime.last_time
+    # The session clock is the newest *placed* reading: a flagged future time never moves it.
+    placed = runtime.safety.monitor.last_time_s
+    previous_seq = runtime.last_seq
+    server_now_s = ctx.clock.now().timestamp()
+    server_clock = not runtime.settings.readings_clock
+    future_after_s = server_now_s + ctx.settings.future_tolerance_s
     for i, reading in enumerate(batch):
         row = stored.get(reading.seq)
         if row is not None:
@@ -97,9 +105,17 @@ def _classify(
                 field=f"readings.{i}.seq",
                 code="seq_out_of_order",
             )
-        if last_time is not None and reading.time < last_time:
-            raise Invalid("time is earlier than the previous reading", field=f"readings.{i}.time")
-        last_time = reading.time
+        check_seq(reading.seq, previous_seq, f"readings.{i}.seq")
+        time_s = check_time(
+            reading.time,
+            placed_s=placed,
+            server_now_s=server_now_s,
+            server_clock=server_clock,
+            field=f"readings.{i}.time",
+        )
+        if not (server_clock and time_s > future_after_s):  # a future reading is stored, flagged, not placed
+            placed = time_s
+        previous_seq = reading.seq
         new.append(reading)
     return new, duplicates
 
@@ -109,7 +125,7 @@ def _original_result(
 ) -> dict[str, Any]:
     """A batch of repeats: the result computed after its latest seq, nothing stored."""
     last = batch[-1].seq
-    now = ctx.clock.now()
+    now = session_now(ctx, runtime)
     with ctx.db.read() as db:
         rec = repo.recommendation_after_seq(db, runtime.session_id, last)
         rows = repo.readings_by_seq(db, runtime.session_id, [r.seq for r in duplicates])
@@ -136,23 +152,30 @@ def _process(
     duplicates: list[ReadingInput],
 ) -> dict[str, Any]:
     now = ctx.clock.now()
-    now_s = now.timestamp()
+    server_now_s = now.timestamp()
+    readings_clock = runtime.settings.readings_clock
     safety = runtime.safety
     rows: list[ReadingRow] = []
+    placed: list[ReadingInput] = []  # readings placed in time (a flagged future/repeated time is not)
     verdict = None
     for reading in new:
         delivered = reading.delivered_rate_ml_min
         effective = delivered if delivered is not None else (safety.last_enacted_rate_ml_min or 0.0)
+        time_s = reading.time.timestamp()
+        before = safety.monitor.last_time_s
         verdict = safety.observe(
             Reading(
                 seq=reading.seq,
-                time_s=reading.time.timestamp(),
+                time_s=time_s,
                 map_mmhg=reading.map_mmhg,
                 delivered_rate_ml_min=effective,
-                received_s=now_s,
+                received_s=None if readings_clock else server_now_s,
             ),
-            now_s=now_s,
+            # readings clock: each reading is "now" when it arrives (replay faster than real time)
+            now_s=time_s if readings_clock else server_now_s,
         )
+        if safety.monitor.last_time_s != before:
+            placed.append(reading)
         rows.append(
             ReadingRow(
                 session_id=runtime.session_id,
@@ -166,6 +189,9 @@ def _process(
             )
         )
     assert verdict is not None
+    last_placed_s = safety.monitor.last_time_s
+    now_s = last_placed_s if readings_clock and last_placed_s is not None else server_now_s
+    clock_now = utc_from_s(now_s) if readings_clock else now
 
     # 1. Controller (only for the newest reading of the batch) and the safety supervisor.
     window = safety.encoder_window()
@@ -185,18 +211,24 @@ def _process(
     # transaction (one fsync): from here on the readings are acknowledged and survive a kill -9. No
     # answer or ack leaves before this commit; a crash before it loses only unacknowledged readings.
     rec_row = None
-    if window.ready:
+    # A rescue in profound hypotension is a recommendation even while the window is not full.
+    if window.ready or decision.fallback_reason == ReasonCode.RESCUE_PROFOUND_HYPOTENSION:
         rec_row = _recommendation_row(runtime, decision, outcome, new[-1], now, verdict.codes())
+    first_time = runtime.first_reading_time or (placed[0].time if placed else None)
     with ctx.db.write() as db:
         db.add_all(rows)
-        repo.advance_session(db, runtime.session_id, new[-1].seq, len(new), new[0].time, now)
+        repo.advance_session(db, runtime.session_id, new[-1].seq, len(new), first_time, now)
         if rec_row is not None:
             db.add(rec_row)
         stored_alarms = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
     runtime.last_seq = new[-1].seq
-    runtime.last_time = new[-1].time
-    runtime.first_reading_time = runtime.first_reading_time or new[0].time
+    if placed:
+        runtime.last_time = placed[-1].time
+        if last_placed_s is not None:
+            runtime.clock_anchor = (last_placed_s, server_now_s)
+    runtime.first_reading_time = first_time
     runtime.last_delivered_rate_ml_min = new[-1].delivered_rate_ml_min
+    alarms.note_stored(runtime, stored_alarms)
 
     # 3. Push frames, then maybe schedule a fine-tune (after the solve: a swap never races this step).
     if rec_row is not None:
@@ -205,11 +237,12 @@ def _process(
             {
                 "type": "recommendation",
                 "seq": rec_row.after_seq,
-                "recommendation": serialize.jsonable(serialize.recommendation(rec_row, now)),
+                "recommendation": serialize.jsonable(serialize.recommendation(rec_row, clock_now)),
             },
         )
     alarms.publish(ctx, stored_alarms)
-    finetune.maybe_schedule(ctx, runtime, new[-1].time)
+    if placed:  # the schedule runs on reading time (session minutes since the first placed reading)
+        finetune.maybe_schedule(ctx, runtime, placed[-1].time)
 
     flags_by_seq = {r.seq: list(r.quality_flags) for r in rows}
     return {
@@ -220,7 +253,7 @@ def _process(
         "readings_needed": window.readings_needed,
         "readings": [{"seq": r.seq, "duplicate": True, "quality_flags": []} for r in duplicates]
         + [{"seq": r.seq, "duplicate": False, "quality_flags": flags_by_seq[r.seq]} for r in new],
-        "recommendation": serialize.recommendation(rec_row, now) if rec_row is not None else None,
+        "recommendation": serialize.recommendation(rec_row, clock_now) if rec_row is not None else None,
     }
 
 
@@ -281,7 +314,13 @@ def _recommendation_row(
         rate_ml_min=float(decision.rate_ml_min),
         controller_rate_ml_min=decision.suggested_rate_ml_min,
         controller=(
-            result.controller if result is not None else (decision.controller or runtime.controller.name)
+            result.controller
+            if result is not None
+            else (
+                RESCUE_CONTROLLER
+                if decision.fallback_reason == ReasonCode.RESCUE_PROFOUND_HYPOTENSION
+                else (decision.controller or runtime.controller.name)
+            )
         ),
         mode=decision.mode.value,
         model_version=runtime.model_version,
@@ -302,16 +341,19 @@ def _recommendation_row(
 
 
 def stale_check(ctx: ServiceContext, runtime: PatientRuntime) -> None:
-    """Watchdog: once per silent stretch, raise the stale alarm (the latest recommendation already expired)."""
+    """Watchdog: escalate unacknowledged urgent alarms; once per silent stretch, raise the stale alarm
+    (the latest recommendation already expired). Runs on the session's clock."""
     if not runtime.lock.acquire(blocking=False):
         return  # an ingest is running: the stream is not stale
     try:
         now = ctx.clock.now()
-        decision = runtime.safety.check_stale(now.timestamp())
+        alarms.escalate_due(ctx, runtime, now)
+        decision = runtime.safety.check_stale(session_now(ctx, runtime).timestamp())
         if decision is None or not decision.alarms:
             return
         with ctx.db.write() as db:
             stored = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
+        alarms.note_stored(runtime, stored)
         # The stale decision is not a new recommendation (no new reading); its fallback rides on the frame.
         fallback = {
             "rate_ml_min": decision.rate_ml_min,

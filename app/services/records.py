@@ -19,6 +19,7 @@ from app.services.auth import (
     visible_session_ids,
 )
 from app.services.context import ServiceContext, new_id
+from app.services.session_clock import session_now
 
 
 def readings_page(
@@ -43,13 +44,13 @@ def latest_recommendation(ctx: ServiceContext, principal: Principal, session_id:
         row = repo.latest_recommendation(db, session_id)
         if row is None:
             raise NotFound("no recommendation yet (warming up)")
-        return serialize.recommendation(row, ctx.clock.now())
+        return serialize.recommendation(row, session_now(ctx, runtime))
 
 
 def recommendations_page(
     ctx: ServiceContext, principal: Principal, session_id: str, since_seq: int, limit: int
 ) -> dict[str, Any]:
-    now = ctx.clock.now()
+    now = session_now(ctx, ctx.registry.get(session_id))
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
         rows = repo.recommendations_page(db, session_id, since_seq, limit)

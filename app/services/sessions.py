@@ -159,6 +159,12 @@ def update(
             u_max = changes.get("u_max_ml_min", row.u_max_ml_min)
             if u_max > ctx.settings.absolute_max_rate_ml_min:
                 raise Invalid("u_max_ml_min exceeds RDSS_ABSOLUTE_MAX_RATE_ML_MIN", field="u_max_ml_min")
+            new_clock = (changes.get("safety") or {}).get("clock", dict(row.safety).get("clock", "server"))
+            if new_clock != dict(row.safety).get("clock", "server"):
+                raise Invalid(
+                    "safety.clock is set when the session is created and cannot change",
+                    field="safety.clock",
+                )
             before = _settings_of(row)
             for key, value in changes.items():
                 setattr(row, key, value)

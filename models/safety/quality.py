@@ -395,7 +395,9 @@ class SignalQualityMonitor:
         cfg = self.cfg
         low = math.isfinite(value) and cfg.zeroing_below_mmhg <= value < cfg.plausible_low_mmhg
         prev, prev_t = self._prev_value, self._prev_time_s
-        recent = prev_t is not None and time_s - prev_t <= (cfg.max_gap_fill_samples + 1.5) * cfg.sample_interval_s
+        recent = (
+            prev_t is not None and time_s - prev_t <= (cfg.max_gap_fill_samples + 1.5) * cfg.sample_interval_s
+        )
         follows = recent and prev is not None and abs(value - prev) <= cfg.jump_threshold_mmhg
         if low or usable:
             self._prev_value, self._prev_time_s = value, time_s
