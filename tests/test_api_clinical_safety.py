@@ -60,7 +60,7 @@ def test_profound_hypotension_gets_a_stored_rescue_recommendation_and_an_urgent_
     assert confirmed["status"] == "ok" and rec is not None
     assert rec["fallback_reason"] == "rescue_profound_hypotension" and rec["controller"] == "safety-rescue"
     assert rec["rate_ml_min"] == 100.0  # default rescue rate: u_max
-    assert any(r["code"] == "rescue_profound_hypotension" and "rescue" in r["detail"] for r in rec["reasons"])
+    assert any(r["code"] == "rescue_profound_hypotension" and "rescue" in r["message"] for r in rec["reasons"])
     assert all(b["recommendation"]["rate_ml_min"] == 100.0 for b in bodies[lows[2] :])
     profound = [a for a in alarms_of(client, s["id"], admin) if a["type"] == "profound_hypotension"]
     assert len(profound) == 1 and profound[0]["level"] == "urgent"
@@ -106,7 +106,7 @@ def test_a_solver_failure_below_the_floor_holds_the_last_recommended_rate(
     script(client, s["id"], ScriptedController(0.0, error=RuntimeError("solver crashed")))
     rec = send(client, clock, s["id"], admin, [55.6], start=WINDOW + 1, rate=88.4)[0]["recommendation"]
     assert rec["fallback_reason"] == "solver_exception" and rec["rate_ml_min"] == 100.0
-    assert any("never reduces the rate" in r["detail"] for r in rec["reasons"])
+    assert any("never reduces the rate" in r["message"] for r in rec["reasons"])
 
 
 # -- 3. the fine-tune gate on flagged held-back data ------------------------------------------------
