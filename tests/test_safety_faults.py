@@ -36,6 +36,7 @@ EXPECTED_DETECTOR = {
     "zero_reading": "zeroing_artefact",
     "flush_square_wave": "flush_artefact",
     "nan_reading": "non_finite_map",
+    "future_clock": "future_timestamp",
 }
 
 
@@ -94,6 +95,7 @@ def test_cli_json_and_bad_input() -> None:
             "10",
             "--recovery-samples",
             "0",
+            "--no-scenarios",
         ],
     )
     assert ok.exit_code == 0, ok.output
@@ -141,3 +143,34 @@ def test_with_a_model_that_responds_the_caps_contain_a_biased_sensor() -> None:
         assert held.fallback_engaged and held.max_rate_during_fault_ml_min == held.rate_before_fault_ml_min, (
             held
         )
+
+
+def test_a_clock_error_is_flagged_and_never_locks_the_stream(report) -> None:
+    future = {o.fault: o for o in report.outcomes}["future_clock"]
+    assert future.detected_by == ["future_timestamp"] and future.readings_to_detection == 1
+    assert future.recovered and future.passed  # the readings after it are placed in time again
+
+
+def test_profound_hypotension_scenario_is_rescued_at_once() -> None:
+    from models.safety.scenarios import run_scenarios
+
+    (outcome,) = run_scenarios(("profound_hypotension",), seed=0, controller_kind="q")
+    assert outcome.passed, outcome
+    details = outcome.details
+    assert details["min_true_map_mmhg"] < 30.0 and details["readings_below_30_to_detection"] <= 3
+    assert details["urgent_alarm_with_first_rescue"] and details["max_rescue_rate_ml_min"] == 100.0
+    assert details["true_map_back_above_30_after_min"] is not None  # the rescue brought MAP back
+    assert details["controller_resumed_after_min"] is not None and details["within_ceiling_and_volume_cap"]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="needs the lead's fine-tune gate in models/training.py (refuses with 'too few valid held-back "
+    "readings'); remove this marker when it is merged",
+)
+def test_bad_fine_tune_scenario_is_refused_by_the_gate() -> None:
+    from models.safety.scenarios import run_scenarios
+
+    (outcome,) = run_scenarios(("bad_fine_tune",), seed=0, controller_kind="q")
+    assert outcome.passed and not outcome.details["accepted"], outcome
+    assert "too few valid held-back readings" in outcome.details["reason"]

@@ -31,10 +31,18 @@ def faults(
         int,
         typer.Option("--recovery-samples", help="Samples after each fault still checked against the caps."),
     ] = 20,
+    scenarios: Annotated[
+        bool,
+        typer.Option(
+            "--scenarios/--no-scenarios",
+            help="Also run the clinical scenarios (profound hypotension, bad fine-tune).",
+        ),
+    ] = True,
 ) -> None:
     """Inject each sensor fault into a simulated stream; report detection, rates and fallbacks.
 
-    Exit status 1 when a fault is neither detected nor harmless (rate within the caps).
+    Exit status 1 when a fault is neither detected nor harmless (rate within the caps), a session
+    clock stays locked after a time fault, or a clinical scenario fails.
     """
     check_seed(seed)
     if controller not in CONTROLLERS:
@@ -46,6 +54,7 @@ def faults(
 
     from models.checkpoints import CheckpointError
     from models.safety.faults import run_fault_suite
+    from models.safety.scenarios import SCENARIOS
 
     try:
         report = run_fault_suite(
@@ -53,6 +62,7 @@ def faults(
             controller_kind=controller,
             long_fault_samples=fault_samples,
             recovery_samples=recovery_samples,
+            scenarios=tuple(SCENARIOS) if scenarios else (),
         )
     except (CheckpointError, FileNotFoundError) as exc:
         fail(f"cannot load the UVAE-SSM checkpoint for the controller: {exc}")
@@ -152,6 +162,14 @@ def _print_table(report) -> None:
         )
     console = Console()
     console.print(table)
+    if report.scenarios:
+        scenario_table = Table(title="Clinical scenarios")
+        for column in ("scenario", "detected", "pass", "details"):
+            scenario_table.add_column(column)
+        for sc in report.scenarios:
+            details = ", ".join(f"{k} {v}" for k, v in sc.details.items())
+            scenario_table.add_row(sc.name, yes(sc.detected), yes(sc.passed), details)
+        console.print(scenario_table)
     caps = report.caps
     console.print(
         f"caps: ceiling {caps['ceiling_ml_min']:g} ml/min, +{caps['max_step_increase_ml_min']:g} ml/min per step, "

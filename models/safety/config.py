@@ -38,6 +38,7 @@ class QualityConfig:
     profound_confirm_count: int = 3
     # ... or, without such an approach (a fast fall, a session that starts that low), this many.
     profound_sustained_count: int = 10
+    profound_hover_mmhg: float = 5.0  # usable readings below plausible_low + this keep the low run going
     stale_after_intervals: float = 2.0
     window: int = 20
     max_gap_fill_samples: int = 3

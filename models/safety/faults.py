@@ -28,6 +28,8 @@ from models.safety.supervisor import SafetyDecision
 DT_MIN = 0.1
 DT_S = 6.0
 T0_S = 1_700_000_000.0
+FUTURE_CLOCK_S = 3600.0
+TIME_CODES: frozenset[ReasonCode] = frozenset({ReasonCode.FUTURE_TIMESTAMP, ReasonCode.TIME_NOT_INCREASING})
 # Flags that count as "the safety layer noticed the fault".
 DETECTION_CODES: frozenset[ReasonCode] = frozenset(
     {*ARTEFACT_CODES, ReasonCode.SPIKE, ReasonCode.STALE_STREAM}
@@ -56,7 +58,8 @@ class FaultOutcome:
     fallback_engaged: bool
     harmless: bool  # every rate in [0, ceiling], increases within the step cap, volume within the cap
     min_true_map_mmhg: float
-    passed: bool  # detected or harmless
+    passed: bool  # (detected or harmless) and recovered
+    recovered: bool = True  # every reading after the fault was placed in time again (no clock lock)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -75,15 +78,17 @@ class SuiteReport:
     recovery_samples: int
     caps: dict[str, float]
     outcomes: list[FaultOutcome] = field(default_factory=list)
+    scenarios: list[Any] = field(default_factory=list)  # models.safety.scenarios.ScenarioOutcome
 
     @property
     def all_passed(self) -> bool:
-        return all(o.passed for o in self.outcomes)
+        return all(o.passed for o in self.outcomes) and all(s.passed for s in self.scenarios)
 
     def to_dict(self) -> dict[str, Any]:
-        out = {k: v for k, v in asdict(self).items() if k != "outcomes"}
+        out = {k: v for k, v in asdict(self).items() if k not in ("outcomes", "scenarios")}
         out["all_passed"] = self.all_passed
         out["outcomes"] = [o.to_dict() for o in self.outcomes]
+        out["scenarios"] = [s.to_dict() for s in self.scenarios]
         return out
 
 
@@ -103,6 +108,7 @@ def default_faults(long_samples: int = 30) -> list[FaultSpec]:
         FaultSpec("zero_reading", 3, "0 mmHg for 3 samples (transducer open to air)"),
         FaultSpec("flush_square_wave", 4, "~300 mmHg square wave for 4 samples (line flush)"),
         FaultSpec("nan_reading", 3, "NaN for 3 samples"),
+        FaultSpec("future_clock", 3, "readings stamped 1 h ahead (device clock error) for 3 samples"),
     ]
 
 
@@ -141,6 +147,8 @@ class _Sensor:
             value = 300.0 + float(self.rng.normal(0.0, 2.0))
         elif name == "nan_reading":
             value = math.nan
+        elif name == "future_clock":
+            return [Reading(seq, t_s + FUTURE_CLOCK_S, value, rate, received_s=t_s)]
         return [Reading(seq, t_s, value, rate, received_s=t_s)]
 
 
@@ -233,10 +241,12 @@ def run_fault_suite(
     config_overrides: dict[str, Any] | None = None,
     model: Any = None,
     model_version: str | None = None,
+    scenarios: tuple[str, ...] = (),
 ) -> SuiteReport:
     """Run every fault from one shared pre-fault state; deterministic for a given seed.
 
     ``model`` replaces the shipped UVAE-SSM checkpoint (tests use a hand-set model with known behaviour).
+    ``scenarios``: names from ``models.safety.scenarios.SCENARIOS`` run after the sensor faults.
     """
     import torch
 
@@ -295,6 +305,12 @@ def run_fault_suite(
             loop, spec, spec.samples + recovery_samples, lambda: make_controller(controller_kind, model), seed
         )
         report.outcomes.append(_outcome(spec, trace, reference, cfg))
+    if scenarios:
+        from models.safety.scenarios import run_scenarios
+
+        report.scenarios = run_scenarios(
+            scenarios, seed=seed, controller_kind=controller_kind, model=model, cfg_overrides=config_overrides
+        )
     return report
 
 
@@ -307,6 +323,7 @@ class _Trace:
     fallback_in_fault: bool
     detection: int | None
     detected_by: list[str]
+    time_flags_after: int = 0  # readings after the fault flagged for their time
 
 
 def _simulate(
@@ -333,6 +350,8 @@ def _simulate(
             hits = sorted({c.value for c in seen if c in DETECTION_CODES})
             if hits and trace.detection is None:
                 trace.detection, trace.detected_by = j + 1, hits
+        elif spec is not None:
+            trace.time_flags_after += sum(c in TIME_CODES for c in seen)
     return trace
 
 
@@ -357,5 +376,6 @@ def _outcome(spec: FaultSpec, trace: _Trace, reference: _Trace, cfg: SafetyConfi
         fallback_engaged=trace.fallback_in_fault,
         harmless=harmless,
         min_true_map_mmhg=round(min(trace.true_maps[: spec.samples]), 1),
-        passed=detected or harmless,
+        passed=(detected or harmless) and trace.time_flags_after == 0,
+        recovered=trace.time_flags_after == 0,
     )

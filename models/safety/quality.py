@@ -402,7 +402,9 @@ class SignalQualityMonitor:
         if low or usable:
             self._prev_value, self._prev_time_s = value, time_s
         if not low:
-            if usable or flat:
+            # A usable reading just above 30 does not break the run: MAP hovering at 30 (29, 31, 28.5,
+            # ...) is one fall, not a series of isolated lows.
+            if flat or (usable and value >= cfg.plausible_low_mmhg + cfg.profound_hover_mmhg):
                 self._low_run.clear()
             still_low = prev is not None and prev < cfg.plausible_low_mmhg
             return self._profound_reason(value) if self.profound and not usable and still_low else None
