@@ -77,3 +77,18 @@ def test_invalid_drive_configs_are_refused() -> None:
         DriveConfig(accelerate=0.0)
     with pytest.raises(ValueError, match="start_min"):
         DriveConfig(start_min=200.0, duration_min=180.0)
+
+
+def test_the_readings_clock_stamps_simulated_time_and_keeps_the_paper_schedule() -> None:
+    from clients.simulated_patient.driver import _Clock
+
+    (sim,) = make_patients(1, kind="cohort", scenarios=("2",), seed=1)
+    config = DriveConfig(accelerate=float("inf"), clock="readings", fine_tune=True, fine_tune_seed=5)
+    options = session_options(config, sim)
+    assert options["safety"] == {"clock": "readings"} and options["sample_interval_s"] == 6.0
+    assert options["fine_tune"]["start_min"] == 60.0 and options["fine_tune"]["seed"] == 5
+    clock = _Clock(readings_clock=True)
+    assert (clock.stamp(10) - clock.stamp(0)).total_seconds() == 60.0  # 6 s per step, whatever the wall
+    assert "safety" not in session_options(DriveConfig(), sim)
+    with pytest.raises(ValueError, match="clock"):
+        DriveConfig(clock="sundial")

@@ -13,9 +13,11 @@ from __future__ import annotations
 import asyncio
 import csv
 import io
+import itertools
 import json
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -87,6 +89,27 @@ def test_three_simulated_patients_in_closed_loop_over_http(server: ServerProcess
             assert kinds.count("reading") == len(history.readings)
             assert kinds.count("recommendation") == len(history.recommendations)
             assert kinds.count("infusion") == len(history.infusions)
+
+
+def test_a_readings_clock_patient_runs_faster_than_real_time(server: ServerProcess) -> None:
+    patients = make_patients(1, kind="mixed", scenarios=("2",), seed=12)
+    config = DriveConfig(
+        duration_min=END_MIN, start_min=START_MIN, accelerate=float("inf"), clock="readings", controller="q"
+    )
+    started = time.monotonic()
+    (run,) = asyncio.run(drive_patients(patients, config, base_url=server.url, token=server.token))
+    wall_s = time.monotonic() - started
+    assert run.errors == {}, run.errors
+    simulated_s = (END_MIN - START_MIN) * 60.0
+    assert wall_s < simulated_s  # 3 simulated minutes in less wall time
+    for step in run.steps:
+        rec = step.recommendation
+        assert step.status == "ok" and rec is not None and not rec.stale, step
+        assert rec.fallback_reason != "stale_stream" and not rec.quality_flags, rec
+    with BedsideClient(server.url, server.token) as client:
+        readings = client.history(run.session_id).readings
+    gaps = {(b.time - a.time).total_seconds() for a, b in itertools.pairwise(readings)}
+    assert gaps == {6.0}  # stamped on simulated time
 
 
 def test_stream_client_replays_after_a_cut_connection_without_duplicates(server: ServerProcess) -> None:

@@ -63,6 +63,16 @@ def main(
         bool, typer.Option(help="Keep the service's fine-tune schedule on (scaled to the clock).")
     ] = False,
     seed: Annotated[int, typer.Option(help="Patient i uses SEED + i.")] = 0,
+    clock: Annotated[
+        str,
+        typer.Option(
+            help="server = wall-clock stamps; readings = simulated time on a readings-clock session "
+            "(faster than real time with fresh recommendations and the paper's fine-tune schedule)."
+        ),
+    ] = "server",
+    fine_tune_seed: Annotated[
+        int | None, typer.Option(help="The sessions' fine_tune.seed (reproducible fine-tunes).")
+    ] = None,
     url: Annotated[
         str | None, typer.Option(help="A running service (default: start one on loopback).")
     ] = None,
@@ -89,6 +99,8 @@ def main(
             controller=controller,
             mode="closed_loop",
             fine_tune=fine_tune,
+            clock=clock,
+            fine_tune_seed=fine_tune_seed,
         )
         sims = make_patients(patients, kind=kind, scenarios=scenario_list, seed=seed)
     except ValueError as exc:
@@ -151,4 +163,6 @@ def _config_dict(config: DriveConfig) -> dict[str, Any]:
         "transport": config.transport,
         "controller": config.controller,
         "fine_tune": config.fine_tune,
+        "clock": config.clock,
+        "fine_tune_seed": config.fine_tune_seed,
     }

@@ -10,8 +10,12 @@ One step of one patient (k = step index, t_k = k * 0.1 min of simulated time):
    is reported to the service as an enacted infusion, as a pump would;
 4. advance the patient by one interval under ``u_k`` (and the scheduled bleed).
 
-Clocks. The service checks reading times against its own clock (future readings are flagged, old ones
-make recommendations stale), so readings always carry the wall-clock time at which they are sent.
+Clocks. With ``clock = "server"`` (the default) the service checks reading times against its own clock
+(future readings are flagged, old ones make recommendations stale), so readings carry the wall-clock
+time at which they are sent. With ``clock = "readings"`` the session runs on the readings' own times
+(``safety.clock = "readings"``): reading k is stamped ``start + k * 6 s`` of simulated time, the
+session keeps its 6-s interval and the paper's fine-tune schedule, and the patient can run as fast as
+the answers come (``accelerate = inf``) with a fresh recommendation every step.
 At ``accelerate = 1`` a reading goes out every 6 s, as at the bedside; at ``accelerate = a`` every
 ``6/a`` s, and the session's ``sample_interval_s`` is set to that interval (the service allows 1-60 s;
 for ``a`` > 6 it stays at 1 s and readings simply come faster than it, which the service accepts);
@@ -65,8 +69,12 @@ class DriveConfig:
     record_infusions: bool = True
     fine_tune: bool = False
     request_timeout_s: float = 30.0
+    clock: str = "server"  # "server": wall-clock stamps; "readings": simulated time (replay speed)
+    fine_tune_seed: int | None = None  # the session's fine_tune.seed (reproducible runs)
 
     def __post_init__(self) -> None:
+        if self.clock not in ("server", "readings"):
+            raise ValueError(f"clock must be 'server' or 'readings', got {self.clock!r}")
         if self.transport not in ("http", "ws"):
             raise ValueError(f"transport must be 'http' or 'ws', got {self.transport!r}")
         if not self.accelerate > 0:
@@ -81,7 +89,10 @@ class DriveConfig:
 
     @property
     def sample_interval_s(self) -> float:
-        """The session's nominal interval: readings may come faster (never flagged), not slower."""
+        """The session's nominal interval: readings may come faster (never flagged), not slower.
+        On the readings clock it is the simulated 6 s whatever the wall pace."""
+        if self.clock == "readings":
+            return REAL_INTERVAL_S
         interval = self.interval_s or REAL_INTERVAL_S
         return min(MAX_SAMPLE_INTERVAL_S, max(MIN_SAMPLE_INTERVAL_S, interval))
 
@@ -156,19 +167,27 @@ def session_options(config: DriveConfig, patient: SimulatedPatient) -> dict[str,
         fine_tune.update(
             start_min=60.0 * scale, every_min=30.0 * scale, stop_min=150.0 * scale, window_min=30.0 * scale
         )
-    return {
+    if config.fine_tune_seed is not None:
+        fine_tune["seed"] = config.fine_tune_seed
+    options: dict[str, Any] = {
         "controller": config.controller,
         "mode": config.mode,
         "sample_interval_s": config.sample_interval_s,
         "fine_tune": fine_tune,
     }
+    if config.clock == "readings":
+        options["safety"] = {"clock": "readings"}
+    return options
 
 
 class _Clock:
-    """Wall-clock timestamps that never go backwards (the service rejects decreasing times)."""
+    """Reading timestamps. Server clock: wall time that never goes backwards (the service rejects
+    decreasing times). Readings clock: simulated time, ``start + k * 6 s`` for step k."""
 
-    def __init__(self) -> None:
+    def __init__(self, readings_clock: bool = False) -> None:
         self._last = datetime.fromtimestamp(0, UTC)
+        self.readings_clock = readings_clock
+        self.start = datetime.now(UTC)
 
     def now(self) -> datetime:
         now = datetime.now(UTC)
@@ -176,6 +195,12 @@ class _Clock:
             now = self._last + timedelta(microseconds=1)
         self._last = now
         return now
+
+    def stamp(self, k: int) -> datetime:
+        """The time of step k's reading."""
+        if self.readings_clock:
+            return self.start + timedelta(seconds=k * REAL_INTERVAL_S)
+        return self.now()
 
 
 @dataclass
@@ -203,7 +228,7 @@ async def prepare_patient(
         session = await client.create_session(sim.label, sim.weight_kg, **session_options(config, sim))
     except BedsideError as exc:
         _count(run, observer, index, error_kind(exc))
-        return _LiveState(run, _Clock(), math.nan, 0.0, -1)
+        return _LiveState(run, _Clock(config.clock == "readings"), math.nan, 0.0, -1)
     run.session_id = session.id
     patient = sim.patient
     measured = patient.reset()
@@ -214,7 +239,7 @@ async def prepare_patient(
         history.append((measured, 0.0))
         measured = patient.step(0.0)
         k += 1
-    return _LiveState(run, _Clock(), float(measured), 0.0, k, history)
+    return _LiveState(run, _Clock(config.clock == "readings"), float(measured), 0.0, k, history)
 
 
 def _count(run: PatientRun, observer: DriveObserver, index: int, kind: str) -> None:
@@ -274,7 +299,7 @@ async def run_live(
             if delay > 0:
                 await asyncio.sleep(delay)
             sent_at = scheduled if config.interval_s > 0 else loop.time()
-            reading = ReadingIn(k, state.clock.now(), float(measured), float(previous_rate))
+            reading = ReadingIn(k, state.clock.stamp(k), float(measured), float(previous_rate))
             try:
                 status, recommendation = await _send(client, stream, session_id, reading, config)
             except BedsideError as exc:
@@ -354,13 +379,14 @@ async def _prime(
     window = history[-ENCODER_WINDOW:]
     first_seq = next_seq - len(window)
     now = clock.now()
+
+    def stamp(j: int) -> datetime:
+        if clock.readings_clock:
+            return clock.stamp(first_seq + j)
+        return now - timedelta(seconds=sample_interval_s * (len(window) - 1 - j))
+
     readings = [
-        ReadingIn(
-            first_seq + j,
-            now - timedelta(seconds=sample_interval_s * (len(window) - 1 - j)),
-            float(map_mmhg),
-            float(rate),
-        )
+        ReadingIn(first_seq + j, stamp(j), float(map_mmhg), float(rate))
         for j, (map_mmhg, rate) in enumerate(window)
     ]
     await client.post_readings(session_id, readings)
