@@ -125,7 +125,7 @@ def infusions_page(
 def history(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
     from app.services import sessions
 
-    now = ctx.clock.now()
+    now = session_now(ctx, ctx.registry.get(session_id))
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id, "admin", "clinician")
         data = repo.all_for_session(db, session_id)
