@@ -60,7 +60,9 @@ def test_profound_hypotension_gets_a_stored_rescue_recommendation_and_an_urgent_
     assert confirmed["status"] == "ok" and rec is not None
     assert rec["fallback_reason"] == "rescue_profound_hypotension" and rec["controller"] == "safety-rescue"
     assert rec["rate_ml_min"] == 100.0  # default rescue rate: u_max
-    assert any(r["code"] == "rescue_profound_hypotension" and "rescue" in r["message"] for r in rec["reasons"])
+    assert any(
+        r["code"] == "rescue_profound_hypotension" and "rescue" in r["message"] for r in rec["reasons"]
+    )
     assert all(b["recommendation"]["rate_ml_min"] == 100.0 for b in bodies[lows[2] :])
     profound = [a for a in alarms_of(client, s["id"], admin) if a["type"] == "profound_hypotension"]
     assert len(profound) == 1 and profound[0]["level"] == "urgent"
@@ -312,3 +314,20 @@ def test_readings_clock_reading_times_must_still_increase(
     assert back.status_code == 422
     day = post(client, s["id"], admin, [reading(1, 70.0, t0=base + timedelta(days=2))])
     assert day.status_code == 422 and "jumps" in day.json()["detail"]
+
+
+def test_the_hold_below_the_floor_survives_a_restart(settings: Any, clock: ManualClock) -> None:
+    from app.main import create_app
+    from tests.conftest import bearer
+
+    with TestClient(create_app(settings, clock=clock)) as first:
+        admin = bearer(settings.admin_token_file.read_text().strip())
+        s = new_session(first, admin)
+        script(first, s["id"], ScriptedController(100.0, lower_mmhg=50.0))
+        maps = [55.0 + 0.4 * (k % 3) for k in range(WINDOW + 1)]
+        top = send(first, clock, s["id"], admin, maps, start=0, rate=88.4)[-1]["recommendation"]
+        assert top["rate_ml_min"] == 100.0
+    with TestClient(create_app(settings, clock=clock)) as second:
+        script(second, s["id"], ScriptedController(0.0, error=RuntimeError("solver crashed")))
+        rec = send(second, clock, s["id"], admin, [55.6], start=WINDOW + 1, rate=88.4)[0]["recommendation"]
+        assert rec["fallback_reason"] == "solver_exception" and rec["rate_ml_min"] == 100.0

@@ -65,6 +65,7 @@ class Registry:
         model_version: str,
         recent: Sequence[Any] = (),
         last_enacted_rate_ml_min: float | None = None,
+        last_recommended_rate_ml_min: float | None = None,
     ) -> PatientRuntime:
         """A runtime for a session row; ``recent`` readings (oldest first) rebuild the safety monitor."""
         settings = PatientSettings.from_row(row)
@@ -75,6 +76,8 @@ class Registry:
             mode=Mode(row.mode),
             last_enacted_rate_ml_min=last_enacted_rate_ml_min,
         )
+        # Below the floor a fallback holds at least the last recommendation, across a restart too.
+        safety.state.last_recommended_rate_ml_min = last_recommended_rate_ml_min
         controller = make_controller(settings.controller, model, settings.controller_config())
         last = recent[-1] if recent else None
         runtime = PatientRuntime(

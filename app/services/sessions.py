@@ -317,11 +317,18 @@ def restore_all(ctx: ServiceContext) -> int:
             last_enacted = None
             if infusion is not None and (not recent or infusion.started_at >= recent[-1].time):
                 last_enacted = infusion.rate_ml_min
-            loaded.append((row, mv, recent, last_enacted))
-    for row, mv, recent, last_enacted in loaded:
+            latest = repo.latest_recommendation(db, row.id)
+            last_recommended = latest.rate_ml_min if latest is not None else None
+            loaded.append((row, mv, recent, last_enacted, last_recommended))
+    for row, mv, recent, last_enacted, last_recommended in loaded:
         model = ctx.registry.model_from_blob(mv.id, mv.weights)
         ctx.registry.build(
-            row, model=model, model_version=mv.version, recent=recent, last_enacted_rate_ml_min=last_enacted
+            row,
+            model=model,
+            model_version=mv.version,
+            recent=recent,
+            last_enacted_rate_ml_min=last_enacted,
+            last_recommended_rate_ml_min=last_recommended,
         )
         log.info(
             "restored session %s at model version %s (%d recent readings)", row.id, mv.version, len(recent)

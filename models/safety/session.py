@@ -88,6 +88,9 @@ class SessionSafety:
             if math.isfinite(rate) and newer:
                 self.state.set_enacted(rate, reading.time_s)
             self._last_seq = reading.seq
+        latest = verdict.map_mmhg if verdict.usable else verdict.latest_map_mmhg
+        if latest is not None and math.isfinite(latest):
+            self.state.latest_map_mmhg = latest  # known to the stale watchdog's hold, after a restore too
         self._undecided.append(verdict)
         del self._undecided[:-64]
         return verdict
