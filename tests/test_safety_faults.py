@@ -163,11 +163,6 @@ def test_profound_hypotension_scenario_is_rescued_at_once() -> None:
     assert details["controller_resumed_after_min"] is not None and details["within_ceiling_and_volume_cap"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="needs the lead's fine-tune gate in models/training.py (refuses with 'too few valid held-back "
-    "readings'); remove this marker when it is merged",
-)
 def test_bad_fine_tune_scenario_is_refused_by_the_gate() -> None:
     from models.safety.scenarios import run_scenarios
 

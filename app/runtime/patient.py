@@ -8,6 +8,7 @@ until it finishes, so a later solve cannot run on the same warm start concurrent
 from __future__ import annotations
 
 import threading
+from collections import deque
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
@@ -17,6 +18,9 @@ import numpy as np
 from models.control import Controller, ControllerConfig, ControlResult, make_controller
 from models.safety import Mode, SafetyConfig, SessionSafety
 from models.uvae_ssm import UVAESSM
+
+
+DISTURBANCE_HISTORY = 1200  # solves: the longest fine-tune window at one reading per 6 s (2 h)
 
 
 @dataclass(frozen=True)
@@ -100,6 +104,9 @@ class PatientRuntime:
     escalations: dict[str, int] = field(default_factory=dict)  # alarm id -> re-notifications sent
     urgent_open: bool = True  # may have unacknowledged urgent alarms (checked by the watchdog)
     open: bool = True
+    # the controller's disturbance estimate per solve (newest last): the fine-tune gate refuses windows
+    # in which it moved (a bleed starting or stopping); lost at a restart, then the check is skipped
+    disturbance_history: deque[float] = field(default_factory=lambda: deque(maxlen=DISTURBANCE_HISTORY))
     lock: threading.RLock = field(default_factory=threading.RLock)
     solve_lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -119,7 +126,9 @@ class PatientRuntime:
         self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float
     ) -> ControlResult:
         with self.solve_lock:
-            return self.controller.solve(map_window, infusion_window, previous_rate_ml_min)
+            result = self.controller.solve(map_window, infusion_window, previous_rate_ml_min)
+            self.disturbance_history.append(float(result.disturbance_ml_min))
+            return result
 
     def swap_model(self, model: UVAESSM, version: str, version_id: str) -> None:
         """Install a validated fine-tuned model (caller holds ``lock``)."""

@@ -224,6 +224,7 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
             base = weights.private_copy(runtime.model)
             version_before, parent_id = runtime.model_version, runtime.model_version_id
             interval_s = runtime.settings.sample_interval_s
+            recent_disturbance = list(runtime.disturbance_history)
         params = row.params
         n = max(2, round(float(params["window_min"]) * 60.0 / interval_s))
         y, u, mask = training_data(ctx, row.session_id, int(params["trigger_seq"]), n)
@@ -240,6 +241,8 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
             }
             _reject(ctx, runtime, job_id, refused, fine_tune_rejected_alarm)
             return
+        # the controller's disturbance estimates over the window, when it solved at every reading of it
+        disturbance = np.asarray(recent_disturbance[-y.size :]) if len(recent_disturbance) >= y.size else None
         result = fine_tune_transition(
             base,
             y,
@@ -248,6 +251,8 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
             seed=int(params["seed"]),
             should_stop=should_stop,
             artefact_mask=mask,
+            reference=ctx.registry.base_model,
+            disturbance_ml_min=disturbance,
         )
         summary: dict[str, Any] = {
             "accepted": bool(result.accepted),
@@ -257,6 +262,10 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
             "epochs_run": int(result.epochs_run),
             "reason": str(result.reason),
             "n_readings": int(y.size),
+            "gain_before_mmhg": _finite_or_none(result.gain_before_mmhg),
+            "gain_after_mmhg": _finite_or_none(result.gain_after_mmhg),
+            "gain_reference_mmhg": _finite_or_none(result.gain_reference_mmhg),
+            "checks": result.checks,
         }
         if result.cancelled or should_stop():
             _finish(ctx, job_id, "CANCELLED", result=summary)
@@ -268,6 +277,10 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
     except Exception as exc:
         log.exception("fine-tune job %s failed", job_id)
         _finish(ctx, job_id, "FAILED", error=f"{type(exc).__name__}: {exc}")
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
 
 
 def held_back_refusal(y: np.ndarray, mask: np.ndarray | None) -> str | None:

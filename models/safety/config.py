@@ -41,6 +41,8 @@ class QualityConfig:
     profound_hover_mmhg: float = 5.0  # usable readings below plausible_low + this keep the low run going
     stale_after_intervals: float = 2.0
     window: int = 20
+    # readings kept for the controller: the encoder window plus the disturbance estimate's fit stretch
+    history: int = 50
     max_gap_fill_samples: int = 3
     max_filled_in_window: int = 5
 

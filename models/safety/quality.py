@@ -180,7 +180,7 @@ class SignalQualityMonitor:
     profound: bool = field(default=False, init=False)
 
     def __post_init__(self) -> None:
-        self._slots = deque(maxlen=self.cfg.window)
+        self._slots = deque(maxlen=max(self.cfg.window, self.cfg.history))
         self._baseline = deque(maxlen=self.cfg.baseline_count)
 
     @classmethod
@@ -253,11 +253,13 @@ class SignalQualityMonitor:
         )
 
     def encoder_window(self) -> EncoderWindow:
+        """The newest ``history`` readings for the controller; readiness is judged on the newest ``window``."""
         cfg = self.cfg
-        slots = list(self._slots)
+        history = list(self._slots)
+        slots = history[-cfg.window :]
         filled = sum(slot.filled for slot in slots)
-        maps = np.array([slot.map_mmhg for slot in slots], dtype=np.float64)
-        rates = np.array([slot.rate_ml_min for slot in slots], dtype=np.float64)
+        maps = np.array([slot.map_mmhg for slot in history], dtype=np.float64)
+        rates = np.array([slot.rate_ml_min for slot in history], dtype=np.float64)
         reason: Reason | None = None
         needed = 0
         if len(slots) < cfg.window:
