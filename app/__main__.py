@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import logging
 from typing import Annotated
 
 import typer
@@ -56,16 +55,18 @@ def serve(
     import uvicorn
 
     from app.main import create_app
+    from app.observability.logs import configure as configure_json_logs
 
     settings = _settings()
     _migrate(settings)
-    level = settings.log_level.upper()
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_json_logs(settings.log_level)
     uvicorn.run(
         create_app(settings),
         host=host or settings.host,
         port=port or settings.port,
         log_level=settings.log_level.lower(),
+        log_config=None,  # keep the JSON handler configured above for uvicorn's loggers too
+        access_log=False,  # the app logs one JSON event per request (app.observability.logs)
         workers=1,
     )
 

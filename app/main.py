@@ -12,8 +12,11 @@ from fastapi import FastAPI
 
 from app.api import errors as api_errors
 from app.api import health, jobs, openapi, readings, sessions, stream
+from app.api import metrics as metrics_api
 from app.db.engine import Database, make_engine
 from app.db.migrate import upgrade
+from app.observability import metrics
+from app.observability.logs import RequestLog
 from app.runtime.broker import EventBroker
 from app.runtime.clock import Clock, SystemClock
 from app.runtime.jobs import JobRunner
@@ -94,6 +97,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         ctx = await to_thread.run_sync(build_context, settings, clock)
         await to_thread.run_sync(start, ctx)
         app.state.ctx = ctx
+        metrics.LIVE.track(ctx)
         watchdog = asyncio.create_task(_watchdog(ctx))
         try:
             yield
@@ -101,6 +105,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
             watchdog.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await watchdog
+            metrics.LIVE.untrack(ctx)
             await to_thread.run_sync(_stop, ctx)
 
     app = FastAPI(
@@ -112,6 +117,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
     app.state.settings = settings
     api_errors.install(app)
     app.add_middleware(api_errors.BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(RequestLog)  # outermost: times and logs everything, 413s included
     for router in (
         health.router,
         sessions.router,
@@ -119,6 +125,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         jobs.router,
         jobs.admin_router,
         stream.router,
+        metrics_api.router,
     ):
         app.include_router(router)
     openapi.install(app)

@@ -9,12 +9,15 @@ left for other processes (the CLI, migrations). The pool holds a connection for 
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session
+
+from app.observability.metrics import DB_COMMIT_SECONDS, DB_LOCK_WAIT_SECONDS
 
 _IMMEDIATE = "rdss_immediate"
 POOL_SIZE = 48
@@ -71,10 +74,20 @@ class Database:
 
         Writers of this process run one at a time; the commit happens before the lock is released.
         """
+        waiting = time.perf_counter()
         with self._write_lock, self.engine.connect() as conn:
+            DB_LOCK_WAIT_SECONDS.observe(time.perf_counter() - waiting)
             conn.execution_options(**{_IMMEDIATE: True})
-            with Session(bind=conn, expire_on_commit=False) as session, session.begin():
-                yield session
+            with Session(bind=conn, expire_on_commit=False) as session:
+                session.begin()
+                try:
+                    yield session
+                except BaseException:
+                    session.rollback()
+                    raise
+                committing = time.perf_counter()
+                session.commit()
+                DB_COMMIT_SECONDS.observe(time.perf_counter() - committing)
 
     def dispose(self) -> None:
         self.engine.dispose()

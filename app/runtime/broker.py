@@ -34,6 +34,10 @@ class EventBroker:
         with self._lock:
             self._subs[sub.session_id].discard(sub)
 
+    def subscriber_count(self) -> int:
+        with self._lock:
+            return sum(len(subs) for subs in self._subs.values())
+
     def publish(self, session_id: str, frame: dict[str, Any]) -> None:
         with self._lock:
             subs = list(self._subs.get(session_id, ()))

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+
+from app.observability.metrics import JOB_SECONDS
 
 log = logging.getLogger(__name__)
 
@@ -18,6 +21,14 @@ class JobRunner:
         self._stops: dict[str, threading.Event] = {}
         self._waiting = 0
         self._idle = threading.Condition(self._lock)
+
+    def queued(self) -> int:
+        with self._lock:
+            return self._waiting
+
+    def running(self) -> int:
+        with self._lock:
+            return len(self._stops) - self._waiting
 
     def has_room(self) -> bool:
         with self._lock:
@@ -36,11 +47,16 @@ class JobRunner:
     def _run(self, job_id: str, work: Callable[[Callable[[], bool]], None], stop: threading.Event) -> None:
         with self._lock:
             self._waiting -= 1
+        started, outcome = time.perf_counter(), "finished"
         try:
             work(stop.is_set)
         except Exception:  # the work records its own failure; this is the last line of defence
+            outcome = "crashed"
             log.exception("job %s crashed", job_id)
         finally:
+            JOB_SECONDS.labels("cancelled" if stop.is_set() and outcome == "finished" else outcome).observe(
+                time.perf_counter() - started
+            )
             with self._lock:
                 self._stops.pop(job_id, None)
                 self._idle.notify_all()

@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 from app.db import repositories as repo
 from app.db.tables import AlarmRow
 from app.errors import NotFound
+from app.observability import metrics
 from app.services import audit, serialize
 from app.services.auth import Principal, can_see, require_role, require_session_access
 from app.services.context import ServiceContext, new_id
@@ -61,6 +62,7 @@ def store_specs(db: Session, session_id: str, specs: Any, now: datetime) -> list
 def publish(
     ctx: ServiceContext, stored: list[tuple[AlarmRow, bool]], extra: dict[str, Any] | None = None
 ) -> None:
+    metrics.observe_alarms([(row.type, row.level) for row, _ in stored])  # stored = committed by now
     for row, push in stored:
         if push:
             frame = {"type": "alarm", "seq": row.after_seq, "alarm": serialize.jsonable(serialize.alarm(row))}

@@ -9,6 +9,7 @@ the readings, the recommendation and the alarms in one transaction (now the read
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -16,6 +17,7 @@ from typing import Any
 from app.db import repositories as repo
 from app.db.tables import ReadingRow, RecommendationRow
 from app.errors import Conflict, Invalid
+from app.observability import metrics
 from app.runtime.patient import PatientRuntime
 from app.services import alarms, finetune, serialize
 from app.services.alarms import utc_from_s
@@ -53,6 +55,7 @@ def ingest(
             raise Conflict("the session is closed", code="session_closed")
         new, duplicates = _classify(ctx, runtime, batch)
         if not new:
+            metrics.DUPLICATES.inc(len(duplicates))
             return _original_result(ctx, runtime, batch, duplicates)
         return _process(ctx, principal, runtime, new, duplicates)
 
@@ -135,6 +138,7 @@ def _process(
     new: list[ReadingInput],
     duplicates: list[ReadingInput],
 ) -> dict[str, Any]:
+    started = time.perf_counter()
     now = ctx.clock.now()
     now_s = now.timestamp()
     safety = runtime.safety
@@ -210,6 +214,7 @@ def _process(
         )
     alarms.publish(ctx, stored_alarms)
     finetune.maybe_schedule(ctx, runtime, new[-1].time)
+    metrics.observe_ingest(rec_row, len(new), len(duplicates), started)
 
     flags_by_seq = {r.seq: list(r.quality_flags) for r in rows}
     return {
