@@ -12,6 +12,7 @@ from fastapi import FastAPI
 
 from app.api import errors as api_errors
 from app.api import health, jobs, openapi, readings, sessions, stream
+from app.api import dashboard
 from app.api import metrics as metrics_api
 from app.db.engine import Database, make_engine
 from app.db.migrate import upgrade
@@ -128,6 +129,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         metrics_api.router,
     ):
         app.include_router(router)
+    dashboard.install(app)
     openapi.install(app)
     return app
 
