@@ -10,9 +10,8 @@ from collections.abc import AsyncIterator
 from anyio import to_thread
 from fastapi import FastAPI
 
+from app.api import dashboard, health, jobs, openapi, readings, sessions, stream
 from app.api import errors as api_errors
-from app.api import health, jobs, openapi, readings, sessions, stream
-from app.api import dashboard
 from app.api import metrics as metrics_api
 from app.db.engine import Database, make_engine
 from app.db.migrate import upgrade

@@ -137,7 +137,9 @@ def test_dashboard_follows_a_live_patient(server: ServerProcess, tmp_path: Path)
             assert seen_seq >= PRIME - 1
 
             # The stream goes on: the numbers, the chart and the recommendation follow it.
-            page.wait_for_function(f"Number(document.querySelector('#num-seq').textContent) >= {seen_seq + 3}")
+            page.wait_for_function(
+                f"Number(document.querySelector('#num-seq').textContent) >= {seen_seq + 3}"
+            )
             page.wait_for_function(f"window.rdssDashboard.state.cur.lastRecSeq >= {seen_rec + 3}")
             assert page.evaluate("window.rdssDashboard.measuredPoints()") >= seen_points + 3
             assert page.evaluate("window.rdssDashboard.horizonPoints()") >= 20  # 20 steps (+ the start point)
@@ -165,7 +167,13 @@ def test_dashboard_follows_a_live_patient(server: ServerProcess, tmp_path: Path)
             acked = [a for a in client.list_alarms(session.id).items if a.id == alarm_id]
             assert acked and acked[0].acknowledged_by == "dr. browser" and not acked[0].active
 
-            page.wait_for_function("document.querySelector('#alarms').textContent.includes('ack by')")
+            # A fine-tune (1 epoch, the server's cap) shows up as a job event from its WebSocket frames.
+            job = client.request_fine_tune(session.id, epochs=1, window_min=2.0)
+            page.wait_for_function(
+                "/SUCCEEDED|FAILED/.test(document.querySelector('#jobs').textContent)", timeout=120_000
+            )
+            finished = client.get_job(job.id)
+            assert finished.status in page.text_content("#jobs") and finished.status == "SUCCEEDED", finished
             page.wait_for_timeout(500)  # let the chart draw the newest frame
             shot = tmp_path / "dashboard.png"
             page.screenshot(path=str(shot), full_page=True)
@@ -182,7 +190,13 @@ def test_dashboard_follows_a_live_patient(server: ServerProcess, tmp_path: Path)
             assert page.evaluate("document.querySelector('#numbers').classList.contains('stale')")
         except Exception:
             page.screenshot(path=str(tmp_path / "failure.png"), full_page=True)
-            print("page console:", *console, *console_errors, f"failure screenshot: {tmp_path / 'failure.png'}", sep="\n")
+            print(
+                "page console:",
+                *console,
+                *console_errors,
+                f"failure screenshot: {tmp_path / 'failure.png'}",
+                sep="\n",
+            )
             raise
         finally:
             streamer.stop.set()

@@ -344,10 +344,11 @@ function buildCharts(cur) {
         { label: "recommended", stroke: "#c77700", width: 2, paths: stepped(), spanGaps: true, points: { show: false } },
         { label: "enacted (pump records)", stroke: "#0a7d32", width: 2, paths: stepped(), spanGaps: true, points: { show: false } },
         { label: "delivered (reported with readings)", stroke: "#1f4fd1", width: 1, paths: stepped(), spanGaps: true, dash: [2, 2], points: { show: false } },
+        { label: "planned (horizon)", stroke: "#c77700", width: 1.5, paths: stepped(), spanGaps: true, dash: [6, 4], points: { show: false } },
       ],
       axes: [{}, { label: "ml/min" }],
     },
-    [[], [], [], []],
+    [[], [], [], [], []],
     $("#rate-chart")
   );
   window.addEventListener("resize", () => {
@@ -384,15 +385,23 @@ function mapData(cur) {
 function rateData(cur) {
   const cols = new Map();
   const put = (t, i, v) => {
-    if (!cols.has(t)) cols.set(t, [null, null, null]);
+    if (!cols.has(t)) cols.set(t, [null, null, null, null]);
     cols.get(t)[i] = v;
   };
   for (const r of cur.recs.values()) put(tsec(r.reading_time), 0, r.rate_ml_min);
   for (const inf of cur.infusions) put(tsec(inf.started_at), 1, inf.rate_ml_min);
   for (const r of cur.readings) if (r.delivered_rate_ml_min !== null) put(tsec(r.time), 2, r.delivered_rate_ml_min);
+  const rec = latestRec(cur);
+  if (rec) {
+    // The plan over the horizon: step k's rate applies from the reading time + (k-1) intervals.
+    const t0 = tsec(rec.reading_time);
+    const dt = rec.horizon.length ? rec.horizon[0].time_offset_min * 60 : 0;
+    for (const h of rec.horizon) put(t0 + h.time_offset_min * 60 - dt, 3, h.planned_rate_ml_min);
+    if (rec.horizon.length) put(t0 + rec.horizon[rec.horizon.length - 1].time_offset_min * 60, 3, rec.horizon[rec.horizon.length - 1].planned_rate_ml_min);
+  }
   const ts = [...cols.keys()].sort((a, b) => a - b);
   const col = (i) => ts.map((t) => cols.get(t)[i]);
-  return [ts, col(0), col(1), col(2)];
+  return [ts, col(0), col(1), col(2), col(3)];
 }
 
 function latestRec(cur) {
