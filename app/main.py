@@ -10,7 +10,7 @@ from collections.abc import AsyncIterator
 from anyio import to_thread
 from fastapi import FastAPI
 
-from app.api import dashboard, health, jobs, openapi, readings, sessions, stream
+from app.api import dashboard, fhir, health, jobs, openapi, readings, sessions, stream
 from app.api import errors as api_errors
 from app.api import metrics as metrics_api
 from app.db.engine import Database, make_engine
@@ -126,6 +126,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         jobs.admin_router,
         stream.router,
         metrics_api.router,
+        fhir.router,
     ):
         app.include_router(router)
     dashboard.install(app)

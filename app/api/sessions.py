@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Body, Query, Response, status
@@ -21,11 +22,12 @@ from app.schemas.admin import GrantIn
 from app.schemas.history import HistoryExport
 from app.schemas.jobs import ModelVersionList
 from app.schemas.sessions import ModeChange, SessionCreate, SessionOut, SessionPage, SessionUpdate
-from app.services import records, sessions
+from app.services import fhir, records, sessions
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"], responses=ERRORS)
 # The CSV export of the JSON example, written by the exporter itself.
 HISTORY_CSV_EXAMPLE = records.history_csv(ex.HISTORY)
+HISTORY_FHIR_EXAMPLE = fhir.history_bundle(ex.HISTORY, datetime(2026, 12, 13, 9, 30, tzinfo=UTC))
 
 
 @router.post(
@@ -166,8 +168,17 @@ def model_versions(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalD
                         csv=("format=csv: one table, first column record_type", HISTORY_CSV_EXAMPLE)
                     ),
                 },
+                fhir.FHIR_JSON: {
+                    "schema": {"type": "object", "description": "A FHIR R4 collection Bundle"},
+                    "examples": named_examples(
+                        fhir=(
+                            "format=fhir: readings as Observations, infusions as MedicationAdministration",
+                            HISTORY_FHIR_EXAMPLE,
+                        )
+                    ),
+                },
             },
-            "description": "JSON object or one CSV table (see docs/API.md)",
+            "description": "JSON object, one CSV table or a FHIR R4 Bundle (see docs/API.md)",
         }
     },
 )
@@ -176,10 +187,14 @@ def history(
     ctx: CtxDep,
     principal: PrincipalDep,
     format: Annotated[
-        Literal["json", "csv"],
+        Literal["json", "csv", "fhir"],
         Query(
-            description="json or csv",
-            openapi_examples=named_examples(json=("one JSON object", "json"), csv=("one CSV table", "csv")),
+            description="json, csv or fhir (a FHIR R4 Bundle)",
+            openapi_examples=named_examples(
+                json=("one JSON object", "json"),
+                csv=("one CSV table", "csv"),
+                fhir=("a FHIR R4 Bundle", "fhir"),
+            ),
         ),
     ] = "json",
 ) -> Response:
@@ -188,6 +203,9 @@ def history(
     from app.services.serialize import jsonable
 
     export = records.history(ctx, principal, session_id)
+    if format == "fhir":
+        bundle = fhir.history_bundle(export, ctx.clock.now())
+        return Response(json.dumps(bundle, allow_nan=False), media_type=fhir.FHIR_JSON)
     if format == "csv":
         return Response(
             records.history_csv(export),
