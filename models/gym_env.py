@@ -35,7 +35,7 @@ the same seeds face identical patients. ``options``: ``scenario`` ("1".."4"), ``
 from __future__ import annotations
 
 from functools import cache
-from typing import TYPE_CHECKING, Any, ClassVar, SupportsFloat
+from typing import TYPE_CHECKING, Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -66,7 +66,7 @@ def _shipped_bnssm() -> BNSSM:
 
 
 class FluidResuscitationEnv(gym.Env[np.ndarray, np.ndarray]):
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata = {"render_modes": []}  # noqa: RUF012  (gymnasium declares it a plain attribute)
 
     def __init__(
         self,
@@ -101,6 +101,7 @@ class FluidResuscitationEnv(gym.Env[np.ndarray, np.ndarray]):
         self._k = 0
         self._k_end = 0
         self._volume_ml = 0.0
+        self._episode: tuple[str, str, int] = (self.scenario_name, kind, 0)
 
     # ------------------------------------------------------------------ gymnasium API
 
@@ -129,8 +130,8 @@ class FluidResuscitationEnv(gym.Env[np.ndarray, np.ndarray]):
             self._rates.append(0.0)
             self._maps.append(self._patient.step(0.0))
         self._k, self._k_end, self._volume_ml = k_on, step_index(duration), 0.0
-        info = self._info(scenario.name, kind, int(patient_seed))
-        self._episode = {"scenario": scenario.name, "kind": kind, "patient_seed": int(patient_seed)}
+        self._episode = (scenario.name, kind, int(patient_seed))
+        info = self._info(*self._episode)
         return self._observation(), info
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -148,7 +149,7 @@ class FluidResuscitationEnv(gym.Env[np.ndarray, np.ndarray]):
         true_map = float(self._patient.map_true_mmhg)
         reward = self.reward(true_map, rate)
         truncated = self._k >= self._k_end
-        info = self._info(**self._episode)
+        info = self._info(*self._episode)
         return self._observation(), reward, False, truncated, info
 
     # ------------------------------------------------------------------ pieces
