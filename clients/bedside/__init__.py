@@ -19,6 +19,7 @@ from clients.bedside.errors import (
     ServiceError,
     TransportError,
 )
+from clients.bedside.retry import RetryPolicy
 from clients.bedside.types import (
     Alarm,
     AuditEntry,
@@ -70,6 +71,7 @@ __all__ = [
     "Reason",
     "Recommendation",
     "RequestTimeout",
+    "RetryPolicy",
     "ServerError",
     "ServiceError",
     "Session",

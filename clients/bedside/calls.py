@@ -65,6 +65,7 @@ class Call(Generic[T]):
     parse: Callable[[httpx.Response], T]
     json: Any = None
     params: dict[str, Any] = field(default_factory=dict)
+    retry_safe: bool = False  # a write the service makes idempotent (clients.bedside.retry)
 
 
 def check(response: httpx.Response) -> None:
@@ -166,7 +167,10 @@ def post_readings(session_id: str, readings: Iterable[ReadingIn]) -> Call[Ingest
     body = {"readings": [r.to_json() for r in readings]}
     if not body["readings"]:
         raise ValueError("post_readings needs at least one reading")
-    return Call("POST", f"/v1/sessions/{session_id}/readings", _as(IngestResult.from_json), json=body)
+    # Idempotent by (session, seq): a repeated batch is answered with the original result.
+    return Call(
+        "POST", f"/v1/sessions/{session_id}/readings", _as(IngestResult.from_json), json=body, retry_safe=True
+    )
 
 
 def list_readings(session_id: str, since_seq: int | None, limit: int | None) -> Call[Page[Reading]]:

@@ -1,7 +1,8 @@
 """``python -m clients.bedside``: create or join a session, stream readings, see and act on recommendations.
 
 The service URL and token come from ``--url`` / ``--token`` (or ``--token-file``), or the environment
-variables ``RDSS_URL`` / ``RDSS_TOKEN``.
+variables ``RDSS_URL`` / ``RDSS_TOKEN``. Calls that are safe to repeat (reads, and readings, which the
+service stores once per seq) are retried with back-off (``--retries``; clients.bedside.retry).
 """
 
 from __future__ import annotations
@@ -25,13 +26,20 @@ from rich.table import Table
 from clients.bedside.client import BedsideClient
 from clients.bedside.csv_input import CsvFormatError, iter_csv_readings
 from clients.bedside.errors import BedsideError
+from clients.bedside.retry import RetryPolicy
 from clients.bedside.types import Alarm, ReadingIn, Session, parse_time
 from clients.bedside.view import LiveView, Row, alarms_text, plain_line, recommendation_text
 from models.cli.common import fail
 
 app = typer.Typer(
     name="bedside",
-    help="Bedside client of the decision-support service: sessions, live readings, recommendations, alarms.",
+    help=(
+        "Bedside client of the decision-support service: sessions, live readings, recommendations, alarms.\n\n"
+        "Retries: reads (GET) and readings (idempotent by seq: a repeated batch is stored once) are retried "
+        "with exponential back-off and jitter after a lost connection, a timeout, 429 (honouring "
+        "Retry-After), 502, 503 or 504, up to --retries times. Other writes (infusions, sessions, mode, "
+        "acknowledgements, fine-tunes) are sent once: they carry no idempotency key."
+    ),
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
@@ -58,6 +66,7 @@ class _State:
     url: str = "http://127.0.0.1:8000"
     token: str | None = None
     timeout_s: float = 30.0
+    retries: int = 4
 
 
 STATE = _State()
@@ -72,7 +81,18 @@ def main(
         Path | None, typer.Option(help="Read the bearer token from this file (e.g. <data_dir>/admin-token).")
     ] = None,
     timeout: Annotated[float, typer.Option(min=0.1, help="Seconds to wait for each answer.")] = 30.0,
+    retries: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            max=20,
+            envvar="RDSS_RETRIES",
+            help="Retries of safe calls (reads, readings) after a lost connection, timeout, 429, 502-504; "
+            "exponential back-off with jitter. 0 = never retry.",
+        ),
+    ] = 4,
 ) -> None:
+    STATE.retries = retries
     if token_file is not None:
         try:
             token = token_file.read_text().strip()
@@ -86,7 +106,14 @@ def main(
 def _client() -> BedsideClient:
     if not STATE.token:
         fail("no token: pass --token, --token-file or set RDSS_TOKEN")
-    return BedsideClient(STATE.url, STATE.token, timeout_s=STATE.timeout_s)
+    retry = None
+    if STATE.retries > 0:
+        retry = RetryPolicy(attempts=STATE.retries + 1, on_retry=_say_retry)
+    return BedsideClient(STATE.url, STATE.token, timeout_s=STATE.timeout_s, retry=retry)
+
+
+def _say_retry(attempt: int, error: BaseException, wait_s: float) -> None:
+    err_console.print(f"[yellow]attempt {attempt} failed ({error}); retrying in {wait_s:.1f} s[/yellow]")
 
 
 def _jsonable(value: Any) -> Any:

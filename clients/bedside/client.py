@@ -3,7 +3,8 @@
 Both clients expose the same methods with the same arguments and return the dataclasses of
 ``clients.bedside.types``; errors are raised as described in ``clients.bedside.errors``.
 ``post_readings`` is safe to retry after a ``TransportError``: the service is idempotent by
-(session, seq), a repeated batch returns the original result.
+(session, seq), a repeated batch returns the original result. With ``retry=RetryPolicy()`` the
+clients retry exactly the safe calls themselves (``clients.bedside.retry``); by default they do not.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import httpx
 from clients.bedside import calls
 from clients.bedside.calls import Call
 from clients.bedside.errors import RequestTimeout, TransportError
+from clients.bedside.retry import RetryPolicy, is_retry_safe
 from clients.bedside.types import (
     Alarm,
     AuditPage,
@@ -68,7 +70,9 @@ class BedsideClient:
         timeout_s: float = DEFAULT_TIMEOUT_S,
         transport: httpx.BaseTransport | None = None,
         http_client: httpx.Client | None = None,
+        retry: RetryPolicy | None = None,
     ) -> None:
+        self.retry = retry
         if http_client is not None:
             http_client.headers.update(_headers(token))
             self._http = http_client
@@ -90,6 +94,11 @@ class BedsideClient:
 
     def run(self, call: Call[T]) -> T:
         """Send one prepared call and read its answer (the methods below are thin wrappers)."""
+        if self.retry is not None and is_retry_safe(call.method, call.retry_safe):
+            return self.retry.call(lambda: self._send(call))
+        return self._send(call)
+
+    def _send(self, call: Call[T]) -> T:
         try:
             response = self._http.request(call.method, call.path, json=call.json, params=call.params or None)
         except httpx.TransportError as exc:
@@ -224,7 +233,9 @@ class AsyncBedsideClient:
         timeout_s: float = DEFAULT_TIMEOUT_S,
         transport: httpx.AsyncBaseTransport | None = None,
         max_connections: int = 100,
+        retry: RetryPolicy | None = None,
     ) -> None:
+        self.retry = retry
         self._http = httpx.AsyncClient(
             base_url=base_url.rstrip("/"),
             headers=_headers(token),
@@ -245,6 +256,15 @@ class AsyncBedsideClient:
         await self.aclose()
 
     async def run(self, call: Call[T]) -> T:
+        if self.retry is not None and is_retry_safe(call.method, call.retry_safe):
+
+            async def attempt() -> T:  # a coroutine function: tenacity awaits it on every attempt
+                return await self._send(call)
+
+            return await self.retry.acall(attempt)
+        return await self._send(call)
+
+    async def _send(self, call: Call[T]) -> T:
         try:
             response = await self._http.request(
                 call.method, call.path, json=call.json, params=call.params or None
