@@ -44,7 +44,9 @@ class PITitration:
         maps, _ = split_observation(obs, self.history)
         error = self.target_mmhg - float(maps[-1])
         raw = self.kp * error + self.ki * (self.integral + error * self.dt_min)
-        if 0.0 < raw < self.u_max_ml_min or (raw >= self.u_max_ml_min) != (error > 0):
+        pushing_past_max = raw >= self.u_max_ml_min and error > 0
+        pushing_below_zero = raw <= 0.0 and error < 0
+        if not (pushing_past_max or pushing_below_zero):  # anti-windup: no integration into a limit
             self.integral += error * self.dt_min
         rate = float(np.clip(self.kp * error + self.ki * self.integral, 0.0, self.u_max_ml_min))
         return np.array([rate], dtype=np.float32)

@@ -211,8 +211,14 @@ async function fetchJobs(cur) {
 }
 
 async function fetchInfusions(cur) {
-  const page = await api(`/v1/sessions/${cur.id}/infusions?limit=500`);
-  cur.infusions = page.items.slice().sort((a, b) => tsec(a.started_at) - tsec(b.started_at));
+  if (cur.infusionsForbidden) return;
+  try {
+    const page = await api(`/v1/sessions/${cur.id}/infusions?limit=500`);
+    cur.infusions = page.items.slice().sort((a, b) => tsec(a.started_at) - tsec(b.started_at));
+  } catch (err) {
+    if (err.status !== 403) throw err;
+    cur.infusionsForbidden = true; // a role that may not list infusions: the delivered rates still show
+  }
 }
 
 async function pollAll(cur) {
