@@ -1,10 +1,14 @@
 """Solve-time benchmark of the three controllers and of the finite-difference sRBF-MPC baseline.
 
     python benchmarks/solver.py --json [--steps 300] [--baseline-steps 40] [--subject held_out:0]
+                                [--horizon-min 2]
 
 Windows are consecutive receding-horizon steps (0.1 min apart) from a cohort subject's record
 (``models.cohort``, the shipped generator version and seed) starting at ``--start-min``; each controller
-keeps its warm start from step to step as it would at the bedside.  The process is pinned to one core
+keeps its warm start from step to step as it would at the bedside.  The three controllers run in the
+default ``tracking`` cost mode (disturbance estimate and steady-state target included in the time);
+sRBF-MPC also runs in ``paper`` mode, the problem the finite-difference baseline solves, for the
+speed-up ratio.  The process is pinned to one core
 and torch runs one thread.  Wall time (``solve_ms``) and the thread's CPU time are both reported: on a
 shared machine the wall figure includes time spent waiting for the core.  Nothing passes or fails on a
 time; the script measures and prints.
@@ -24,12 +28,13 @@ import typer
 from models.checkpoints import CheckpointError, load_uvae_ssm
 from models.cli.common import fail, print_json
 from models.cohort import DEFAULT_SEED, GENERATOR_VERSION, SubjectRecord, make_sheep_cohort
-from models.control import ControlResult, make_controller
+from models.control import ControllerConfig, ControlResult, make_controller
 from models.control.baseline import FiniteDifferenceSRBF
 from models.control.network import NumpyUVAESSM
 from models.control.uncertainty import monte_carlo_moments, unscented_moments
 
 WINDOW = 20
+HISTORY = 50  # encoder window + the disturbance estimate's fit stretch
 app = typer.Typer(add_completion=False, help=__doc__)
 
 
@@ -47,14 +52,14 @@ def _percentiles(values: list[float]) -> dict[str, float]:
 def _windows(record: SubjectRecord, start_min: float, n: int) -> list[tuple[np.ndarray, np.ndarray, float]]:
     first = round(start_min / 0.1)
     last = first + n
-    if first < WINDOW or last > record.map_mmhg.shape[0]:
+    if first < HISTORY or last > record.map_mmhg.shape[0]:
         fail(
-            f"--start-min/--steps leave the record (needs {WINDOW} <= step and end <= {record.map_mmhg.shape[0]})"
+            f"--start-min/--steps leave the record (needs {HISTORY} <= step and end <= {record.map_mmhg.shape[0]})"
         )
     return [
         (
-            record.map_mmhg[k - WINDOW + 1 : k + 1],
-            record.infusion_ml_min[k - WINDOW : k],
+            record.map_mmhg[k - HISTORY + 1 : k + 1],
+            record.infusion_ml_min[k - HISTORY : k],
             float(record.infusion_ml_min[k - 1]),
         )
         for k in range(first, last)
@@ -136,6 +141,7 @@ def main(
     ),
     checkpoint: Path | None = typer.Option(None, help="UVAE-SSM checkpoint (default: the shipped one)"),
     pin: bool = typer.Option(True, help="pin the process to one CPU core"),
+    horizon_min: float = typer.Option(2.0, help="prediction horizon in minutes (RBF count scaled: 5 per minute)"),
 ) -> None:
     if steps < 10 or baseline_steps < 1:
         fail("--steps must be >= 10 and --baseline-steps >= 1")
@@ -165,23 +171,29 @@ def main(
         "machine": {"cpu_count": os.cpu_count(), "loadavg_1min_before": round(os.getloadavg()[0], 2)},
         "controllers": {},
     }
+    horizon = round(horizon_min / 0.1)
+    if not 10 <= horizon <= 100:
+        fail("--horizon-min must be between 1 and 10")
+    n_basis = max(2, round(horizon_min * 5))
+    out["horizon"] = {"minutes": horizon_min, "steps": horizon, "n_basis_srbf": n_basis}
     plans: list[np.ndarray] = []
     fast_first: list[float] = []
-    for kind in ("srbf", "sq", "q"):
-        controller = make_controller(kind, model)
+    for kind, mode in (("srbf", "tracking"), ("sq", "tracking"), ("q", "tracking"), ("srbf", "paper")):
+        config = ControllerConfig(horizon=horizon, n_basis=n_basis, cost_mode=mode)
+        controller = make_controller(kind, model, config)
         controller.solve(*windows[0])  # compile and warm caches outside the measurement
         controller.reset()
         results, cpu = _run(controller, windows)
-        out["controllers"][controller.name] = _summary(results, cpu)
-        if kind == "srbf":
+        out["controllers"][f"{controller.name} ({mode})"] = _summary(results, cpu)
+        if kind == "srbf" and mode == "paper":
             plans = [r.planned_ml_min for r in results]
             fast_first = [r.rate_ml_min for r in results[:baseline_steps]]
-    baseline = FiniteDifferenceSRBF(model)
+    baseline = FiniteDifferenceSRBF(model, ControllerConfig(horizon=horizon, n_basis=n_basis, cost_mode="paper"))
     baseline.solve(*windows[0])
     baseline.reset()
     base_results, base_cpu = _run(baseline, windows[:baseline_steps])
     out["baseline"] = _summary(base_results, base_cpu)
-    fast = out["controllers"]["sRBF-MPC"]
+    fast = out["controllers"]["sRBF-MPC (paper)"]
     out["speedup_srbf_vs_baseline"] = {
         "p50_wall": round(out["baseline"]["solve_ms"]["p50"] / fast["solve_ms"]["p50"], 1),
         "p50_cpu": round(out["baseline"]["cpu_ms"]["p50"] / fast["cpu_ms"]["p50"], 1),
@@ -192,7 +204,8 @@ def main(
             float(np.max(np.abs(np.array(fast_first) - [r.rate_ml_min for r in base_results]))), 3
         )
     }
-    out["uncertainty_propagation"] = _propagation_check(NumpyUVAESSM(model), windows[::30], plans[::30])
+    short = [(y[-WINDOW:], u[-WINDOW:], prev) for y, u, prev in windows[::30]]
+    out["uncertainty_propagation"] = _propagation_check(NumpyUVAESSM(model), short, plans[::30])
     out["machine"]["loadavg_1min_after"] = round(os.getloadavg()[0], 2)
     if json_output:
         print_json(out)

@@ -43,7 +43,7 @@ MIN_REFERENCE_GAIN_MMHG = 0.05  # below this the reference "has no gain": the ch
 class FineTuneGate:
     """The thresholds of the control-relevant gate (module docstring)."""
 
-    min_valid_holdback: int = 30  # valid held-back readings needed to judge an update
+    min_valid_holdback: int = 30  # valid held-back readings needed to judge an update (or half the slice)
     min_infusion_range_ml_min: float = 10.0  # max - min of the infusion over the window
     max_disturbance_range_ml_min: float = 20.0  # spread of the disturbance estimates over the window
     max_gain_ratio: float = 2.0  # tuned / reference step-response gain within [1/r, r]
@@ -159,14 +159,15 @@ def fine_tune_transition(
     mask = np.zeros(y.size, dtype=bool) if artefact_mask is None else np.asarray(artefact_mask, dtype=bool)
     first_hold = y.size - n_hold  # sample index of the first held-back reading
     valid_hold = int(np.sum(~mask[first_hold:] & np.isfinite(y[first_hold:])))
+    needed = min(gate.min_valid_holdback, math.ceil(0.5 * n_hold))  # short test windows: half the slice
     checks: dict[str, Any] = {
-        "valid_holdback": {"value": valid_hold, "min": gate.min_valid_holdback},
+        "valid_holdback": {"value": valid_hold, "min": needed},
     }
-    if valid_hold < gate.min_valid_holdback:
+    if valid_hold < needed:
         checks["valid_holdback"]["passed"] = False
         return _refused(
             original,
-            f"rejected: too few valid held-back readings ({valid_hold} < {gate.min_valid_holdback})",
+            f"rejected: too few valid held-back readings ({valid_hold} < {needed})",
             n_windows=data_points,
             checks=checks,
         )

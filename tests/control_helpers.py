@@ -60,6 +60,7 @@ def monotone_model(hidden: int = 16, seed: int = 0, noise: float = 0.02) -> UVAE
         dec[2].weight[0, 0] = 1.0 / (a * 0.93)
         dec[2].weight[1, 0] = -0.6 / (a * 0.93)
         dec[2].bias[1] = -1.2
+        model.log_process_var.fill_(-40.0)  # no process noise: the sigma is the encoder's and decoder's
     return model.eval()
 
 

@@ -35,6 +35,8 @@ def test_shapes_and_gradients_of_every_network(model: BNSSM) -> None:
     assert model.transition(x, torch.full((4,), 30.0)).shape == (4, 3)
     ((y - 70.0) ** 2).mean().add(1e-3 * model.kl()).backward()
     for name, p in model.named_parameters():
+        if name == "log_obs_std":  # the likelihood's std: reached through the rollout loss (test_training)
+            continue
         assert p.grad is not None and p.grad.abs().sum() > 0, f"no gradient reaches {name}"
 
 

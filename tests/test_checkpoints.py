@@ -111,3 +111,30 @@ def test_cli_reports_a_bad_checkpoint_folder_without_a_traceback(tmp_path: Path)
     assert "no uvae_ssm checkpoint" in result.output and "Traceback" not in result.output
     result = CliRunner().invoke(app, ["train", "--seed", "-1", "--out", str(tmp_path)])
     assert result.exit_code == 2 and "--seed" in result.output
+
+
+def test_shipped_checkpoints_reproduce_the_figures_in_their_model_card() -> None:
+    """Issue 10 item 7: a small part of `evaluate --record`, recomputed from the shipped weights."""
+    from models.checkpoints import DEFAULT_DIR, read_cards
+    from models.cohort import DEFAULT_SEED, make_sheep_cohort, report_names
+    from models.evaluation import score, uvae_ahead, vpg_ahead
+    from models.noise_floor import noise_floor_scores
+
+    cards = read_cards(DEFAULT_DIR)
+    uvae, _ = load_uvae_ssm()
+    bnssm, _ = load_bnssm()
+    sheep = make_sheep_cohort(DEFAULT_SEED)
+    record = sheep.subject(report_names(sheep)["Subject1"])
+    card_uvae = cards["uvae_ssm"].metrics["animal"]["Subject1"]
+    ours = score(record, uvae_ahead(uvae, record))
+    for key in ("rmse", "mae", "mdape", "coverage_2sigma"):
+        assert ours[key] == pytest.approx(card_uvae[key], abs=0.01), key
+    floor = noise_floor_scores(record, uvae_ahead(uvae, record).index)
+    assert floor["rmse"] == pytest.approx(cards["uvae_ssm"].metrics["noise_floor"]["animal"]["Subject1"]["rmse"], abs=0.01)
+    card_vpg = cards["bnssm"].metrics["animal"]["Subject1"]
+    vpg = score(record, vpg_ahead(bnssm, record))
+    assert vpg["rmse"] == pytest.approx(card_vpg["rmse"], abs=0.01)
+    # the per-step sigma calibration shipped in the weights is the one the card describes
+    calibration = cards["uvae_ssm"].training["sigma_calibration"]["scale_steps_1_10_20_50_100"]
+    shipped = uvae.sigma_scale.numpy()[[0, 9, 19, 49, 99]]
+    np.testing.assert_allclose(shipped, calibration, atol=1e-3)

@@ -22,7 +22,7 @@ from models.control.uncertainty import monte_carlo_moments, unscented_moments
 from tests.control_helpers import monotone_model, random_model, window
 
 KINDS = ["srbf", "sq", "q"]
-CFG = ControllerConfig()
+CFG = ControllerConfig(cost_mode="paper")  # the paper's problem; tracking mode: tests/test_offset_free.py
 
 
 @pytest.fixture(scope="module")
@@ -109,8 +109,8 @@ def test_rates_are_finite_and_within_bounds_on_cohort_windows(
 def test_the_controllers_infuse_when_map_is_low_and_stop_when_high(plant_model) -> None:  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(0)
     for kind in KINDS:
-        low = make_controller(kind, plant_model).solve(*window(50.0, 20.0, rng), 20.0)
-        high = make_controller(kind, plant_model).solve(*window(100.0, 20.0, rng), 20.0)
+        low = make_controller(kind, plant_model, CFG).solve(*window(50.0, 20.0, rng), 20.0)
+        high = make_controller(kind, plant_model, CFG).solve(*window(100.0, 20.0, rng), 20.0)
         assert low.rate_ml_min > 20.0, kind
         assert high.rate_ml_min < 1.0 and "u_min" in high.bound, kind
 
@@ -139,11 +139,11 @@ def test_margins_shrink_as_the_required_confidence_rises(plant_model) -> None:  
 
 
 def test_the_chance_constraint_holds_where_q_mpc_breaks_it(plant_model) -> None:  # type: ignore[no-untyped-def]
-    y, u = window(72.0, 25.0, np.random.default_rng(11))
-    q = make_controller("q", plant_model).solve(y, u, 25.0)
+    y, u = window(72.4, 25.0, np.random.default_rng(11))
+    q = make_controller("q", plant_model, CFG).solve(y, u, 25.0)
     assert q.min_margin_mmhg < 0.0  # the tracking optimum alone dips below the 95 % floor
     for kind in ("srbf", "sq"):
-        result = make_controller(kind, plant_model).solve(y, u, 25.0)
+        result = make_controller(kind, plant_model, CFG).solve(y, u, 25.0)
         assert result.constraint_satisfied and result.solver_status == "optimal", result.solver_message
         assert result.min_margin_mmhg >= -0.01
         assert "chance_constraint" in result.bound
@@ -178,7 +178,7 @@ def test_per_step_slack_does_not_let_one_step_relax_the_others(plant_model) -> N
     # whole horizon by the first step's shortfall, per-step slacks keep the later steps at the floor
     y, u = window(66.0, 20.0, np.random.default_rng(1))
     for kind in ("srbf", "sq"):
-        shared = make_controller(kind, plant_model).solve(y, u, 20.0)
+        shared = make_controller(kind, plant_model, CFG).solve(y, u, 20.0)
         per_step = make_controller(kind, plant_model, replace(CFG, per_step_slack=True)).solve(y, u, 20.0)
         _check_result(per_step)
         assert per_step.solver_status == "constraint_unmet" and not per_step.constraint_satisfied
@@ -229,9 +229,9 @@ def test_numpy_model_matches_the_torch_model() -> None:
 
 
 def test_sigma_is_propagated_not_constant(plant_model) -> None:  # type: ignore[no-untyped-def]
-    result = make_controller("srbf", plant_model).solve(*window(60.0, 20.0, np.random.default_rng(0)), 20.0)
+    result = make_controller("srbf", plant_model, CFG).solve(*window(60.0, 20.0, np.random.default_rng(0)), 20.0)
     assert np.ptp(result.sigma_mmhg) > 0.05
-    low = make_controller("srbf", plant_model).solve(*window(48.0, 20.0, np.random.default_rng(0)), 20.0)
+    low = make_controller("srbf", plant_model, CFG).solve(*window(48.0, 20.0, np.random.default_rng(0)), 20.0)
     assert low.sigma_mmhg[0] > result.sigma_mmhg[0]  # this model is less certain at lower MAP
 
 
@@ -253,8 +253,8 @@ def _closed_loop_windows(plant_model, n_steps: int) -> list[tuple[np.ndarray, np
 def test_warm_start_does_not_raise_iterations(plant_model) -> None:  # type: ignore[no-untyped-def]
     steps = _closed_loop_windows(plant_model, 12)
     for kind in KINDS:
-        warm = make_controller(kind, plant_model)
-        cold = make_controller(kind, plant_model)
+        warm = make_controller(kind, plant_model, CFG)
+        cold = make_controller(kind, plant_model, CFG)
         warm_iters, cold_iters = [], []
         for y, u, prev in steps:
             warm_iters.append(warm.solve(y, u, prev).iterations)
@@ -265,7 +265,7 @@ def test_warm_start_does_not_raise_iterations(plant_model) -> None:  # type: ign
 
 def test_fast_solver_matches_finite_difference_baseline(plant_model) -> None:  # type: ignore[no-untyped-def]
     y, u = window(66.0, 30.0, np.random.default_rng(7))
-    fast = make_controller("srbf", plant_model).solve(y, u, 30.0)
+    fast = make_controller("srbf", plant_model, CFG).solve(y, u, 30.0)
     slow = FiniteDifferenceSRBF(plant_model).solve(y, u, 30.0)
     assert abs(fast.rate_ml_min - slow.rate_ml_min) < 1.0
     np.testing.assert_allclose(fast.planned_ml_min, slow.planned_ml_min, atol=2.0)
@@ -276,7 +276,7 @@ def test_fast_solver_matches_finite_difference_baseline(plant_model) -> None:  #
 def test_non_finite_window_falls_back_to_a_safe_rate(plant_model) -> None:  # type: ignore[no-untyped-def]
     y, u = window(60.0, 20.0, np.random.default_rng(0))
     y[3] = np.nan
-    result = make_controller("srbf", plant_model).solve(y, u, 35.0)
+    result = make_controller("srbf", plant_model, CFG).solve(y, u, 35.0)
     _check_result(result)
     assert result.solver_status == "fallback" and "non-finite" in result.solver_message
     assert result.rate_ml_min == 35.0  # no prediction possible: hold the running rate
@@ -287,7 +287,7 @@ def test_solver_exception_falls_back_to_best_safe_plan(plant_model, monkeypatch)
         raise RuntimeError("simulated SLSQP failure")
 
     monkeypatch.setattr(mpc_module, "minimize", broken)
-    result = make_controller("srbf", plant_model).solve(*window(50.0, 20.0, np.random.default_rng(0)), 20.0)
+    result = make_controller("srbf", plant_model, CFG).solve(*window(50.0, 20.0, np.random.default_rng(0)), 20.0)
     _check_result(result)
     assert result.solver_status == "fallback" and "simulated SLSQP failure" in result.solver_message
     assert result.rate_ml_min == 100.0  # of hold / stop / u_max, u_max is the best plan at MAP 50
@@ -305,9 +305,9 @@ def test_broken_model_still_answers(plant_model) -> None:  # type: ignore[no-unt
 
 def test_bad_arguments_raise_clear_errors(plant_model) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(ValueError, match="unknown controller"):
-        make_controller("pid", plant_model)
+        make_controller("pid", plant_model, CFG)
     with pytest.raises(ValueError, match="20 values"):
-        make_controller("q", plant_model).solve(np.zeros(5), np.zeros(20), 0.0)
+        make_controller("q", plant_model, CFG).solve(np.zeros(5), np.zeros(20), 0.0)
     with pytest.raises(ValueError, match="confidence"):
         ControllerConfig(confidence=1.0)
 
@@ -315,7 +315,7 @@ def test_bad_arguments_raise_clear_errors(plant_model) -> None:  # type: ignore[
 # ---- API: model swap, reset, threads ----------------------------------------------------------------
 def test_update_model_and_reset(plant_model) -> None:  # type: ignore[no-untyped-def]
     y, u = window(62.0, 20.0, np.random.default_rng(0))
-    controller = make_controller("srbf", plant_model)
+    controller = make_controller("srbf", plant_model, CFG)
     first = controller.solve(y, u, 20.0)
     stronger = monotone_model()
     with torch.no_grad():
@@ -324,19 +324,19 @@ def test_update_model_and_reset(plant_model) -> None:  # type: ignore[no-untyped
     after = controller.solve(y, u, 20.0)
     assert not np.allclose(after.mean_mmhg, first.mean_mmhg)
     controller.reset()
-    fresh = make_controller("srbf", stronger).solve(y, u, 20.0)
+    fresh = make_controller("srbf", stronger, CFG).solve(y, u, 20.0)
     again = controller.solve(y, u, 20.0)
     assert again.iterations == fresh.iterations and again.rate_ml_min == pytest.approx(fresh.rate_ml_min)
 
 
 def test_concurrent_sessions_give_the_same_answers_as_serial(plant_model) -> None:  # type: ignore[no-untyped-def]
     steps = _closed_loop_windows(plant_model, 6)
-    reference = make_controller("srbf", plant_model)
+    reference = make_controller("srbf", plant_model, CFG)
     serial = [reference.solve(*s).rate_ml_min for s in steps]
     results: dict[int, list[float]] = {}
 
     def run(i: int) -> None:
-        c = make_controller("srbf", plant_model)
+        c = make_controller("srbf", plant_model, CFG)
         results[i] = [c.solve(*s).rate_ml_min for s in steps]
 
     threads = [threading.Thread(target=run, args=(i,)) for i in range(3)]

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from models.control.config import ControllerConfig
 from models.control.network import NumpyUVAESSM
-from models.control.problem import Linearisation, evaluate, gauss_newton_scaling, rbf_basis
+from models.control.problem import CostTerms, Linearisation, evaluate, gauss_newton_scaling, rbf_basis
 from models.control.uncertainty import unscented_moments
 from models.uvae_ssm import UVAESSM
 from tests.control_helpers import monotone_model, random_model
@@ -18,6 +18,9 @@ from tests.control_helpers import monotone_model, random_model
 HORIZON = 20
 FD_STEP = 1e-5  # ml/min; central differences, truncation error ~ step^2
 
+
+# the tracking mode's weights, with a steady-state rate and a terminal term (both exercise the gradients)
+TERMS = CostTerms(r=0.02, u_ref_ml_min=35.0, s=0.02, q_terminal=30.0)
 
 def _model(seed: int, hidden: int, layers: int) -> NumpyUVAESSM:
     torch.manual_seed(seed)
@@ -112,7 +115,7 @@ def test_problem_cost_and_margin_gradients_match_finite_differences(kind: str) -
     def at(w: np.ndarray):  # type: ignore[no-untyped-def]
         roll = model.rollout(mu_x, basis @ w, with_jacobian=True)
         assert roll.dmu_du is not None
-        return evaluate(cfg, basis, w, 25.0, roll.mu_mmhg[0], roll.dmu_du[0], lin)
+        return evaluate(cfg, basis, w, 25.0, roll.mu_mmhg[0], roll.dmu_du[0], lin, TERMS)
 
     w = w_ref + rng.normal(0.0, 5.0, w_ref.shape)
     ev = at(w)
@@ -135,8 +138,13 @@ def test_gauss_newton_scaling_whitens_the_cost_hessian() -> None:
     basis = rbf_basis(HORIZON, cfg.n_basis, cfg.epsilon)
     m = unscented_moments(model, mu_x, std_x, np.full(HORIZON, 30.0), with_jacobian=True)
     assert m.dmean_du is not None
-    scaling = gauss_newton_scaling(cfg, basis, m.dmean_du)
+    scaling = gauss_newton_scaling(cfg, basis, m.dmean_du, TERMS)
     g = m.dmean_du @ basis
     dm = (np.eye(HORIZON) - np.eye(HORIZON, k=-1)) @ basis
-    hessian = 2.0 / (cfg.q * HORIZON) * (cfg.q * g.T @ g + cfg.r * basis.T @ basis + cfg.s * dm.T @ dm)
+    g_end = g[-1:]
+    hessian = (
+        2.0
+        / (cfg.q * HORIZON)
+        * (cfg.q * g.T @ g + TERMS.q_terminal * g_end.T @ g_end + TERMS.r * basis.T @ basis + TERMS.s * dm.T @ dm)
+    )
     np.testing.assert_allclose(scaling.T @ hessian @ scaling, np.eye(cfg.n_basis), atol=1e-6)

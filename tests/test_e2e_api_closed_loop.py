@@ -25,6 +25,7 @@ from app.services.finetune import job_seed
 from app.settings import Settings
 from models.checkpoints import load_uvae_ssm
 from models.control import make_controller
+from models.fine_tune import fine_tune_transition
 from models.simulation import (
     FineTuneSettings,
     HemorrhageEvent,
@@ -34,7 +35,6 @@ from models.simulation import (
 )
 from models.simulation.engine import run_closed_loop
 from models.simulation.scenarios import DT_MIN, step_index
-from models.fine_tune import fine_tune_transition
 from tests.conftest import T0, bearer, iso
 
 PATIENT_SEED = 7

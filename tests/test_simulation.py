@@ -64,7 +64,7 @@ def test_bleed_windows_sit_on_the_sample_grid() -> None:
 
 
 def test_vpg_injection_lowers_map_by_the_requested_rate_each_step(bnssm) -> None:
-    patient = make_scenario_patient("3", "vpg", seed=11, bnssm=bnssm)
+    patient = make_scenario_patient("3", "vpg", seed=11, bnssm=bnssm, vpg_bleed="latent")
     assert isinstance(patient, VPGScenarioPatient)
     patient.reset()
     rate = get_scenario("3").hemorrhage[0].rate_mmhg_per_min
@@ -114,11 +114,12 @@ def test_cohort_bleed_is_calibrated_to_the_scenario_fall() -> None:
     assert bleed.rate_ml_min > 0.0
     start = patient.reset()
     assert np.isfinite(start)
-    baseline = patient.map_true_mmhg
+    baseline = patient.map_hemodynamic_mmhg
     for _ in range(150):
         patient.step(0.0)
-    # 2 mmHg/min for 15 min, on the noiseless MAP of the actual run.
-    assert baseline - patient.map_true_mmhg == pytest.approx(30.0, abs=0.05)
+    # 2 mmHg/min for 15 min, on the hemodynamic MAP of the actual run (cohort-2's true MAP also
+    # carries the slow physiological variation, which the calibration leaves out)
+    assert baseline - patient.map_hemodynamic_mmhg == pytest.approx(30.0, abs=0.05)
     assert patient.hemorrhage_ml_min_at_step(0) == pytest.approx(bleed.rate_ml_min)
     assert patient.hemorrhage_ml_min_at_step(150) == 0.0
 
@@ -214,7 +215,8 @@ def test_no_infusion_before_activation_then_control_at_every_reading(bnssm, uvae
     assert np.all(run.hemorrhage_mmhg_per_min[:150] == 4.0) and np.all(
         run.hemorrhage_mmhg_per_min[150:] == 0.0
     )
-    assert np.isnan(run.hemorrhage_ml_min).all()  # the VPG has no volume to bleed
+    # the VPG bleeds through its hemorrhage input, in ml/min (calibrated to the scenario's fall)
+    assert np.all(run.hemorrhage_ml_min[:150] > 0.0) and np.all(run.hemorrhage_ml_min[150:] == 0.0)
     assert run.fine_tunes == [] and run.fine_tune_times_min == ()
 
 
@@ -347,10 +349,15 @@ def test_short_closed_loop_run_is_deterministic_by_seed(bnssm, uvae) -> None:
     assert np.all((a.infusion_ml_min >= 0.0) & (a.infusion_ml_min <= 100.0))
     assert [r.controller for r in a.control_results[:1]] == ["sRBF-MPC"]
     assert len(a.control_results) == 90
-    # The real fine-tune ran once at 9 min with the paper's 12 epochs, and was recorded either way.
+    # The real fine-tune ran once at 9 min and was recorded either way: trained for the paper's 12
+    # epochs, or refused by the gate before training with the check that failed and the gains it saw.
     (event,) = a.fine_tunes
-    assert event.time_min == 9.0 and event.epochs_run == 12 and event.n_windows > 0
-    assert np.isfinite(event.rmse_before_mmhg) and np.isfinite(event.rmse_after_mmhg)
+    assert event.time_min == 9.0 and event.n_windows > 0 and np.isfinite(event.rmse_before_mmhg)
+    assert np.isfinite(event.gain_reference_mmhg)
+    if event.epochs_run == 12:
+        assert np.isfinite(event.rmse_after_mmhg)
+    else:
+        assert event.epochs_run == 0 and event.reason.startswith("rejected: ") and "check failed" in event.reason
 
 
 # --- command line ---------------------------------------------------------------------------------

@@ -141,3 +141,29 @@ def test_optional_rest_baseline_precedes_each_record() -> None:
     np.testing.assert_array_equal(rested.map_mmhg[100:], record.map_mmhg)
     assert not rested.infusion_ml_min[:100].any() and not rested.artefact_mask[:100].any()
     assert abs(np.median(rested.map_mmhg[:100]) - record.params["map_baseline_mmhg"]) < 5.0
+
+
+def test_the_rollout_likelihoods_train_the_noise_terms_and_see_the_bleeding() -> None:
+    """The process noise (UVAE-SSM) and the observation std (BNSSM) get gradients from the multi-step
+    likelihood, and the recorded bleeding enters both transitions as the disturbance input."""
+    from models.training import Series, bnssm_kl_weight, bnssm_rollout_loss, uvae_rollout_loss
+
+    base = toy_series(1, 200, seed=2)[0]
+    bleeding = np.zeros(200)
+    bleeding[50:120] = 60.0
+    bled = build_windows([Series("b", base.map_mmhg, base.infusion_ml_min, None, bleeding)], TINY.window)
+    calm = build_windows([Series("c", base.map_mmhg, base.infusion_ml_min, None, None)], TINY.window)
+    idx = torch.arange(40, 100)
+    torch.manual_seed(0)
+    uvae = UVAESSM(window=TINY.window, latent_dim=3, hidden=12)
+    loss = uvae_rollout_loss(uvae, bled, idx, TINY, 10, None)
+    loss.backward()
+    assert uvae.log_process_var.grad is not None and float(uvae.log_process_var.grad) != 0.0
+    assert float(loss) != pytest.approx(float(uvae_rollout_loss(uvae, calm, idx, TINY, 10, None)))
+    bnssm = BNSSM(window=TINY.window, latent_dim=3, hidden=12)
+    weight = bnssm_kl_weight(TINY, len(bled), 10)
+    assert weight == pytest.approx(TINY.w_o / (len(bled) * 10))
+    loss = bnssm_rollout_loss(bnssm, bled, idx, TINY, 10, None, weight)
+    loss.backward()
+    assert bnssm.log_obs_std.grad is not None and float(bnssm.log_obs_std.grad) != 0.0
+    assert float(loss) != pytest.approx(float(bnssm_rollout_loss(bnssm, calm, idx, TINY, 10, None, weight)))

@@ -41,14 +41,16 @@ def test_gradients_reach_every_parameter_through_the_reparameterised_latent(mode
     mu_y, sigma_y = model.decode(model.transition(x, torch.full((6,), 40.0)))
     ((mu_y - 70.0) ** 2 / sigma_y**2 + torch.log(sigma_y)).mean().backward()
     for name, p in model.named_parameters():
+        if name == "log_process_var":  # enters through the multi-step likelihood only (test_training)
+            continue
         assert p.grad is not None and torch.isfinite(p.grad).all(), name
         assert p.grad.abs().sum() > 0, f"no gradient reaches {name}"
 
 
 def test_structure_matches_the_contract_used_by_numpy_code(model: UVAESSM) -> None:
-    """Encoder input order, residual transition with u/U_SCALE and the decoder formulas, in numpy."""
+    """Encoder input order, residual transition with (u, d)/U_SCALE and the decoder formulas, in numpy."""
     rng = np.random.default_rng(3)
-    map_w, inf_w, u = 70 + 5 * rng.standard_normal(5), 100 * rng.random(5), 42.0
+    map_w, inf_w, u, d = 70 + 5 * rng.standard_normal(5), 100 * rng.random(5), 42.0, 17.0
     h = np.concatenate(((map_w - 75.0) / 12.0, inf_w / U_SCALE))
     enc = mlp_forward_numpy(export_layers(model.encoder), h)
     mu_x, std_x = model.encode(
@@ -57,8 +59,8 @@ def test_structure_matches_the_contract_used_by_numpy_code(model: UVAESSM) -> No
     np.testing.assert_allclose(enc[:3], mu_x[0].detach().numpy(), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.exp(enc[3:]), std_x[0].detach().numpy(), rtol=1e-4)
     x = enc[:3]
-    x_next = x + mlp_forward_numpy(export_layers(model.transition_net), np.append(x, u / U_SCALE))
-    torch_next = model.transition(torch.tensor(x[None], dtype=torch.float32), torch.tensor([u]))
+    x_next = x + mlp_forward_numpy(export_layers(model.transition_net), np.append(x, (u / U_SCALE, d / U_SCALE)))
+    torch_next = model.transition(torch.tensor(x[None], dtype=torch.float32), torch.tensor([u]), torch.tensor([d]))
     np.testing.assert_allclose(x_next, torch_next[0].detach().numpy(), rtol=1e-5, atol=1e-5)
     o = mlp_forward_numpy(export_layers(model.decoder), x_next)
     with torch.no_grad():

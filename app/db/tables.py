@@ -73,6 +73,7 @@ class SessionRow(Base):
     patient_label: Mapped[str] = mapped_column(String(200))
     weight_kg: Mapped[float] = mapped_column(Float)
     controller: Mapped[str] = mapped_column(String(10))
+    cost_mode: Mapped[str] = mapped_column(String(10), default="tracking", server_default="tracking")
     target_map_mmhg: Mapped[float] = mapped_column(Float)
     floor_map_mmhg: Mapped[float] = mapped_column(Float)
     confidence: Mapped[float] = mapped_column(Float)

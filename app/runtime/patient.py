@@ -19,7 +19,6 @@ from models.control import Controller, ControllerConfig, ControlResult, make_con
 from models.safety import Mode, SafetyConfig, SessionSafety
 from models.uvae_ssm import UVAESSM
 
-
 DISTURBANCE_HISTORY = 1200  # solves: the longest fine-tune window at one reading per 6 s (2 h)
 
 
@@ -29,6 +28,7 @@ class PatientSettings:
 
     weight_kg: float
     controller: str
+    cost_mode: str
     target_map_mmhg: float
     floor_map_mmhg: float
     confidence: float
@@ -42,6 +42,7 @@ class PatientSettings:
         return cls(
             weight_kg=row.weight_kg,
             controller=row.controller,
+            cost_mode=row.cost_mode,
             target_map_mmhg=row.target_map_mmhg,
             floor_map_mmhg=row.floor_map_mmhg,
             confidence=row.confidence,
@@ -53,6 +54,7 @@ class PatientSettings:
 
     def controller_config(self) -> ControllerConfig:
         return ControllerConfig(
+            cost_mode=self.cost_mode,
             target_mmhg=self.target_map_mmhg,
             floor_mmhg=self.floor_map_mmhg,
             confidence=self.confidence,

@@ -5,6 +5,8 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
+from pydantic import Field
+
 from app.schemas import examples as ex
 from app.schemas.base import Out, with_examples
 
@@ -24,6 +26,14 @@ class SolverInfo(Out):
     message: str | None
     iterations: int | None
     solve_ms: float | None
+    cost_mode: str | None = Field(None, description="tracking (offset-free, default) or paper")
+    disturbance_ml_min: float | None = Field(
+        None, description="the unmeasured disturbance (blood loss > 0) the prediction assumed, estimated online"
+    )
+    disturbance_fitted: bool | None = Field(None, description="false while the history is too short to fit it")
+    steady_state_rate_ml_min: float | None = Field(
+        None, description="tracking mode: the rate predicted to hold the target under that disturbance"
+    )
 
 
 class ReasonOut(Out):

@@ -11,6 +11,7 @@ from app.schemas import examples as ex
 from app.schemas.base import Label, Out, Strict, with_examples
 
 ControllerKind = Literal["srbf", "sq", "q", "pi"]  # "pi": PI titration, the bedside reference
+CostMode = Literal["tracking", "paper"]
 ModeName = Literal["advisory", "closed_loop"]
 
 
@@ -91,6 +92,13 @@ class SessionCreate(Strict):
     patient_label: Label
     weight_kg: float = Field(gt=0, le=300)
     controller: ControllerKind = "srbf"
+    cost_mode: CostMode = Field(
+        default="tracking",
+        description=(
+            "MPC cost: tracking (offset-free: disturbance estimate, steady-state target; the default) or "
+            "paper (the paper's Q, R, S, for reproduction; MAP settles below target)"
+        ),
+    )
     target_map_mmhg: float = Field(default=80.0, ge=40, le=150)
     floor_map_mmhg: float = Field(default=60.0, ge=30, le=150)
     confidence: float = Field(default=0.95, ge=0.5, le=0.999)
@@ -111,6 +119,7 @@ class SessionCreate(Strict):
 
 class SessionUpdate(Strict):
     patient_label: Label | None = None
+    cost_mode: CostMode | None = None
     target_map_mmhg: float | None = Field(default=None, ge=40, le=150)
     floor_map_mmhg: float | None = Field(default=None, ge=30, le=150)
     confidence: float | None = Field(default=None, ge=0.5, le=0.999)
@@ -134,6 +143,7 @@ class SessionOut(Out):
     patient_label: str
     weight_kg: float
     controller: ControllerKind
+    cost_mode: CostMode
     target_map_mmhg: float
     floor_map_mmhg: float
     confidence: float

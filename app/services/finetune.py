@@ -205,8 +205,8 @@ def training_data(
 
 
 def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
-    from models.safety import fine_tune_rejected_alarm
     from models.fine_tune import fine_tune_transition
+    from models.safety import fine_tune_rejected_alarm
 
     try:
         with ctx.db.write() as db:

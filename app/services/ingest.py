@@ -262,6 +262,10 @@ def _process(
     }
 
 
+def _finite(value: Any) -> float | None:
+    return float(value) if isinstance(value, float | int) and math.isfinite(value) else None
+
+
 def _recommendation_row(
     runtime: PatientRuntime,
     decision: SafetyDecision,
@@ -279,6 +283,10 @@ def _recommendation_row(
             "message": str(outcome.solver_message),
             "iterations": int(outcome.iterations),
             "solve_ms": float(outcome.solve_ms) if math.isfinite(outcome.solve_ms) else None,
+            "cost_mode": getattr(outcome, "cost_mode", None),
+            "disturbance_ml_min": _finite(getattr(outcome, "disturbance_ml_min", None)),
+            "disturbance_fitted": getattr(outcome, "disturbance_fitted", None),
+            "steady_state_rate_ml_min": _finite(getattr(outcome, "steady_state_rate_ml_min", None)),
         }
     elif isinstance(outcome, BaseException):
         solver["message"] = f"{type(outcome).__name__}: {outcome}"

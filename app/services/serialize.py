@@ -23,6 +23,7 @@ def session(row: SessionRow, model_version: str) -> dict[str, Any]:
         "patient_label": row.patient_label,
         "weight_kg": row.weight_kg,
         "controller": row.controller,
+        "cost_mode": row.cost_mode,
         "target_map_mmhg": row.target_map_mmhg,
         "floor_map_mmhg": row.floor_map_mmhg,
         "confidence": row.confidence,

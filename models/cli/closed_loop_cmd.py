@@ -66,8 +66,17 @@ def closed_loop(
     controllers: Annotated[
         str, typer.Option("--controllers", help="subset of pi,srbf,sq,q (--seeds always adds pi)")
     ] = "srbf,sq,q",
-    cost: Annotated[str, typer.Option("--cost", help="MPC cost mode: paper or tracking")] = "paper",
+    cost: Annotated[
+        str,
+        typer.Option(
+            "--cost", help="MPC cost mode: tracking (offset-free, the default) or paper (the paper's Q, R, S)"
+        ),
+    ] = "tracking",
     workers: Annotated[int, typer.Option("--workers", help="processes for the --seeds jobs")] = 1,
+    horizon_min: Annotated[
+        float,
+        typer.Option("--horizon-min", help="MPC prediction horizon, min (2, 5 or 10; sRBF: 5 RBFs per min)"),
+    ] = 2.0,
     markdown: Annotated[
         Path | None, typer.Option("--markdown", help="write the --seeds tables as markdown to FILE")
     ] = None,
@@ -93,6 +102,8 @@ def closed_loop(
         fail(f"--cost must be one of {', '.join(COST_MODES)}, got {cost!r}")
     if duration_min is not None and not (30.0 < duration_min <= 180.0):
         fail(f"--duration-min must be in (30, 180], got {duration_min}")
+    if not 1.0 <= horizon_min <= 10.0:
+        fail(f"--horizon-min must be in [1, 10], got {horizon_min}")
     if seeds is not None:
         if seeds < 2:
             fail(f"--seeds must be >= 2 (a paired interval needs two seeds), got {seeds}")
@@ -108,6 +119,7 @@ def closed_loop(
             markdown=markdown,
             fine_tune=not no_fine_tune,
             duration_min=duration_min,
+            horizon_min=horizon_min,
             checkpoints=checkpoints,
             as_json=as_json,
         )
@@ -261,6 +273,7 @@ def _multi_seed(
     duration_min: float | None,
     checkpoints: Path | None,
     as_json: bool,
+    horizon_min: float = 2.0,
 ) -> None:
     import torch
 
@@ -274,7 +287,14 @@ def _multi_seed(
     except CheckpointError as exc:
         fail(str(exc))
     specs = plan_jobs(
-        families, names, kinds, n_seeds, cost_mode=cost_mode, fine_tune=fine_tune, duration_min=duration_min
+        families,
+        names,
+        kinds,
+        n_seeds,
+        cost_mode=cost_mode,
+        fine_tune=fine_tune,
+        duration_min=duration_min,
+        horizon_min=horizon_min,
     )
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -311,6 +331,8 @@ def _multi_seed(
         "bnssm": bnssm_version,
         "training_cohort": uvae_card.cohort,
         "cost_mode": cost_mode,
+        "horizon_min": horizon_min,
+        "vpg_bleed": "BNSSM hemorrhage input in ml/min, calibrated per patient to the scenario's MAP fall",
         "fine_tune": fine_tune,
         "pi_fine_tune": False,
         "metrics_on": "noiseless patient MAP at t >= 30 min, percent of the 80 mmHg target",

@@ -222,14 +222,27 @@ def evaluate(
             "uvae_ssm",
             {
                 **report["uvae_ssm"],
+                "noise_floor": report["noise_floor"],
+                "coverage_lower95_by_step": report["coverage_lower95_by_step"],
                 "free_rollout": report["free_rollout"]["uvae_ssm"],
+                "lumped_population": report.get("lumped_population", {}),
+                "ratios": report["ratios"],
+                "cohort": report["cohort"],
                 "protocol": report["protocol"],
             },
         )
         update_metrics(
             directory,
             "bnssm",
-            {**report["vpg"], "free_rollout": report["free_rollout"]["vpg"], "protocol": report["protocol"]},
+            {
+                **report["vpg"],
+                "vpg_band_coverage_pct": report["vpg_band_coverage_pct"],
+                "free_rollout": report["free_rollout"]["vpg"],
+                "free_rollout_nominal": report["free_rollout"]["vpg_nominal"],
+                "rest_drift_mmhg": report["rest_drift_mmhg"],
+                "cohort": report["cohort"],
+                "protocol": report["protocol"],
+            },
         )
     if json_output:
         print_json(report)

@@ -1,7 +1,7 @@
 """The straightforward sRBF-MPC the speed-up is measured against: SLSQP, finite differences, torch.
 
-Same problem as ``MPCController("srbf")`` (cost, RBF basis, bounds, soft chance constraint, warm
-start), but written the direct way, as in the paper's regime: every function evaluation is a torch
+Same problem as ``MPCController("srbf")`` in ``paper`` cost mode (cost, RBF basis, bounds, soft
+chance constraint, process noise and calibrated sigma, warm start), but written the direct way, as in the paper's regime: every function evaluation is a torch
 forward pass of all sigma points through the horizon (the uncertainty is propagated *inside* every
 evaluation, not linearised), and SLSQP approximates every gradient and constraint Jacobian by forward
 differences.  The model is evaluated in float64 so that SLSQP's default difference step (~1.5e-8) is
@@ -22,11 +22,12 @@ import torch
 from scipy.optimize import minimize
 
 from models.control.config import ControllerConfig, ControlResult
-from models.control.problem import rbf_basis, tracking_cost
+from models.control.problem import CostTerms, rbf_basis, tracking_cost
 from models.control.uncertainty import SIGMA_POINT_KAPPA
 from models.uvae_ssm import UVAESSM
 
 CACHE_SIZE = 64
+PAPER_TERMS = CostTerms.of(ControllerConfig(cost_mode="paper"), None)
 
 
 class FiniteDifferenceSRBF:
@@ -35,8 +36,13 @@ class FiniteDifferenceSRBF:
     name = "sRBF-MPC (finite-difference baseline)"
 
     def __init__(self, model: UVAESSM, config: ControllerConfig | None = None) -> None:
-        self.config = config or ControllerConfig()
+        self.config = config or ControllerConfig(cost_mode="paper")
+        if self.config.cost_mode != "paper" or self.config.uses_disturbance:
+            raise ValueError("the finite-difference baseline solves the paper's problem (cost_mode='paper')")
         self.model = copy.deepcopy(model).double().eval()
+        h = self.config.horizon
+        self._process_var = torch.as_tensor(model.process_var_mmhg2(h), dtype=torch.float64)
+        self._scale = model.sigma_scale.detach().double()[:h]
         self.basis = rbf_basis(self.config.horizon, self.config.n_basis, self.config.epsilon)
         self._basis_pinv = np.linalg.pinv(self.basis)
         self._warm_u: np.ndarray | None = None
@@ -52,14 +58,17 @@ class FiniteDifferenceSRBF:
         future = torch.as_tensor(u, dtype=torch.float64).expand(x_points.shape[0], -1)
         mu, sigma = self.model.rollout(x_points, future)
         mean = weights @ mu
-        var = weights @ (mu - mean) ** 2 + weights @ sigma**2
-        return mu[0].numpy(), mean.numpy(), torch.sqrt(var).numpy()
+        var = weights @ (mu - mean) ** 2 + weights @ sigma**2 + self._process_var
+        return mu[0].numpy(), mean.numpy(), (self._scale * torch.sqrt(var)).numpy()
 
     def solve(
         self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float
     ) -> ControlResult:
         cfg = self.config
         started = time.perf_counter()
+        # the paper's problem has no disturbance estimate: only the encoder's window is used
+        map_window = np.asarray(map_window, dtype=np.float64)[-self.model.window :]
+        infusion_window = np.asarray(infusion_window, dtype=np.float64)[-self.model.window :]
         prev = float(np.clip(previous_rate_ml_min, 0.0, cfg.u_max_ml_min))
         with torch.no_grad():
             mu_x, std_x = self.model.encode(
@@ -93,7 +102,7 @@ class FiniteDifferenceSRBF:
 
         def fun(v: np.ndarray) -> float:
             u, centre, _, _ = at(v)
-            return tracking_cost(cfg, u, centre, prev) + cfg.slack_penalty * float(v[n_w])
+            return tracking_cost(cfg, u, centre, prev, PAPER_TERMS) + cfg.slack_penalty * float(v[n_w])
 
         def margin(v: np.ndarray) -> np.ndarray:
             _, _, mean, sigma = at(v)

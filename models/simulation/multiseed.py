@@ -59,9 +59,18 @@ class JobSpec:
     seed: int
     scenario: str
     controller: str  # kind: "pi" | "srbf" | "sq" | "q"
-    cost_mode: str = "paper"
+    cost_mode: str = "tracking"
     fine_tune: bool = True
     duration_min: float | None = None
+    horizon_min: float = 2.0  # the MPCs' prediction horizon; sRBF-MPC uses 5 Gaussians per minute
+
+    def controller_config(self) -> Any:
+        from models.control import ControllerConfig
+
+        steps = round(self.horizon_min / 0.1)
+        return ControllerConfig(
+            cost_mode=self.cost_mode, horizon=steps, n_basis=max(2, round(5 * self.horizon_min))
+        )
 
 
 @dataclass(frozen=True)
@@ -84,14 +93,14 @@ def job_metrics(run: Any) -> dict[str, float]:
 
 def execute_job(spec: JobSpec, uvae: UVAESSM, bnssm: BNSSM | None) -> JobOutcome:
     """Run one job in this process with the given models (the controller gets a fresh copy's state)."""
-    from models.control import ControllerConfig, make_controller
+    from models.control import make_controller
 
     scenario = get_scenario(spec.scenario)
     if spec.duration_min is not None:
         scenario = scenario.shortened(spec.duration_min)
     patient_seed = scenario_patient_seed(spec.seed, scenario.name)
     patient = make_scenario_patient(scenario, spec.family, seed=patient_seed, bnssm=bnssm)
-    controller = make_controller(spec.controller, uvae, ControllerConfig(cost_mode=spec.cost_mode))
+    controller = make_controller(spec.controller, uvae, spec.controller_config())
     # PI has no model to personalise: its runs skip the fine-tunes (they would change nothing).
     fine_tune = FineTuneSettings(enabled=spec.fine_tune and spec.controller != REFERENCE_KIND)
     # The engine is typed for the MPC; any controller with solve/reset/update_model/name runs in it.
@@ -161,14 +170,15 @@ def plan_jobs(
     controller_kinds: Sequence[str],
     n_seeds: int,
     *,
-    cost_mode: str = "paper",
+    cost_mode: str = "tracking",
     fine_tune: bool = True,
     duration_min: float | None = None,
+    horizon_min: float = 2.0,
 ) -> list[JobSpec]:
     """Every (family, seed, scenario, controller) job; PI is always included, first."""
     kinds = [REFERENCE_KIND] + [k for k in controller_kinds if k != REFERENCE_KIND]
     return [
-        JobSpec(family, seed, scenario, kind, cost_mode, fine_tune, duration_min)
+        JobSpec(family, seed, scenario, kind, cost_mode, fine_tune, duration_min, horizon_min)
         for family in families
         for seed in range(n_seeds)
         for scenario in scenarios

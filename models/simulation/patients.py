@@ -337,6 +337,11 @@ class CohortScenarioPatient:
     def map_true_mmhg(self) -> float:
         return float(self._patient.map_true_mmhg)
 
+    @property
+    def map_hemodynamic_mmhg(self) -> float:
+        """The true MAP without the slow physiological variation (what the bleed calibration targets)."""
+        return float(self._patient.map_hemodynamic_mmhg)
+
     def hemorrhage_ml_min_at_step(self, k: int) -> float:
         for bleed in self.bleeds:
             if bleed.event.active_at_step(k):
