@@ -108,6 +108,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         version="0.1.0",
         description=DESCRIPTION,
         lifespan=lifespan,
+        default_response_class=api_errors.SafeJSONResponse,
     )
     app.state.settings = settings
     api_errors.install(app)

@@ -10,9 +10,11 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.errors import ServiceError
+from app.jsonsafe import finite
 
 log = logging.getLogger(__name__)
 _HTTP_CODES = {
@@ -24,6 +26,29 @@ _HTTP_CODES = {
     413: "payload_too_large",
     415: "unsupported_media_type",
 }
+
+
+def allowed_methods(app: FastAPI, request: Request) -> list[str]:
+    """Every method the API serves on this path (Starlette's own 405 names only the first route's)."""
+    table = getattr(app.state, "allow_table", None)
+    if table is None:
+        table = [
+            (compile_path(path)[0], {m.upper() for m in ops if m != "parameters"})
+            for path, ops in app.openapi().get("paths", {}).items()
+        ]
+        app.state.allow_table = table
+    methods: set[str] = set()
+    for regex, served in table:
+        if regex.match(request.url.path):
+            methods |= served
+    return sorted(methods)
+
+
+class SafeJSONResponse(JSONResponse):
+    """The default response class: a non-finite float is served as null instead of failing with a 500."""
+
+    def render(self, content: Any) -> bytes:
+        return super().render(finite(content))
 
 
 def error_response(status: int, code: str, detail: str, field: str | None = None) -> JSONResponse:
@@ -56,9 +81,14 @@ def install(app: FastAPI) -> None:
         return error_response(422, "validation_error", detail, field)
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = _HTTP_CODES.get(exc.status_code, "http_error")
-        return error_response(exc.status_code, code, str(exc.detail))
+        response = error_response(exc.status_code, code, str(exc.detail))
+        if exc.headers:
+            response.headers.update(exc.headers)
+        if exc.status_code == 405:
+            response.headers["Allow"] = ", ".join(allowed_methods(app, request))
+        return response
 
     @app.exception_handler(Exception)
     async def _unexpected(_: Request, exc: Exception) -> JSONResponse:
@@ -67,7 +97,11 @@ def install(app: FastAPI) -> None:
 
 
 class BodySizeLimit:
-    """Refuse bodies over ``max_bytes`` (declared or streamed) with 413, before any parsing."""
+    """Refuse bodies over ``max_bytes`` (declared or streamed) with 413, before any parsing.
+
+    The body is read here in full (at most ``max_bytes``) before the app sees it: a chunked body that
+    grows past the limit is a 413, not whatever error the app's parser turns an abort into (a 400).
+    """
 
     def __init__(self, app: ASGIApp, max_bytes: int) -> None:
         self.app = app
@@ -82,23 +116,31 @@ class BodySizeLimit:
         if declared is not None and (not declared.isdigit() or int(declared) > self.max_bytes):
             await self._reject(send)
             return
+        chunks: list[bytes] = []
         seen = 0
-        too_big = False
-
-        async def limited() -> Message:
-            nonlocal seen, too_big
+        while True:
             message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.max_bytes:
-                    too_big = True
-                    raise _TooLarge
-            return message
+            if message["type"] != "http.request":  # the client went away mid-body
+                return
+            chunk = message.get("body", b"")
+            seen += len(chunk)
+            if seen > self.max_bytes:
+                await self._reject(send)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        delivered = False
 
-        try:
-            await self.app(scope, limited, send)
-        except _TooLarge:
-            await self._reject(send)
+        async def replay() -> Message:
+            nonlocal delivered
+            if not delivered:
+                delivered = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
 
     async def _reject(self, send: Send) -> None:
         response = error_response(
@@ -115,7 +157,3 @@ class BodySizeLimit:
             }
         )
         await send({"type": "http.response.body", "body": response.body})
-
-
-class _TooLarge(Exception):
-    pass

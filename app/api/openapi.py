@@ -29,6 +29,7 @@ def install(app: FastAPI) -> None:
 
 
 def restore_examples(app: FastAPI, spec: dict[str, Any]) -> dict[str, Any]:
+    _advertise_limits(app, spec)
     models = {model.__name__: model for model in _schema_models()}
     for component in spec.get("components", {}).get("schemas", {}).values():
         model = models.get(component.get("title", ""))
@@ -40,6 +41,14 @@ def restore_examples(app: FastAPI, spec: dict[str, Any]) -> dict[str, Any]:
             for method in route.methods:
                 _restore_operation(route, spec["paths"][route.path_format][method.lower()])
     return spec
+
+
+def _advertise_limits(app: FastAPI, spec: dict[str, Any]) -> None:
+    """The schema's static bound (10 000) is the ceiling; the document shows the limit this server applies."""
+    settings = getattr(app.state, "settings", None)
+    batch = spec.get("components", {}).get("schemas", {}).get("ReadingBatch")
+    if settings is not None and batch is not None:
+        batch["properties"]["readings"]["maxItems"] = settings.max_batch_readings
 
 
 def _api_routes(app: FastAPI) -> list[Any]:

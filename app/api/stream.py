@@ -11,6 +11,7 @@ from anyio import to_thread
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 from pydantic import ValidationError
 
+from app import jsonsafe
 from app.api.deps import principal_from_token
 from app.api.errors import validation_field
 from app.db import repositories as repo
@@ -37,7 +38,7 @@ class _Connection:
                 if key in self.sent:
                     return  # replayed already: never twice on one connection
                 self.sent.add(key)
-            await self.ws.send_text(json.dumps(frame, allow_nan=False))
+            await self.ws.send_text(jsonsafe.dumps(frame))
 
     async def error(self, code: str, detail: str, field: str | None = None, seq: int | None = None) -> None:
         await self.send({"type": "error", "error": code, "detail": detail, "field": field, "seq": seq})

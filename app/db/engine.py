@@ -16,6 +16,8 @@ from typing import Any
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session
 
+from app import jsonsafe
+
 _IMMEDIATE = "rdss_immediate"
 POOL_SIZE = 48
 POOL_OVERFLOW = 32
@@ -27,7 +29,15 @@ def make_engine(url: str, *, busy_timeout_ms: int = 5000) -> Engine:
     pool_args: dict[str, Any] = {}
     if not (is_sqlite and (url in ("sqlite://", "sqlite:///:memory:") or "mode=memory" in url)):
         pool_args = {"pool_size": POOL_SIZE, "max_overflow": POOL_OVERFLOW}
-    engine = create_engine(url, connect_args=connect_args, pool_pre_ping=not is_sqlite, **pool_args)
+    engine = create_engine(
+        url,
+        connect_args=connect_args,
+        pool_pre_ping=not is_sqlite,
+        # JSON columns never store NaN/inf (they become null) and never hand them back.
+        json_serializer=jsonsafe.dumps,
+        json_deserializer=jsonsafe.loads,
+        **pool_args,
+    )
     if is_sqlite:
         _install_sqlite_pragmas(engine, busy_timeout_ms)
     return engine

@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
-from datetime import datetime
+import re
+from datetime import UTC, datetime
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
 
 class Strict(BaseModel):
-    """Request bodies: unknown fields are an error, floats must be finite."""
+    """Request bodies: unknown fields are an error, floats must be finite, JSON types are not coerced
+    (strict: "0" is no seq, true is no MAP; a JSON integer still is a number)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
 
 class Out(BaseModel):
@@ -20,13 +22,30 @@ class Out(BaseModel):
     model_config = ConfigDict(extra="forbid", from_attributes=True)
 
 
-def _aware(value: datetime) -> datetime:
-    if value.tzinfo is None or value.utcoffset() is None:
-        raise ValueError("timestamp must carry a time zone (e.g. a trailing Z)")
+_RFC3339_START = re.compile(r"^\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}")
+
+
+def _iso_string(value: Any) -> Any:
+    # On the wire a time is an RFC 3339 string; a number (1970 + seconds) is a type error, not a time.
+    if isinstance(value, datetime):
+        return value  # Python callers
+    if not isinstance(value, str) or not _RFC3339_START.match(value):
+        raise ValueError("timestamp must be an RFC 3339 string such as 2026-12-13T09:00:00Z")
     return value
 
 
-AwareDatetime = Annotated[datetime, AfterValidator(_aware)]
+def _aware(value: datetime) -> datetime:
+    if value.tzinfo is None or value.utcoffset() is None:
+        raise ValueError("timestamp must carry a time zone (e.g. a trailing Z)")
+    try:
+        value.astimezone(UTC)  # 9999-12-31T23:59:59-01:00 is year 10000 in UTC: not storable
+    except OverflowError:
+        raise ValueError("timestamp is outside years 1-9999 in UTC") from None
+    return value
+
+
+# strict=False here only lets the string be parsed; _iso_string has already refused anything else.
+AwareDatetime = Annotated[datetime, BeforeValidator(_iso_string), AfterValidator(_aware), Field(strict=False)]
 Label = Annotated[str, Field(min_length=1, max_length=200)]
 
 

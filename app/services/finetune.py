@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import logging
+import math
 from typing import Any
 
 import numpy as np
@@ -13,6 +14,7 @@ import numpy as np
 from app.db import repositories as repo
 from app.db.tables import JobRow, ModelVersionRow
 from app.errors import Conflict, NotFound, TooManyJobs
+from app.jsonsafe import finite_or_none
 from app.runtime import weights
 from app.runtime.patient import PatientRuntime
 from app.services import alarms, audit, serialize
@@ -233,8 +235,9 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
         )
         summary = {
             "accepted": bool(result.accepted),
-            "rmse_before_mmhg": float(result.rmse_before_mmhg),
-            "rmse_after_mmhg": float(result.rmse_after_mmhg),
+            # NaN when there was too little data or the job was cancelled before an evaluation.
+            "rmse_before_mmhg": finite_or_none(float(result.rmse_before_mmhg)),
+            "rmse_after_mmhg": finite_or_none(float(result.rmse_after_mmhg)),
             "n_windows": int(result.n_windows),
             "epochs_run": int(result.epochs_run),
             "reason": str(result.reason),
@@ -256,9 +259,9 @@ def _reject(
     ctx: ServiceContext, runtime: PatientRuntime, job_id: str, summary: dict[str, Any], make_alarm: Any
 ) -> None:
     now = ctx.clock.now()
-    spec = make_alarm(
-        summary["reason"], summary["rmse_before_mmhg"], summary["rmse_after_mmhg"], now_s=now.timestamp()
-    )
+    # The alarm text formats the RMSEs; a missing one (too little data) reads "nan" there, null in detail.
+    before, after = (math.nan if v is None else v for v in (summary["rmse_before_mmhg"], summary["rmse_after_mmhg"]))
+    spec = make_alarm(summary["reason"], before, after, now_s=now.timestamp())
     with ctx.db.write() as db:
         row = repo.get_job(db, job_id)
         assert row is not None

@@ -8,6 +8,7 @@ the readings, the recommendation and the alarms in one transaction (now the read
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from datetime import datetime
@@ -54,7 +55,16 @@ def ingest(
         new, duplicates = _classify(ctx, runtime, batch)
         if not new:
             return _original_result(ctx, runtime, batch, duplicates)
-        return _process(ctx, principal, runtime, new, duplicates)
+        # The safety monitor learns from each reading before the commit; if anything fails before the
+        # commit is done (a value the database refuses, a full disk), the batch was never accepted and
+        # the monitor must not remember it (else the re-posted readings come back time_not_increasing).
+        snapshot = copy.deepcopy(runtime.safety)
+        try:
+            return _process(ctx, principal, runtime, new, duplicates)
+        except BaseException:
+            if runtime.last_seq is None or runtime.last_seq < new[-1].seq:  # not committed
+                runtime.safety = snapshot
+            raise
 
 
 def _classify(

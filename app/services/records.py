@@ -173,13 +173,26 @@ def _cell(value: Any, present: bool) -> str:
     if not present or value is None:
         return ""
     value = serialize.jsonable(value)
+    if value is None:  # a non-finite float: written as null, like every other missing value
+        return ""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, float):
         return repr(value)
     if isinstance(value, dict | list):
         return json.dumps(value, separators=(",", ":"), allow_nan=False)
+    if isinstance(value, str):
+        return neutralise_formula(value)
     return str(value)
+
+
+# A spreadsheet runs a cell starting with one of these as a formula (a device-supplied `by` could be
+# "=HYPERLINK(...)"); text cells get a leading apostrophe, numbers (written above) stay numbers.
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def neutralise_formula(text: str) -> str:
+    return "'" + text if text.startswith(_FORMULA_START) else text
 
 
 def audit_page(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from datetime import datetime
 from typing import Any
 
@@ -154,7 +155,9 @@ def token(row: TokenRow) -> dict[str, Any]:
 
 
 def jsonable(value: Any) -> Any:
-    """Datetimes -> RFC 3339 strings, recursively (WebSocket frames, JSON export)."""
+    """Datetimes -> RFC 3339 strings, non-finite floats -> None, recursively (WebSocket frames, JSON export)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
     if isinstance(value, datetime):
         return value.isoformat().replace("+00:00", "Z")
     if isinstance(value, dict):

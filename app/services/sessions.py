@@ -203,7 +203,8 @@ def set_mode(
     from models.safety import Mode
 
     now = ctx.clock.now()
-    runtime = _open_runtime(ctx, session_id)
+    # Access first: another owner's closed session is a 404, not a 409 that reveals it exists.
+    runtime = open_runtime_checked(ctx, principal, session_id, "admin", "clinician")
     with runtime.lock, ctx.db.write() as db:
         require_session_access(db, principal, session_id, "admin", "clinician")
         row = repo.get_session(db, session_id)
