@@ -86,6 +86,30 @@ class Settings(BaseSettings):
     ws_auth_timeout_s: float = Field(
         default=5.0, gt=0, le=60, description="Seconds a WebSocket has to send its auth frame."
     )
+    ws_send_timeout_s: float = Field(
+        default=10.0,
+        gt=0,
+        le=300,
+        description="A WebSocket frame the client has not taken in this long: too_slow, close 1013.",
+    )
+    ws_queue_frames: int = Field(
+        default=256,
+        ge=1,
+        le=100000,
+        description="Live frames buffered per WebSocket; a client further behind gets too_slow, close 1013.",
+    )
+    ws_replay_page: int = Field(
+        default=100,
+        ge=1,
+        le=10000,
+        description="Recommendations read per database page when a WebSocket replays since_seq.",
+    )
+    ws_token_recheck_s: float = Field(
+        default=5.0,
+        gt=0,
+        le=3600,
+        description="An open WebSocket re-checks its token this often (and on every frame); revoked: 1008.",
+    )
     sqlite_busy_timeout_ms: int = Field(
         default=5000, ge=0, le=600000, description="SQLite busy_timeout for every connection."
     )

@@ -293,13 +293,14 @@ def alarms_page(
     return rows, total
 
 
-def alarms_after_seq(db: Session, session_id: str, since_seq: int) -> Sequence[AlarmRow]:
-    query = (
-        select(AlarmRow)
-        .where(AlarmRow.session_id == session_id, AlarmRow.after_seq > since_seq)
-        .order_by(AlarmRow.after_seq, AlarmRow.created_at)
-    )
-    return db.scalars(query).all()
+def alarms_after_seq(
+    db: Session, session_id: str, since_seq: int, up_to_seq: int | None = None
+) -> Sequence[AlarmRow]:
+    """Alarms with since_seq < after_seq (<= up_to_seq when given: one replay page)."""
+    query = select(AlarmRow).where(AlarmRow.session_id == session_id, AlarmRow.after_seq > since_seq)
+    if up_to_seq is not None:
+        query = query.where(AlarmRow.after_seq <= up_to_seq)
+    return db.scalars(query.order_by(AlarmRow.after_seq, AlarmRow.created_at)).all()
 
 
 def unacknowledged_alarm_levels(db: Session, session_id: str, alarm_type: str) -> set[str]:

@@ -8,15 +8,22 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
 
-QUEUE_LIMIT = 1000
+QUEUE_LIMIT = 256
 
 
 @dataclass(eq=False)
 class Subscription:
     session_id: str
     loop: asyncio.AbstractEventLoop
-    queue: asyncio.Queue[dict[str, Any]] = field(default_factory=lambda: asyncio.Queue(QUEUE_LIMIT))
+    limit: int = QUEUE_LIMIT
+    queue: asyncio.Queue[dict[str, Any]] = field(init=False)
     overflowed: bool = False
+    # Set on overflow so the writer wakes up at once (it may be blocked on a send, not on the queue).
+    overflow_event: asyncio.Event = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.queue = asyncio.Queue(self.limit)
+        self.overflow_event = asyncio.Event()
 
 
 class EventBroker:
@@ -24,8 +31,8 @@ class EventBroker:
         self._subs: dict[str, set[Subscription]] = defaultdict(set)
         self._lock = threading.Lock()
 
-    def subscribe(self, session_id: str) -> Subscription:
-        sub = Subscription(session_id, asyncio.get_running_loop())
+    def subscribe(self, session_id: str, limit: int = QUEUE_LIMIT) -> Subscription:
+        sub = Subscription(session_id, asyncio.get_running_loop(), limit)
         with self._lock:
             self._subs[session_id].add(sub)
         return sub
@@ -47,3 +54,4 @@ def _offer(sub: Subscription, frame: dict[str, Any]) -> None:
         sub.queue.put_nowait(frame)
     except asyncio.QueueFull:
         sub.overflowed = True
+        sub.overflow_event.set()
