@@ -7,6 +7,7 @@ ServiceError
  ├── Conflict (409)          seq conflicts, closed session, job state
  ├── Invalid (422)           a value the schema could not catch (cross-field, state dependent)
  ├── TooManyJobs (429)       the bounded job queue is full
+ ├── RateLimited (429)       an admission limit (requests, failed authentications, sessions)
  └── NotReady (503)          the service cannot serve yet
 """
 
@@ -56,6 +57,17 @@ class Invalid(ServiceError):
 class TooManyJobs(ServiceError):
     status_code = 429
     code = "job_queue_full"
+
+
+class RateLimited(ServiceError):
+    """429 with ``Retry-After`` (whole seconds)."""
+
+    status_code = 429
+    code = "rate_limited"
+
+    def __init__(self, detail: str, *, retry_after_s: float, code: str | None = None) -> None:
+        super().__init__(detail, code=code)
+        self.retry_after_s = retry_after_s
 
 
 class NotReady(ServiceError):

@@ -17,6 +17,7 @@ from app.db.migrate import upgrade
 from app.runtime.broker import EventBroker
 from app.runtime.clock import Clock, SystemClock
 from app.runtime.jobs import JobRunner
+from app.runtime.limits import Admission
 from app.runtime.offload import ComputePool
 from app.runtime.registry import Registry
 from app.services import finetune, ingest, records
@@ -57,6 +58,7 @@ def build_context(settings: Settings, clock: Clock) -> ServiceContext:
         jobs=JobRunner(settings.job_workers, settings.job_queue_max),
         broker=EventBroker(),
         clock=clock,
+        admission=Admission(settings),
     )
 
 

@@ -30,11 +30,26 @@ CtxDep = Annotated[ServiceContext, Depends(get_ctx)]
 
 
 def get_principal(
-    ctx: CtxDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)]
+    ctx: CtxDep,
+    request: Request,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)],
 ) -> Principal:
-    if credentials is None or credentials.scheme.lower() != "bearer":
-        raise Unauthorized("missing bearer token")
-    return principal_from_token(ctx, credentials.credentials)
+    admission = ctx.admission
+    client = request.client.host if request.client else "unknown"
+    if admission is not None:
+        admission.admit()
+        admission.refuse_if_blocked(client)
+    try:
+        if credentials is None or credentials.scheme.lower() != "bearer":
+            raise Unauthorized("missing bearer token")
+        principal = principal_from_token(ctx, credentials.credentials)
+    except Unauthorized:
+        if admission is not None:
+            admission.failed(client)
+        raise
+    if admission is not None:
+        admission.admit_token(principal.token_id)
+    return principal
 
 
 def principal_from_token(ctx: ServiceContext, raw: str | None) -> Principal:
@@ -177,8 +192,11 @@ _ERROR_EXAMPLES: dict[int, tuple[str, dict[str, dict[str, Any]]]] = {
         },
     ),
     429: (
-        "Job queue full",
-        {"job_queue_full": _error(429, "job_queue_full", "the fine-tune queue is full; try again later")},
+        "Job queue full, or an admission limit (with Retry-After)",
+        {
+            "job_queue_full": _error(429, "job_queue_full", "the fine-tune queue is full; try again later"),
+            "rate_limited": _error(429, "rate_limited", "too many requests for this token; retry later"),
+        },
     ),
     500: ("Internal error", {"internal_error": _error(500, "internal_error", "internal server error")}),
     503: (

@@ -13,8 +13,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.errors import ServiceError
+from app.errors import RateLimited, ServiceError
 from app.jsonsafe import finite
+from app.runtime.limits import retry_after_header
 
 log = logging.getLogger(__name__)
 _HTTP_CODES = {
@@ -73,7 +74,10 @@ def validation_field(errors: Sequence[Any]) -> tuple[str | None, str]:
 def install(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def _service(_: Request, exc: ServiceError) -> JSONResponse:
-        return JSONResponse(status_code=exc.status_code, content=exc.body())
+        response = JSONResponse(status_code=exc.status_code, content=exc.body())
+        if isinstance(exc, RateLimited):
+            response.headers["Retry-After"] = retry_after_header(exc.retry_after_s)
+        return response
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:

@@ -12,6 +12,7 @@ from app.db.engine import Database
 from app.runtime.broker import EventBroker
 from app.runtime.clock import Clock
 from app.runtime.jobs import JobRunner
+from app.runtime.limits import Admission
 from app.runtime.offload import ComputePool
 from app.runtime.registry import Registry
 from app.settings import Settings
@@ -36,6 +37,7 @@ class ServiceContext:
     broker: EventBroker
     clock: Clock
     tokens: TokenCache = field(default_factory=_token_cache)
+    admission: Admission | None = None  # None: no admission limits (service code used without the app)
 
 
 _id_lock = threading.Lock()

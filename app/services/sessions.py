@@ -8,7 +8,7 @@ from typing import Any
 
 from app.db import repositories as repo
 from app.db.tables import ModelVersionRow, SessionRow
-from app.errors import Conflict, Invalid, NotFound
+from app.errors import Conflict, Invalid, NotFound, RateLimited
 from app.runtime import weights
 from app.runtime.patient import PatientSettings
 from app.runtime.registry import RESTORE_READINGS
@@ -59,9 +59,18 @@ def create(ctx: ServiceContext, principal: Principal, body: dict[str, Any]) -> d
             f"u_max_ml_min exceeds the system cap RDSS_ABSOLUTE_MAX_RATE_ML_MIN={ctx.settings.absolute_max_rate_ml_min:g}",
             field="u_max_ml_min",
         )
+    if ctx.admission is not None:
+        ctx.admission.admit_session_create(principal.token_id)
     now = ctx.clock.now()
     base_id = ensure_base_version(ctx)
     with ctx.db.write() as db:
+        cap = ctx.admission.max_open_sessions_per_token if ctx.admission is not None else None
+        if cap is not None and repo.open_sessions_created_by(db, principal.token_id) >= cap:
+            raise RateLimited(
+                f"this token already has {cap} open sessions (RDSS_MAX_OPEN_SESSIONS_PER_TOKEN); close one first",
+                retry_after_s=60.0,
+                code="too_many_open_sessions",
+            )
         row = SessionRow(
             id=new_id("ses"),
             patient_label=body["patient_label"],
