@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from datetime import timedelta
+
 import logging
 from typing import Annotated
 
@@ -77,6 +79,9 @@ def tokens_create(
         str | None, typer.Option("--session", help="Session id (required for device).")
     ] = None,
     label: Annotated[str, typer.Option(help="A name for the token.")] = "cli",
+    expires_in_hours: Annotated[
+        float | None, typer.Option(help="Refuse the token after this many hours (default: never).")
+    ] = None,
 ) -> None:
     """Create a token and print it once (only its hash is stored)."""
     from app.db.engine import Database, make_engine
@@ -90,9 +95,13 @@ def tokens_create(
     settings = _settings()
     _migrate(settings)
     db = Database(make_engine(settings.resolved_database_url()))
+    now = SystemClock().now()
+    expires = now + timedelta(hours=expires_in_hours) if expires_in_hours is not None else None
     try:
         with db.write() as s:
-            row, raw = create_token(s, role=role, label=label, session_id=session, now=SystemClock().now())
+            row, raw = create_token(
+                s, role=role, label=label, session_id=session, now=now, expires_at=expires
+            )
             record(
                 s,
                 None,

@@ -53,7 +53,7 @@ def get_principal(
 
 
 def principal_from_token(ctx: ServiceContext, raw: str | None) -> Principal:
-    principal = authenticate_cached(ctx.tokens, ctx.db.read, raw)
+    principal = authenticate_cached(ctx.tokens, ctx.db.read, raw, ctx.clock.now())
     _audit_first_use(ctx, principal)
     return principal
 

@@ -40,6 +40,12 @@ def list_tokens(db: Session) -> Sequence[TokenRow]:
     return db.scalars(select(TokenRow).order_by(TokenRow.created_at)).all()
 
 
+def admin_token_ever_existed(db: Session) -> bool:
+    """Any admin token row, revoked or not: the database is not fresh (the bootstrap happened)."""
+    query = select(func.count()).select_from(TokenRow).where(TokenRow.role == "admin")
+    return (db.scalar(query) or 0) > 0
+
+
 def has_active_admin(db: Session) -> bool:
     query = (
         select(func.count())

@@ -171,6 +171,7 @@ class TokenRow(Base):
     session_id: Mapped[str | None] = mapped_column(ForeignKey("sessions.id"))  # device binding
     created_at: Mapped[datetime] = mapped_column(UTCDateTime())
     revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime())  # null: never expires
 
 
 class TokenGrantRow(Base):

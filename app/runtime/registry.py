@@ -32,6 +32,8 @@ class Registry:
         self._sessions: dict[str, PatientRuntime] = {}
         self._lock = threading.Lock()
         self._weights_cache: dict[str, UVAESSM] = {}
+        # Open sessions not served because their stored weights failed the sha256 check: id -> reason.
+        self.quarantined: dict[str, str] = {}
 
     def get(self, session_id: str) -> PatientRuntime | None:
         with self._lock:
@@ -45,12 +47,15 @@ class Registry:
         with self._lock:
             self._sessions.pop(session_id, None)
 
-    def model_from_blob(self, version_id: str, blob: bytes | None) -> UVAESSM:
+    def model_from_blob(self, version_id: str, blob: bytes | None, sha256: str | None = None) -> UVAESSM:
+        """The version's weights as a private model; ``sha256`` given: verified first (IntegrityError)."""
         if blob is None:
             return weights.private_copy(self.base_model)
         with self._lock:
             cached = self._weights_cache.get(version_id)
         if cached is None:
+            if sha256 is not None:
+                weights.verified(blob, sha256)
             cached = weights.from_bytes(blob)
             with self._lock:
                 self._weights_cache[version_id] = cached

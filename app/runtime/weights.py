@@ -22,6 +22,19 @@ def sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+class IntegrityError(RuntimeError):
+    """Stored weights whose sha256 is not the one recorded with them (corruption or tampering)."""
+
+
+def verified(data: bytes, expected_sha256: str) -> bytes:
+    digest = sha256(data)
+    if digest != expected_sha256:
+        raise IntegrityError(
+            f"weights sha256 {digest[:12]}... does not match the recorded {expected_sha256[:12]}..."
+        )
+    return data
+
+
 def from_bytes(data: bytes) -> UVAESSM:
     payload: dict[str, Any] = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     model = UVAESSM.from_config(payload["config"])

@@ -8,7 +8,7 @@ from typing import Any, Literal
 from pydantic import Field
 
 from app.schemas import examples as ex
-from app.schemas.base import Label, Out, Strict, with_examples
+from app.schemas.base import AwareDatetime, Label, Out, Strict, with_examples
 
 Role = Literal["admin", "clinician", "device"]
 
@@ -72,8 +72,15 @@ class TokenCreate(Strict):
     session_id: str | None = Field(
         default=None, max_length=40, description="Required for device tokens (their session)."
     )
+    expires_at: AwareDatetime | None = Field(
+        default=None, description="After this time the token is refused (401; open WebSockets close 1008). Null: never."
+    )
 
-    model_config = with_examples({"role": "clinician", "label": "ward 3"}, ex.TOKEN_CREATE_DEVICE)
+    model_config = with_examples(
+        {"role": "clinician", "label": "ward 3"},
+        ex.TOKEN_CREATE_DEVICE,
+        {"role": "clinician", "label": "night shift", "expires_at": "2026-12-14T08:00:00Z"},
+    )
 
 
 class TokenOut(Out):
@@ -83,6 +90,7 @@ class TokenOut(Out):
     session_id: str | None
     created_at: datetime
     revoked_at: datetime | None
+    expires_at: datetime | None
 
     model_config = with_examples(ex.TOKEN_DEVICE)
 

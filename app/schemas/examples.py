@@ -345,6 +345,7 @@ TOKEN_DEVICE: dict[str, Any] = {
     "session_id": SESSION_ID,
     "created_at": "2026-12-13T09:01:54Z",
     "revoked_at": None,
+    "expires_at": None,
 }
 TOKEN_ADMIN: dict[str, Any] = {
     "id": ADMIN_TOKEN_ID,
@@ -353,6 +354,7 @@ TOKEN_ADMIN: dict[str, Any] = {
     "session_id": None,
     "created_at": "2026-12-13T09:00:00Z",
     "revoked_at": None,
+    "expires_at": None,
 }
 TOKEN_CREATED: dict[str, Any] = {**TOKEN_DEVICE, "token": "6HwnZ67v5-6mvUaw4CU3ro-nFE4jjXRzE2Jjbo6CopM"}
 

@@ -26,6 +26,10 @@ class Principal:
     role: str
     label: str
     session_id: str | None  # the device's bound session
+    expires_at: datetime | None = None
+
+    def expired(self, now: datetime) -> bool:
+        return self.expires_at is not None and now >= self.expires_at
 
     @property
     def actor(self) -> str:
@@ -40,7 +44,7 @@ def hash_token(raw: str) -> str:
     return hashlib.sha256(raw.encode("utf-8")).hexdigest()
 
 
-def authenticate(db: Session, raw: str | None) -> Principal:
+def authenticate(db: Session, raw: str | None, now: datetime | None = None) -> Principal:
     if not raw:
         raise Unauthorized("missing bearer token")
     digest = hash_token(raw)
@@ -48,7 +52,12 @@ def authenticate(db: Session, raw: str | None) -> Principal:
     # The lookup is by digest; the final comparison is constant-time on the stored digest.
     if row is None or not hmac.compare_digest(row.token_hash, digest) or row.revoked_at is not None:
         raise Unauthorized("invalid or revoked token")
-    return Principal(token_id=row.id, role=row.role, label=row.label, session_id=row.session_id)
+    principal = Principal(
+        token_id=row.id, role=row.role, label=row.label, session_id=row.session_id, expires_at=row.expires_at
+    )
+    if now is not None and principal.expired(now):
+        raise Unauthorized("token expired")
+    return principal
 
 
 class TokenCache:
@@ -79,17 +88,22 @@ class TokenCache:
             self._by_digest.clear()
 
 
-def authenticate_cached(cache: TokenCache, db_read: Any, raw: str | None) -> Principal:
-    """``authenticate`` with the cache in front; ``db_read`` opens a read transaction on a miss."""
+def authenticate_cached(
+    cache: TokenCache, db_read: Any, raw: str | None, now: datetime | None = None
+) -> Principal:
+    """``authenticate`` with the cache in front; ``db_read`` opens a read transaction on a miss.
+
+    Expiry is checked on every call (a cached principal carries its expiry), not only on a miss."""
     if not raw:
         raise Unauthorized("missing bearer token")
     digest = hash_token(raw)
     principal = cache.get(digest)
-    if principal is not None:
-        return principal
-    with db_read() as db:
-        principal = authenticate(db, raw)
-    cache.put(digest, principal)
+    if principal is None:
+        with db_read() as db:
+            principal = authenticate(db, raw)
+        cache.put(digest, principal)
+    if now is not None and principal.expired(now):
+        raise Unauthorized("token expired")
     return principal
 
 
@@ -124,10 +138,18 @@ def require_session_access(db: Session, principal: Principal, session_id: str, *
 
 
 def create_token(
-    db: Session, *, role: str, label: str, session_id: str | None, now: datetime
+    db: Session,
+    *,
+    role: str,
+    label: str,
+    session_id: str | None,
+    now: datetime,
+    expires_at: datetime | None = None,
 ) -> tuple[TokenRow, str]:
     if role not in ROLES:
         raise Invalid(f"role must be one of {', '.join(ROLES)}", field="role")
+    if expires_at is not None and expires_at <= now:
+        raise Invalid("expires_at must be in the future", field="expires_at")
     if role == "device":
         if not session_id:
             raise Invalid("a device token needs the session it is bound to", field="session_id")
@@ -143,6 +165,7 @@ def create_token(
         label=label,
         session_id=session_id if role == "device" else None,
         created_at=now,
+        expires_at=expires_at,
     )
     db.add(row)
     db.flush()

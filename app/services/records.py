@@ -27,6 +27,7 @@ def readings_page(
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
         rows = repo.readings_page(db, session_id, since_seq, limit)
+    audit_read(ctx, principal, "readings.read", session_id, {"since_seq": since_seq, "count": len(rows)})
     items = [serialize.reading(r) for r in rows]
     return {"items": items, "next_since_seq": rows[-1].seq if len(rows) == limit else None}
 
@@ -53,6 +54,7 @@ def recommendations_page(
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
         rows = repo.recommendations_page(db, session_id, since_seq, limit)
+    audit_read(ctx, principal, "recommendations.read", session_id, {"since_seq": since_seq, "count": len(rows)})
     return {
         "items": [serialize.recommendation(r, now) for r in rows],
         "next_since_seq": rows[-1].after_seq if len(rows) == limit else None,
@@ -107,6 +109,14 @@ def create_infusion(
         return serialize.infusion(row)
 
 
+def audit_read(
+    ctx: ServiceContext, principal: Principal, action: str, session_id: str, details: dict[str, Any]
+) -> None:
+    """Reads of patient data are audited too (who looked at which patient's record, and when)."""
+    with ctx.db.write() as db:
+        audit.record(db, principal, action, at=ctx.clock.now(), session_id=session_id, details=details)
+
+
 def infusions_page(
     ctx: ServiceContext, principal: Principal, session_id: str, limit: int, offset: int
 ) -> dict[str, Any]:
@@ -131,6 +141,7 @@ def history(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[
         row = repo.get_session(db, session_id)
         assert row is not None
         versions = repo.session_model_versions(db, session_id, row.model_version_id)
+    audit_read(ctx, principal, "history.read", session_id, {"readings": len(data["readings"])})
     return {
         "session": sessions.get(ctx, principal, session_id),
         "readings": [serialize.reading(r) for r in data["readings"]],
@@ -232,6 +243,7 @@ def token_create(ctx: ServiceContext, principal: Principal | None, body: dict[st
             label=body.get("label", "unnamed"),
             session_id=body.get("session_id"),
             now=now,
+            expires_at=body.get("expires_at"),
         )
         audit.record(
             db,
@@ -239,7 +251,12 @@ def token_create(ctx: ServiceContext, principal: Principal | None, body: dict[st
             "token.create",
             at=now,
             session_id=row.session_id or body.get("session_id"),
-            details={"token_id": row.id, "role": row.role, "label": row.label},
+            details={
+                "token_id": row.id,
+                "role": row.role,
+                "label": row.label,
+                "expires_at": serialize.jsonable(row.expires_at),
+            },
         )
         return {**serialize.token(row), "token": raw}
 
@@ -281,11 +298,14 @@ def grant(ctx: ServiceContext, principal: Principal, session_id: str, token_id: 
 
 
 def bootstrap_admin(ctx: ServiceContext) -> str | None:
-    """First start without an admin token: create one, write it 0600 into the data dir; return its path."""
+    """First start of a fresh database: create an admin token, write it 0600 into the data dir; return its path.
+
+    Only when no admin token ever existed: revoking every admin token is a decision that a restart must
+    not undo (the revoked rows stay in the table and record that the bootstrap happened)."""
     import os
 
     with ctx.db.read() as db:
-        if repo.has_active_admin(db):
+        if repo.admin_token_ever_existed(db):
             return None
     created = token_create(ctx, None, {"role": "admin", "label": "bootstrap admin"})
     path = ctx.settings.admin_token_file

@@ -151,6 +151,7 @@ def token(row: TokenRow) -> dict[str, Any]:
         "session_id": row.session_id,
         "created_at": row.created_at,
         "revoked_at": row.revoked_at,
+        "expires_at": row.expires_at,
     }
 
 

@@ -8,7 +8,7 @@ from typing import Any
 
 from app.db import repositories as repo
 from app.db.tables import ModelVersionRow, SessionRow
-from app.errors import Conflict, Invalid, NotFound, RateLimited
+from app.errors import Conflict, Invalid, NotFound, NotReady, RateLimited
 from app.runtime import weights
 from app.runtime.patient import PatientSettings
 from app.runtime.registry import RESTORE_READINGS
@@ -277,6 +277,9 @@ def _closed_or_missing(ctx: ServiceContext, session_id: str) -> Exception:
         row = repo.get_session(db, session_id)
     if row is None:
         return NotFound(f"session {session_id!r} not found", field="session_id")
+    reason = ctx.registry.quarantined.get(session_id)
+    if reason is not None and row.status == "open":
+        return NotReady(f"the session's stored weights failed their integrity check ({reason})", code="model_integrity")
     return Conflict("the session is closed", code="session_closed")
 
 
@@ -322,15 +325,34 @@ def restore_all(ctx: ServiceContext) -> int:
             if infusion is not None and (not recent or infusion.started_at >= recent[-1].time):
                 last_enacted = infusion.rate_ml_min
             loaded.append((row, mv, recent, last_enacted))
+    restored = 0
     for row, mv, recent, last_enacted in loaded:
-        model = ctx.registry.model_from_blob(mv.id, mv.weights)
+        try:
+            model = ctx.registry.model_from_blob(mv.id, mv.weights, mv.sha256)
+        except weights.IntegrityError as exc:
+            # Never run a patient on weights that are not the ones recorded: the session is refused
+            # (503 model_integrity on every use) and the failure is logged and audited.
+            ctx.registry.quarantined[row.id] = f"model version {mv.version}: {exc}"
+            log.error("session %s NOT restored: %s", row.id, exc)
+            with ctx.db.write() as db:
+                audit.record(
+                    db,
+                    None,
+                    "model.integrity_failed",
+                    at=ctx.clock.now(),
+                    session_id=row.id,
+                    model_version=mv.version,
+                    details={"error": str(exc)},
+                )
+            continue
+        restored += 1
         ctx.registry.build(
             row, model=model, model_version=mv.version, recent=recent, last_enacted_rate_ml_min=last_enacted
         )
         log.info(
             "restored session %s at model version %s (%d recent readings)", row.id, mv.version, len(recent)
         )
-    return len(loaded)
+    return restored
 
 
 def model_versions(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
