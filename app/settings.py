@@ -93,13 +93,19 @@ class Settings(BaseSettings):
         description="Requests per second one token may make (sustained; 429 with Retry-After above it).",
     )
     rate_limit_token_burst: int = Field(
-        default=1000, ge=1, le=10**7, description="Requests one token may make at once before the per-token rate applies."
+        default=1000,
+        ge=1,
+        le=10**7,
+        description="Requests one token may make at once before the per-token rate applies.",
     )
     rate_limit_global_per_s: float = Field(
         default=2000.0, gt=0, le=1e7, description="Requests per second the whole service admits (all tokens)."
     )
     rate_limit_global_burst: int = Field(
-        default=4000, ge=1, le=10**8, description="Requests the service admits at once before the global rate applies."
+        default=4000,
+        ge=1,
+        le=10**8,
+        description="Requests the service admits at once before the global rate applies.",
     )
     failed_auth_per_min: float = Field(
         default=30.0,
@@ -108,10 +114,16 @@ class Settings(BaseSettings):
         description="Failed authentications per minute from one client address (then 429 until it refills).",
     )
     sessions_per_token_per_min: float = Field(
-        default=1000.0, gt=0, le=1e6, description="Sessions one token may create per minute (burst of the same size)."
+        default=1000.0,
+        gt=0,
+        le=1e6,
+        description="Sessions one token may create per minute (burst of the same size).",
     )
     max_open_sessions_per_token: int = Field(
-        default=1000, ge=1, le=10**6, description="Open sessions one token may have created at once (429 above it)."
+        default=1000,
+        ge=1,
+        le=10**6,
+        description="Open sessions one token may have created at once (429 above it).",
     )
     ws_send_timeout_s: float = Field(
         default=10.0,

@@ -173,13 +173,15 @@ def test_csv_export_neutralises_formula_cells_but_keeps_negative_numbers(
 ) -> None:
     s = new_session(client, admin)
     assert post(client, s["id"], admin, [reading(0)]).status_code == 200
-    for by in ("=HYPERLINK(\"http://x\")", "+1+1", "-2+3", "@SUM(A1)", "\tcmd", "nurse b"):
-        r = client.post(f"/v1/sessions/{s['id']}/infusions", json={"rate_ml_min": 1.0, "by": by}, headers=admin)
+    for by in ('=HYPERLINK("http://x")', "+1+1", "-2+3", "@SUM(A1)", "\tcmd", "nurse b"):
+        r = client.post(
+            f"/v1/sessions/{s['id']}/infusions", json={"rate_ml_min": 1.0, "by": by}, headers=admin
+        )
         assert r.status_code == 201, r.text
     text = client.get(f"/v1/sessions/{s['id']}/history?format=csv", headers=admin).text
     rows = list(csv.DictReader(io.StringIO(text)))
     bys = [r["by"] for r in rows if r["record_type"] == "infusion"]
-    assert bys == ["'=HYPERLINK(\"http://x\")", "'+1+1", "'-2+3", "'@SUM(A1)", "'\tcmd", "nurse b"]
+    assert bys == ['\'=HYPERLINK("http://x")', "'+1+1", "'-2+3", "'@SUM(A1)", "'\tcmd", "nurse b"]
     from app.services.records import _cell
 
     assert _cell(-1.5, True) == "-1.5" and _cell(-3, True) == "-3"

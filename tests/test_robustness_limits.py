@@ -46,7 +46,7 @@ def test_global_rate_limit(tmp_path: Path) -> None:
 
 
 def test_failed_authentications_are_limited_per_address(tmp_path: Path) -> None:
-    with app_with(tmp_path, failed_auth_per_min=3) as (client, admin):
+    with app_with(tmp_path, failed_auth_per_min=3) as (client, _admin):
         for _ in range(3):
             assert client.get("/v1/sessions", headers=bearer("guess")).status_code == 401
         assert_429(client.get("/v1/sessions", headers=bearer("guess")))

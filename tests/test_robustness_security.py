@@ -22,7 +22,9 @@ def mode_of(path: Path) -> int:
     return stat.S_IMODE(path.stat().st_mode)
 
 
-def test_database_and_wal_files_are_private(client: TestClient, admin: dict[str, str], settings: Settings) -> None:
+def test_database_and_wal_files_are_private(
+    client: TestClient, admin: dict[str, str], settings: Settings
+) -> None:
     old = os.umask(0o022)
     try:
         s = new_session(client, admin)
@@ -60,7 +62,9 @@ def test_revoking_every_admin_token_survives_a_restart(settings: Settings, clock
         assert client.get("/v1/tokens", headers=admin).status_code == 401
 
 
-def test_reads_of_patient_data_are_audited(client: TestClient, admin: dict[str, str], clock: ManualClock) -> None:
+def test_reads_of_patient_data_are_audited(
+    client: TestClient, admin: dict[str, str], clock: ManualClock
+) -> None:
     s = new_session(client, admin)
     clock.set(T0 + timedelta(seconds=6 * 19))
     assert post(client, s["id"], admin, [reading(i, 70.0 + i % 3) for i in range(20)]).status_code == 200

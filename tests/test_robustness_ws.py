@@ -99,7 +99,10 @@ def test_a_revoked_token_closes_the_open_stream_on_its_next_frame(
         auth(ws, device)
         ws.send_json({"type": "reading", **reading(0)})
         assert ws.receive_json()["type"] == "ack"
-        assert client.delete(f"/v1/tokens/{_token_id(client, admin, 'test device')}", headers=admin).status_code == 204
+        assert (
+            client.delete(f"/v1/tokens/{_token_id(client, admin, 'test device')}", headers=admin).status_code
+            == 204
+        )
         ws.send_json({"type": "reading", **reading(1)})
         with pytest.raises(WebSocketDisconnect) as closed:
             while True:
@@ -114,7 +117,10 @@ def test_a_revoked_token_closes_a_listen_only_stream(client: TestClient, admin: 
     device = new_token(client, admin, "device", s["id"])
     with client.websocket_connect(url(s["id"])) as ws:
         auth(ws, device)
-        assert client.delete(f"/v1/tokens/{_token_id(client, admin, 'test device')}", headers=admin).status_code == 204
+        assert (
+            client.delete(f"/v1/tokens/{_token_id(client, admin, 'test device')}", headers=admin).status_code
+            == 204
+        )
         with pytest.raises(WebSocketDisconnect) as closed:
             ws.receive_json()  # nothing sent: the periodic re-check (0.2 s here) closes it
     assert closed.value.code == 1008
@@ -195,7 +201,9 @@ class RawWebSocket:
     def send_text(self, text: str) -> None:
         data, mask = text.encode(), os.urandom(4)
         n = len(data)
-        header = bytes([0x81]) + (bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + n.to_bytes(2, "big"))
+        header = bytes([0x81]) + (
+            bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + n.to_bytes(2, "big")
+        )
         self.sock.sendall(header + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(data)))
 
     def read_all(self, timeout_s: float) -> list[tuple[int, bytes]]:

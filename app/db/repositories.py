@@ -389,7 +389,9 @@ def recent_readings_upto(db: Session, session_id: str, upto_seq: int, count: int
 
 
 def open_sessions_created_by(db: Session, token_id: str) -> int:
-    query = select(func.count()).select_from(SessionRow).where(
-        SessionRow.created_by_token_id == token_id, SessionRow.status == "open"
+    query = (
+        select(func.count())
+        .select_from(SessionRow)
+        .where(SessionRow.created_by_token_id == token_id, SessionRow.status == "open")
     )
     return int(db.scalar(query) or 0)

@@ -73,7 +73,8 @@ class TokenCreate(Strict):
         default=None, max_length=40, description="Required for device tokens (their session)."
     )
     expires_at: AwareDatetime | None = Field(
-        default=None, description="After this time the token is refused (401; open WebSockets close 1008). Null: never."
+        default=None,
+        description="After this time the token is refused (401; open WebSockets close 1008). Null: never.",
     )
 
     model_config = with_examples(

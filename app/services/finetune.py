@@ -260,7 +260,9 @@ def _reject(
 ) -> None:
     now = ctx.clock.now()
     # The alarm text formats the RMSEs; a missing one (too little data) reads "nan" there, null in detail.
-    before, after = (math.nan if v is None else v for v in (summary["rmse_before_mmhg"], summary["rmse_after_mmhg"]))
+    before, after = (
+        math.nan if v is None else v for v in (summary["rmse_before_mmhg"], summary["rmse_after_mmhg"])
+    )
     spec = make_alarm(summary["reason"], before, after, now_s=now.timestamp())
     with ctx.db.write() as db:
         row = repo.get_job(db, job_id)

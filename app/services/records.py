@@ -54,7 +54,9 @@ def recommendations_page(
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
         rows = repo.recommendations_page(db, session_id, since_seq, limit)
-    audit_read(ctx, principal, "recommendations.read", session_id, {"since_seq": since_seq, "count": len(rows)})
+    audit_read(
+        ctx, principal, "recommendations.read", session_id, {"since_seq": since_seq, "count": len(rows)}
+    )
     return {
         "items": [serialize.recommendation(r, now) for r in rows],
         "next_since_seq": rows[-1].after_seq if len(rows) == limit else None,

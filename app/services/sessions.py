@@ -279,7 +279,9 @@ def _closed_or_missing(ctx: ServiceContext, session_id: str) -> Exception:
         return NotFound(f"session {session_id!r} not found", field="session_id")
     reason = ctx.registry.quarantined.get(session_id)
     if reason is not None and row.status == "open":
-        return NotReady(f"the session's stored weights failed their integrity check ({reason})", code="model_integrity")
+        return NotReady(
+            f"the session's stored weights failed their integrity check ({reason})", code="model_integrity"
+        )
     return Conflict("the session is closed", code="session_closed")
 
 
