@@ -161,8 +161,11 @@ def test_wrong_json_types_are_not_coerced(client: TestClient, admin: dict[str, s
     assert client.get(f"/v1/sessions/{s['id']}/readings", headers=admin).json()["items"] == []
     bad_session = client.post("/v1/sessions", json={"patient_label": "x", "weight_kg": "40"}, headers=admin)
     assert bad_session.status_code == 422 and bad_session.json()["field"] == "weight_kg"
+    assert post(client, s["id"], admin, [{**base, "seq": 0.5}]).status_code == 422
     ints_are_floats = post(client, s["id"], admin, [{**base, "map_mmhg": 70}])
     assert ints_are_floats.status_code == 200  # a JSON integer is a number: accepted for float fields
+    integral = post(client, s["id"], admin, [{**reading(1), "seq": 1.0}])
+    assert integral.status_code == 200 and integral.json()["last_seq"] == 1  # JSON Schema: 1.0 is an integer
 
 
 # --- item 13: CSV formula injection ---------------------------------------------------------------------

@@ -80,7 +80,7 @@ class TokenCreate(Strict):
     model_config = with_examples(
         {"role": "clinician", "label": "ward 3"},
         ex.TOKEN_CREATE_DEVICE,
-        {"role": "clinician", "label": "night shift", "expires_at": "2026-12-14T08:00:00Z"},
+        {"role": "clinician", "label": "night shift", "expires_at": "2030-01-01T08:00:00Z"},
     )
 
 

@@ -34,6 +34,17 @@ def _iso_string(value: Any) -> Any:
     return value
 
 
+def _json_integer(value: Any) -> Any:
+    # JSON Schema (and the OpenAPI document) counts 96.0 as an integer; strict int would refuse it.
+    # A string or a boolean stays a type error.
+    if isinstance(value, float) and not isinstance(value, bool) and value.is_integer():
+        return int(value)
+    return value
+
+
+JsonInt = Annotated[int, BeforeValidator(_json_integer)]
+
+
 def _aware(value: datetime) -> datetime:
     if value.tzinfo is None or value.utcoffset() is None:
         raise ValueError("timestamp must carry a time zone (e.g. a trailing Z)")

@@ -8,13 +8,13 @@ from typing import Any, Literal
 from pydantic import Field
 
 from app.schemas import examples as ex
-from app.schemas.base import AwareDatetime, Label, Out, Strict, with_examples
+from app.schemas.base import AwareDatetime, JsonInt, Label, Out, Strict, with_examples
 
 JobStatus = Literal["PENDING", "RUNNING", "SUCCEEDED", "FAILED", "CANCELLED"]
 
 
 class FineTuneRequest(Strict):
-    epochs: int | None = Field(
+    epochs: JsonInt | None = Field(
         default=None, ge=1, le=200, description="Default: the session's fine_tune.epochs."
     )
     window_min: float | None = Field(

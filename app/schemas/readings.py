@@ -8,14 +8,16 @@ from typing import Literal
 from pydantic import Field
 
 from app.schemas import examples as ex
-from app.schemas.base import AwareDatetime, Out, Strict, with_examples
+from app.schemas.base import AwareDatetime, JsonInt, Out, Strict, with_examples
 from app.schemas.recommendations import RecommendationOut
 
 MAX_SEQ = 2**53  # JSON-safe integer range
 
 
 class ReadingIn(Strict):
-    seq: int = Field(ge=0, le=MAX_SEQ, description="Client sequence number, strictly increasing per session.")
+    seq: JsonInt = Field(
+        ge=0, le=MAX_SEQ, description="Client sequence number, strictly increasing per session."
+    )
     time: AwareDatetime = Field(description="Measurement time (UTC, with zone).")
     map_mmhg: float = Field(
         ge=0,

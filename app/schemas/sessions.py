@@ -8,7 +8,7 @@ from typing import Literal, Self
 from pydantic import Field, model_validator
 
 from app.schemas import examples as ex
-from app.schemas.base import Label, Out, Strict, with_examples
+from app.schemas.base import JsonInt, Label, Out, Strict, with_examples
 
 ControllerKind = Literal["srbf", "sq", "q"]
 ModeName = Literal["advisory", "closed_loop"]
@@ -28,7 +28,7 @@ class FineTuneSchedule(Strict):
     window_min: float = Field(
         default=30.0, ge=2, le=600, description="Train on the latest this many minutes of data."
     )
-    epochs: int = Field(default=12, ge=1, le=200, description="Epochs per fine-tune (the paper's 12).")
+    epochs: JsonInt = Field(default=12, ge=1, le=200, description="Epochs per fine-tune (the paper's 12).")
 
     model_config = with_examples(ex.FINE_TUNE_DEFAULTS, {**ex.FINE_TUNE_DEFAULTS, "enabled": False})
 

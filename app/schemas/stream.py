@@ -7,14 +7,14 @@ from typing import Literal
 from pydantic import Field
 
 from app.schemas import examples as ex
-from app.schemas.base import Strict, with_examples
+from app.schemas.base import JsonInt, Strict, with_examples
 from app.schemas.readings import MAX_SEQ, ReadingIn
 
 
 class AuthFrame(Strict):
     type: Literal["auth"]
     token: str = Field(min_length=1, max_length=200)
-    since_seq: int | None = Field(default=None, ge=-1, le=MAX_SEQ)
+    since_seq: JsonInt | None = Field(default=None, ge=-1, le=MAX_SEQ)
 
     model_config = with_examples({"type": "auth", "token": ex.TOKEN_CREATED["token"], "since_seq": 19})
 
