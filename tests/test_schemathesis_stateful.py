@@ -126,6 +126,8 @@ def test_schemathesis_all_checks_all_phases(server: tuple[str, str, Path]) -> No
         "--report-junit-path",
         str(junit),
         "--no-color",
+        "--generation-database",
+        "none",  # no crash cache in the work tree; the seed makes a run reproducible
         # Revoking a token is tested in tests/test_api_admin.py; here it would revoke the run's own token
         # (the stateful phase follows GET /v1/tokens -> DELETE /v1/tokens/{id}) and blind the rest.
         "--exclude-operation-id",
