@@ -121,11 +121,17 @@ def test_repeated_sigkill_loses_and_duplicates_nothing(tmp_path: Path) -> None:
     token = admin["Authorization"].split()[1]
     ids = [
         httpx.post(
-            f"{base}/v1/sessions", json={"patient_label": f"kill {t}", "weight_kg": 40}, headers=admin, timeout=30
+            f"{base}/v1/sessions",
+            json={"patient_label": f"kill {t}", "weight_kg": 40},
+            headers=admin,
+            timeout=30,
         ).json()["id"]
         for t in ("http", "ws")
     ]
-    streams = [Stream(base, ids[0], token, "http", per_session), Stream(base, ids[1], token, "ws", per_session)]
+    streams = [
+        Stream(base, ids[0], token, "http", per_session),
+        Stream(base, ids[1], token, "ws", per_session),
+    ]
     started = time.monotonic()
     try:
         for cycle in range(CYCLES):
@@ -214,7 +220,14 @@ def test_soak_200_patients(tmp_path: Path) -> None:
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
         result = _run(
-            sims, config, server.url, server.token, server.pid, SOAK_S, started_server=True, max_connections=100
+            sims,
+            config,
+            server.url,
+            server.token,
+            server.pid,
+            SOAK_S,
+            started_server=True,
+            max_connections=100,
         )
         done.set()
         sampler.join(timeout=10)
@@ -223,7 +236,10 @@ def test_soak_200_patients(tmp_path: Path) -> None:
         offset = 0
         while True:
             page = httpx.get(
-                f"{server.url}/v1/sessions", params={"limit": 500, "offset": offset}, headers=admin, timeout=60
+                f"{server.url}/v1/sessions",
+                params={"limit": 500, "offset": offset},
+                headers=admin,
+                timeout=60,
             ).json()
             stored += sum(s["readings_count"] for s in page["items"])
             offset += len(page["items"])
