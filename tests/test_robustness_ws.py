@@ -68,9 +68,12 @@ def test_binary_and_deeply_nested_frames_get_an_error_frame_and_the_stream_stays
         assert nested["type"] == "error" and nested["error"] in ("validation_error", "bad_request")
         ws.send_text('{"a":' * 5000 + "1" + "}" * 5000)
         assert ws.receive_json()["type"] == "error"
+        ws.send_json({"type": "reading", **reading(0), "time": "9999-12-31T23:59:59-01:00"})  # item 8
+        out_of_range = ws.receive_json()
+        assert out_of_range["error"] == "validation_error" and out_of_range["field"] == "time"
         ws.send_json({"type": "reading", **reading(0)})
         ack = ws.receive_json()
-        assert ack["type"] == "ack" and ack["seq"] == 0
+        assert ack["type"] == "ack" and ack["seq"] == 0 and ack["quality_flags"] == []
 
 
 def test_a_binary_auth_frame_is_refused_with_1008(client: TestClient, admin: dict[str, str]) -> None:
