@@ -111,6 +111,7 @@ def _all_seqs(base: str, session_id: str, admin: dict[str, str]) -> list[int]:
         since = page["next_since_seq"]
 
 
+@pytest.mark.timeout(3600)
 def test_repeated_sigkill_loses_and_duplicates_nothing(tmp_path: Path) -> None:
     data_dir, port, log = tmp_path / "var", free_port(), tmp_path / "server.log"
     base = f"http://127.0.0.1:{port}"
@@ -191,6 +192,7 @@ def test_repeated_sigkill_loses_and_duplicates_nothing(tmp_path: Path) -> None:
     assert integrity == "ok"
 
 
+@pytest.mark.timeout(int(SOAK_S) + 1800)
 def test_soak_200_patients(tmp_path: Path) -> None:
     from clients.loadtest.cli import _run
     from clients.loadtest.server import start_server as start_loadtest_server
