@@ -83,8 +83,14 @@ def is_documented(code: str, text: str) -> bool:
     """The failures docs/API.md explains: a cross-field rule, or no recommendation before the first one."""
     if code == "ST202":
         return is_cross_field_rule(text)
-    if code == "ST302":  # a new session has no latest recommendation until its window is full (404)
-        return "/recommendations/latest" in text and "no recommendation yet (warming up)" in text
+    if code == "ST302":
+        # A new session has no latest recommendation until its window is full; and a 404 about another
+        # object named in the body (a link that fed the session id into token_id) is the right answer.
+        bodies = [json.loads(b) for b in re.findall(r"\[404\] Not Found:\s+`(\{.*?\})`", text, flags=re.S)]
+        return bool(bodies) and all(
+            "no recommendation yet (warming up)" in b["detail"] or b.get("field") not in (None, "session_id")
+            for b in bodies
+        )
     return False
 
 

@@ -42,7 +42,10 @@ def _json_integer(value: Any) -> Any:
     return value
 
 
-JsonInt = Annotated[int, BeforeValidator(_json_integer)]
+JSON_INTEGER = BeforeValidator(_json_integer)
+# For a nullable bounded field write Annotated[int, Field(ge=..), JSON_INTEGER] | None: bounds placed
+# after the validator on a union would reach the JSON schema as raw "ge"/"le", not minimum/maximum.
+JsonInt = Annotated[int, JSON_INTEGER]
 
 
 def _aware(value: datetime) -> datetime:

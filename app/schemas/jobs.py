@@ -3,19 +3,20 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field
 
 from app.schemas import examples as ex
-from app.schemas.base import AwareDatetime, JsonInt, Label, Out, Strict, with_examples
+from app.schemas.base import JSON_INTEGER, AwareDatetime, Label, Out, Strict, with_examples
 
 JobStatus = Literal["PENDING", "RUNNING", "SUCCEEDED", "FAILED", "CANCELLED"]
 
 
 class FineTuneRequest(Strict):
-    epochs: JsonInt | None = Field(
-        default=None, ge=1, le=200, description="Default: the session's fine_tune.epochs."
+    # The bounds sit on the integer itself: on the union they would leave the JSON schema as "ge"/"le".
+    epochs: Annotated[int, Field(ge=1, le=200), JSON_INTEGER] | None = Field(
+        default=None, description="Default: the session's fine_tune.epochs."
     )
     window_min: float | None = Field(
         default=None, ge=2, le=600, description="Default: the session's fine_tune.window_min."
