@@ -185,7 +185,9 @@ def test_repeated_sigkill_loses_and_duplicates_nothing(tmp_path: Path) -> None:
         f"duplicates: {duplicates + db_dups}; integrity_check: {integrity}; "
         f"wall {time.monotonic() - started:.0f} s"
     )
-    assert acked >= READINGS
+    # Every reading was streamed and stored; a reading committed just before a kill may have lost its
+    # ack (the client then resumes after the stored last_seq): stored, never acknowledged, not lost.
+    assert sum(len(v) for v in stored.values()) == 2 * per_session
     assert lost == 0 and duplicates == 0 and db_dups == 0 and duplicate_acks == 0
     for seqs in stored.values():
         assert seqs == list(range(len(seqs)))  # no holes, nothing half-written
