@@ -20,6 +20,7 @@ from app.observability.logs import RequestLog
 from app.runtime.broker import EventBroker
 from app.runtime.clock import Clock, SystemClock
 from app.runtime.jobs import JobRunner
+from app.runtime.limits import Admission
 from app.runtime.offload import ComputePool
 from app.runtime.registry import Registry
 from app.services import finetune, ingest, records
@@ -60,6 +61,7 @@ def build_context(settings: Settings, clock: Clock) -> ServiceContext:
         jobs=JobRunner(settings.job_workers, settings.job_queue_max),
         broker=EventBroker(),
         clock=clock,
+        admission=Admission(settings),
     )
 
 
@@ -113,6 +115,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         version="0.1.0",
         description=DESCRIPTION,
         lifespan=lifespan,
+        default_response_class=api_errors.SafeJSONResponse,
     )
     app.state.settings = settings
     api_errors.install(app)

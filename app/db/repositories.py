@@ -40,6 +40,12 @@ def list_tokens(db: Session) -> Sequence[TokenRow]:
     return db.scalars(select(TokenRow).order_by(TokenRow.created_at)).all()
 
 
+def admin_token_ever_existed(db: Session) -> bool:
+    """Any admin token row, revoked or not: the database is not fresh (the bootstrap happened)."""
+    query = select(func.count()).select_from(TokenRow).where(TokenRow.role == "admin")
+    return (db.scalar(query) or 0) > 0
+
+
 def has_active_admin(db: Session) -> bool:
     query = (
         select(func.count())
@@ -293,13 +299,14 @@ def alarms_page(
     return rows, total
 
 
-def alarms_after_seq(db: Session, session_id: str, since_seq: int) -> Sequence[AlarmRow]:
-    query = (
-        select(AlarmRow)
-        .where(AlarmRow.session_id == session_id, AlarmRow.after_seq > since_seq)
-        .order_by(AlarmRow.after_seq, AlarmRow.created_at)
-    )
-    return db.scalars(query).all()
+def alarms_after_seq(
+    db: Session, session_id: str, since_seq: int, up_to_seq: int | None = None
+) -> Sequence[AlarmRow]:
+    """Alarms with since_seq < after_seq (<= up_to_seq when given: one replay page)."""
+    query = select(AlarmRow).where(AlarmRow.session_id == session_id, AlarmRow.after_seq > since_seq)
+    if up_to_seq is not None:
+        query = query.where(AlarmRow.after_seq <= up_to_seq)
+    return db.scalars(query.order_by(AlarmRow.after_seq, AlarmRow.created_at)).all()
 
 
 def unacknowledged_alarm_levels(db: Session, session_id: str, alarm_type: str) -> set[str]:
@@ -389,3 +396,12 @@ def recent_readings_upto(db: Session, session_id: str, upto_seq: int, count: int
         .limit(count)
     )
     return list(reversed(db.scalars(query).all()))
+
+
+def open_sessions_created_by(db: Session, token_id: str) -> int:
+    query = (
+        select(func.count())
+        .select_from(SessionRow)
+        .where(SessionRow.created_by_token_id == token_id, SessionRow.status == "open")
+    )
+    return int(db.scalar(query) or 0)

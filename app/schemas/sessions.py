@@ -8,7 +8,7 @@ from typing import Literal, Self
 from pydantic import Field, model_validator
 
 from app.schemas import examples as ex
-from app.schemas.base import Label, Out, Strict, with_examples
+from app.schemas.base import JsonInt, Label, Out, Strict, with_examples
 
 ControllerKind = Literal["srbf", "sq", "q", "pi"]  # "pi": PI titration, the bedside reference
 CostMode = Literal["tracking", "paper"]
@@ -29,8 +29,8 @@ class FineTuneSchedule(Strict):
     window_min: float = Field(
         default=30.0, ge=2, le=600, description="Train on the latest this many minutes of data."
     )
-    epochs: int = Field(default=12, ge=1, le=200, description="Epochs per fine-tune (the paper's 12).")
-    seed: int | None = Field(
+    epochs: JsonInt = Field(default=12, ge=1, le=200, description="Epochs per fine-tune (the paper's 12).")
+    seed: JsonInt | None = Field(
         default=None,
         ge=0,
         le=2**31 - 1,

@@ -9,6 +9,7 @@ the readings, the recommendation and the alarms in one transaction (now the read
 from __future__ import annotations
 
 import math
+import pickle
 import time
 from dataclasses import dataclass
 from datetime import datetime
@@ -60,7 +61,17 @@ def ingest(
         if not new:
             metrics.DUPLICATES.inc(len(duplicates))
             return _original_result(ctx, runtime, batch, duplicates)
-        return _process(ctx, principal, runtime, new, duplicates)
+        # The safety monitor learns from each reading before the commit; if anything fails before the
+        # commit is done (a value the database refuses, a full disk), the batch was never accepted and
+        # the monitor must not remember it (else the re-posted readings come back time_not_increasing).
+        # A pickle round trip is a deep copy at a third of copy.deepcopy's cost (~2 ms vs ~5 ms here).
+        snapshot = pickle.loads(pickle.dumps(runtime.safety, pickle.HIGHEST_PROTOCOL))
+        try:
+            return _process(ctx, principal, runtime, new, duplicates)
+        except BaseException:
+            if runtime.last_seq is None or runtime.last_seq < new[-1].seq:  # not committed
+                runtime.safety = snapshot
+            raise
 
 
 def _classify(

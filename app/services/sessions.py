@@ -8,7 +8,7 @@ from typing import Any
 
 from app.db import repositories as repo
 from app.db.tables import ModelVersionRow, SessionRow
-from app.errors import Conflict, Invalid, NotFound
+from app.errors import Conflict, Invalid, NotFound, NotReady, RateLimited
 from app.runtime import weights
 from app.runtime.patient import PatientSettings
 from app.runtime.registry import RESTORE_READINGS
@@ -59,9 +59,18 @@ def create(ctx: ServiceContext, principal: Principal, body: dict[str, Any]) -> d
             f"u_max_ml_min exceeds the system cap RDSS_ABSOLUTE_MAX_RATE_ML_MIN={ctx.settings.absolute_max_rate_ml_min:g}",
             field="u_max_ml_min",
         )
+    if ctx.admission is not None:
+        ctx.admission.admit_session_create(principal.token_id)
     now = ctx.clock.now()
     base_id = ensure_base_version(ctx)
     with ctx.db.write() as db:
+        cap = ctx.admission.max_open_sessions_per_token if ctx.admission is not None else None
+        if cap is not None and repo.open_sessions_created_by(db, principal.token_id) >= cap:
+            raise RateLimited(
+                f"this token already has {cap} open sessions (RDSS_MAX_OPEN_SESSIONS_PER_TOKEN); close one first",
+                retry_after_s=60.0,
+                code="too_many_open_sessions",
+            )
         row = SessionRow(
             id=new_id("ses"),
             patient_label=body["patient_label"],
@@ -211,7 +220,8 @@ def set_mode(
     from models.safety import Mode
 
     now = ctx.clock.now()
-    runtime = _open_runtime(ctx, session_id)
+    # Access first: another owner's closed session is a 404, not a 409 that reveals it exists.
+    runtime = open_runtime_checked(ctx, principal, session_id, "admin", "clinician")
     with runtime.lock, ctx.db.write() as db:
         require_session_access(db, principal, session_id, "admin", "clinician")
         row = repo.get_session(db, session_id)
@@ -275,6 +285,11 @@ def _closed_or_missing(ctx: ServiceContext, session_id: str) -> Exception:
         row = repo.get_session(db, session_id)
     if row is None:
         return NotFound(f"session {session_id!r} not found", field="session_id")
+    reason = ctx.registry.quarantined.get(session_id)
+    if reason is not None and row.status == "open":
+        return NotReady(
+            f"the session's stored weights failed their integrity check ({reason})", code="model_integrity"
+        )
     return Conflict("the session is closed", code="session_closed")
 
 
@@ -322,8 +337,27 @@ def restore_all(ctx: ServiceContext) -> int:
             latest = repo.latest_recommendation(db, row.id)
             last_recommended = latest.rate_ml_min if latest is not None else None
             loaded.append((row, mv, recent, last_enacted, last_recommended))
+    restored = 0
     for row, mv, recent, last_enacted, last_recommended in loaded:
-        model = ctx.registry.model_from_blob(mv.id, mv.weights)
+        try:
+            model = ctx.registry.model_from_blob(mv.id, mv.weights, mv.sha256)
+        except weights.IntegrityError as exc:
+            # Never run a patient on weights that are not the ones recorded: the session is refused
+            # (503 model_integrity on every use) and the failure is logged and audited.
+            ctx.registry.quarantined[row.id] = f"model version {mv.version}: {exc}"
+            log.error("session %s NOT restored: %s", row.id, exc)
+            with ctx.db.write() as db:
+                audit.record(
+                    db,
+                    None,
+                    "model.integrity_failed",
+                    at=ctx.clock.now(),
+                    session_id=row.id,
+                    model_version=mv.version,
+                    details={"error": str(exc)},
+                )
+            continue
+        restored += 1
         ctx.registry.build(
             row,
             model=model,
@@ -335,7 +369,7 @@ def restore_all(ctx: ServiceContext) -> int:
         log.info(
             "restored session %s at model version %s (%d recent readings)", row.id, mv.version, len(recent)
         )
-    return len(loaded)
+    return restored
 
 
 def model_versions(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
