@@ -25,7 +25,7 @@ from models.uvae_ssm import UVAESSM
 DEFAULT_DIR = Path(__file__).resolve().parent / "checkpoints"
 CARD_FILE = "model_card.json"
 CARD_MARKDOWN = "model_card.md"
-MODEL_VERSION = "1.0.0"
+MODEL_VERSION = "2.0.0"  # 2: disturbance input, process noise, calibrated sigma (cohort-2)
 CHECKPOINT_FORMAT = "rdss-checkpoint-2"
 
 ModelKind = Literal["uvae_ssm", "bnssm"]

@@ -38,7 +38,7 @@ def test_round_trip_restores_weights_buffers_and_card(tmp_path: Path) -> None:
         assert sa.keys() == sb.keys()
         for key in sa:
             assert torch.equal(sa[key], sb[key]), key
-    assert loaded_card.sha256 == card.sha256 and loaded_card.version.startswith("uvae-ssm-1.0.0+")
+    assert loaded_card.sha256 == card.sha256 and loaded_card.version.startswith("uvae-ssm-2.0.0+")
     assert loaded_card.version.endswith(card.sha256[:12])
     assert loaded_card.cohort == {"generator_version": "test", "seed": 1}
     assert (tmp_path / "model_card.md").read_text().count("sha256") == 2

@@ -126,7 +126,7 @@ def test_the_anchor_keeps_the_update_close_to_the_reference(model: UVAESSM, data
 
     def distance(tuned: UVAESSM) -> float:
         return sum(
-            float(((a - b) ** 2).sum())
+            float(((a.detach() - b.detach()) ** 2).sum())
             for a, b in zip(tuned.transition_net.parameters(), model.transition_net.parameters(), strict=True)
         )
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-MODEL_VERSION = "uvae-ssm-1.0.0+4f3bfee56848"
+MODEL_VERSION = "uvae-ssm-2.0.0+39e3c35205bf"
 SESSION_ID = "ses_066280e037d9b6ca958fa0"
 FINE_TUNED_VERSION = f"{MODEL_VERSION}/{SESSION_ID}/ft1"
 RECOMMENDATION_ID = "rec_066280e041b278ede89c9c"
