@@ -344,9 +344,9 @@ def _nominal_bnssm(bnssm: BNSSM) -> BNSSM:
 
     nominal = copy.deepcopy(bnssm)
     with torch.no_grad():
-        for layer in nominal.transition_net.layers:
-            layer.weight_rho.fill_(-60.0)
-            layer.bias_rho.fill_(-60.0)
+        for name, parameter in nominal.transition_net.named_parameters():
+            if name.endswith("_rho"):
+                parameter.fill_(-60.0)
     return nominal
 
 

@@ -266,7 +266,7 @@ def fine_tune_transition(
     rmse_ok = bool(math.isfinite(rmse_after) and math.isfinite(rmse_before) and rmse_after <= rmse_before)
     checks["holdback_rmse"] = {"before_mmhg": round(rmse_before, 4), "after_mmhg": round(rmse_after, 4),
                                "passed": rmse_ok}  # fmt: skip
-    result = {"rmse_before_mmhg": rmse_before, "rmse_after_mmhg": rmse_after, "epochs_run": epochs_run,
+    result: dict[str, Any] = {"rmse_before_mmhg": rmse_before, "rmse_after_mmhg": rmse_after, "epochs_run": epochs_run,
               "checks": checks, "gain_after_mmhg": gain_after, **common}  # fmt: skip
     if not gain_ok:
         return _refused(

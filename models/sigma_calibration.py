@@ -32,8 +32,9 @@ def fit_sigma_scale(
 
     ``records`` carry ``map_mmhg``, ``infusion_ml_min`` and ``artefact_mask`` (cohort records).
     """
+    buffer = model.get_buffer("sigma_scale")
     with torch.no_grad():
-        model.sigma_scale.fill_(1.0)
+        buffer.fill_(1.0)
     z = NormalDist().inv_cdf(1.0 - LOWER_TAIL)
     standardised = []
     for record in records:
@@ -54,7 +55,7 @@ def fit_sigma_scale(
     quantiles = np.array([np.nanquantile(scores[:, j], level[j]) for j in range(steps)])
     scale = np.maximum(quantiles / z, 0.05)
     with torch.no_grad():
-        model.sigma_scale[:steps] = torch.tensor(scale, dtype=model.sigma_scale.dtype)
+        buffer[:steps] = torch.tensor(scale, dtype=buffer.dtype)
     return {
         "method": "split-conformal, one-sided 5 % lower quantile per horizon step",
         "subjects": [getattr(r, "subject_id", "?") for r in records],

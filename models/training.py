@@ -668,7 +668,7 @@ def bnssm_stage_specs(model: BNSSM, cfg: TrainConfig, n_fit_windows: int = 25_00
     enc_dec = list(model.encoder.parameters()) + list(model.decoder.parameters())
     stage2 = _trained(model, cfg.stage2_trains)
     stage3 = _trained(model, cfg.stage3_trains)
-    rhos = [p for layer in model.transition_net.layers for p in (layer.weight_rho, layer.bias_rho)]
+    rhos = [p for name, p in model.transition_net.named_parameters() if name.endswith("_rho")]
 
     def ae(data: WindowSet, idx: torch.Tensor, epoch: int, gen: torch.Generator | None) -> torch.Tensor:
         return bnssm_ae_loss(model, data, idx)

@@ -42,7 +42,7 @@ class FiniteDifferenceSRBF:
         self.model = copy.deepcopy(model).double().eval()
         h = self.config.horizon
         self._process_var = torch.as_tensor(model.process_var_mmhg2(h), dtype=torch.float64)
-        self._scale = model.sigma_scale.detach().double()[:h]
+        self._scale = model.get_buffer("sigma_scale").detach().double()[:h]
         self.basis = rbf_basis(self.config.horizon, self.config.n_basis, self.config.epsilon)
         self._basis_pinv = np.linalg.pinv(self.basis)
         self._warm_u: np.ndarray | None = None

@@ -249,7 +249,7 @@ class NumpyUVAESSM:
             raise ValueError("the transition network must take (x, u, d): a uvae-ssm-2 model")
         # process noise: j-step predictions carry j * q (mmHg^2); calibration: per-step sigma scales
         self.process_var_mmhg2 = model.process_var_mmhg2(MAX_SIGMA_STEPS)
-        self.sigma_scale = model.sigma_scale.detach().double().numpy().copy()
+        self.sigma_scale = model.get_buffer("sigma_scale").detach().double().numpy().copy()
 
     def encode(
         self, map_window_mmhg: np.ndarray, infusion_window_ml_min: np.ndarray
