@@ -387,7 +387,7 @@ def test_single_seed_cli_accepts_pi_and_the_baroreflex_family() -> None:
     )
     assert result.exit_code == 0, result.output
     payload = json.loads(result.stdout)
-    assert list(payload["2"]) == ["PI"] and payload["meta"]["cost_mode"] == "paper"
+    assert list(payload["2"]) == ["PI"] and payload["meta"]["cost_mode"] == "tracking"  # the default
     assert payload["meta"]["scenarios"]["2"]["fine_tunes"]["PI"] == []
 
 

@@ -127,6 +127,7 @@ def run_in_process(scenario: Scenario, session_id: str, epochs: int) -> Any:
 
     def service_equivalent_tuner(model: Any, y: np.ndarray, u: np.ndarray, **kwargs: Any) -> Any:
         trigger_seq = next(ft_steps) - 1
+        disturbance = kwargs["disturbance_ml_min"]
         return fine_tune_transition(
             model,
             y[:-1],
@@ -135,6 +136,8 @@ def run_in_process(scenario: Scenario, session_id: str, epochs: int) -> Any:
             lr=kwargs["lr"],
             holdback_fraction=kwargs["holdback_fraction"],
             seed=job_seed(session_id, trigger_seq),
+            reference=kwargs["reference"],
+            disturbance_ml_min=None if disturbance is None else disturbance[:-1],
         )
 
     return run_closed_loop(

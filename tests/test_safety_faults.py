@@ -72,7 +72,9 @@ def test_detection_latencies(report) -> None:
     by_name = {o.fault: o for o in report.outcomes}
     assert by_name["missing_signal"].readings_to_detection <= 2
     assert by_name["stuck_at_min"].readings_to_detection == 10
-    assert by_name["stuck_at_max"].readings_to_detection == 10
+    # frozen at the highest of the last 20 readings: when that was the newest real reading (MAP rising,
+    # cohort-2's small noise), the identical run starts one reading before the fault
+    assert by_name["stuck_at_max"].readings_to_detection in (9, 10)
     for name in ("positive_spike", "negative_spike", "zero_reading", "flush_square_wave", "repeated_reading"):
         assert by_name[name].readings_to_detection == 1, name
 
@@ -116,9 +118,11 @@ def test_with_a_model_that_responds_the_caps_contain_a_biased_sensor() -> None:
     """The hand-set monotone model infuses for real, so the faults move the rate (the shipped checkpoint
     may recommend 0 throughout); the negative bias is accepted as a level shift after 5 readings and the
     controller then asks for more fluid, which the caps keep within bounds."""
+    from models.control import ControllerConfig
     from tests.control_helpers import monotone_model
 
     report = run_fault_suite(
+        controller_config=ControllerConfig(cost_mode="paper"),  # below saturation, so the bias shows
         seed=0,
         controller_kind="q",
         long_fault_samples=15,

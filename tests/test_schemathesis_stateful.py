@@ -39,7 +39,10 @@ CROSS_FIELD_RULES = [
     ("expires_at", r"expires_at must be in the future"),
     ("token_id", r"only clinician tokens are granted sessions"),
     (r"readings\.\d+\.time", r"time is earlier than the previous reading"),
+    (r"readings\.\d+\.seq", r"jumps \d+ past the previous seq|the first seq of a session may be at most"),
+    (r"readings\.\d+\.time", r"before the server clock|past the previous reading"),
 ]
+
 
 
 @pytest.fixture(scope="module")
@@ -138,6 +141,10 @@ def test_schemathesis_all_checks_all_phases(server: tuple[str, str, Path]) -> No
         # (the stateful phase follows GET /v1/tokens -> DELETE /v1/tokens/{id}) and blind the rest.
         "--exclude-operation-id",
         "revoke_token_v1_tokens__token_id__delete",
+        # FHIR R4 is the observations endpoint's schema (fhir.resources), which OpenAPI cannot express:
+        # schemathesis cannot generate valid FHIR, so tests/test_fhir.py covers that endpoint
+        "--exclude-operation-id",
+        "post_observations_v1_sessions__session_id__observations_post",
     ]
     run = subprocess.run(command, capture_output=True, text=True, timeout=BUDGET_S + 240)
     summary = run.stdout[-4000:]

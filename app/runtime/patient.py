@@ -106,9 +106,11 @@ class PatientRuntime:
     escalations: dict[str, int] = field(default_factory=dict)  # alarm id -> re-notifications sent
     urgent_open: bool = True  # may have unacknowledged urgent alarms (checked by the watchdog)
     open: bool = True
-    # the controller's disturbance estimate per solve (newest last): the fine-tune gate refuses windows
-    # in which it moved (a bleed starting or stopping); lost at a restart, then the check is skipped
-    disturbance_history: deque[float] = field(default_factory=lambda: deque(maxlen=DISTURBANCE_HISTORY))
+    # (seq, the controller's disturbance estimate) per solve, newest last: the fine-tune gate refuses
+    # windows in which it moved (a bleed starting or stopping); lost at a restart, then not checked
+    disturbance_history: deque[tuple[int, float]] = field(
+        default_factory=lambda: deque(maxlen=DISTURBANCE_HISTORY)
+    )
     lock: threading.RLock = field(default_factory=threading.RLock)
     solve_lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -125,12 +127,24 @@ class PatientRuntime:
         return reading_s + max(0.0, server_now_s - arrived_s)
 
     def solve(
-        self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float
+        self,
+        map_window: np.ndarray,
+        infusion_window: np.ndarray,
+        previous_rate_ml_min: float,
+        seq: int | None = None,
     ) -> ControlResult:
         with self.solve_lock:
             result = self.controller.solve(map_window, infusion_window, previous_rate_ml_min)
-            self.disturbance_history.append(float(result.disturbance_ml_min))
+            if seq is not None:
+                self.disturbance_history.append((int(seq), float(result.disturbance_ml_min)))
             return result
+
+    def disturbance_for(self, seqs: list[int]) -> np.ndarray | None:
+        """The controller's disturbance estimate at each of ``seqs``; None unless it solved at every one."""
+        known = dict(self.disturbance_history)
+        if not seqs or any(s not in known for s in seqs):
+            return None
+        return np.array([known[s] for s in seqs], dtype=np.float64)
 
     def swap_model(self, model: UVAESSM, version: str, version_id: str) -> None:
         """Install a validated fine-tuned model (caller holds ``lock``)."""

@@ -187,10 +187,18 @@ def training_data(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """The latest ``n_readings`` before the trigger as (y[j], u[j]) with u[j] running over [t_j, t_j+1):
     u[j] is the rate the next reading reports as delivered (the trigger reading supplies the last one)."""
+    y, u, mask, _ = _training_rows(ctx, session_id, trigger_seq, n_readings)
+    return y, u, mask
+
+
+def _training_rows(
+    ctx: ServiceContext, session_id: str, trigger_seq: int, n_readings: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, list[int]]:
+    """``training_data`` and the seqs of its readings."""
     with ctx.db.read() as db:
         rows = [r for r in repo.recent_readings_upto(db, session_id, trigger_seq, n_readings + 1)]
     if len(rows) < 2:
-        return np.zeros(0), np.zeros(0), None
+        return np.zeros(0), np.zeros(0), None, []
     ys, us, bad = [], [], []
     last_good = next((r.map_mmhg for r in rows if r.used_by_model), rows[0].map_mmhg)
     last_rate = 0.0
@@ -203,7 +211,13 @@ def training_data(
         last_rate = last_rate if rate is None else rate
         us.append(last_rate)
     mask = np.asarray(bad, dtype=bool)
-    return np.asarray(ys, dtype=np.float64), np.asarray(us, dtype=np.float64), (mask if mask.any() else None)
+    seqs = [int(r.seq) for r in rows[:-1]]
+    return (
+        np.asarray(ys, dtype=np.float64),
+        np.asarray(us, dtype=np.float64),
+        (mask if mask.any() else None),
+        seqs,
+    )
 
 
 def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
@@ -226,10 +240,9 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
             base = weights.private_copy(runtime.model)
             version_before, parent_id = runtime.model_version, runtime.model_version_id
             interval_s = runtime.settings.sample_interval_s
-            recent_disturbance = list(runtime.disturbance_history)
         params = row.params
         n = max(2, round(float(params["window_min"]) * 60.0 / interval_s))
-        y, u, mask = training_data(ctx, row.session_id, int(params["trigger_seq"]), n)
+        y, u, mask, seqs = _training_rows(ctx, row.session_id, int(params["trigger_seq"]), n)
         refusal = held_back_refusal(y, mask)
         if refusal is not None:
             refused: dict[str, Any] = {
@@ -243,8 +256,9 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
             }
             _reject(ctx, runtime, job_id, refused, fine_tune_rejected_alarm)
             return
-        # the controller's disturbance estimates over the window, when it solved at every reading of it
-        disturbance = np.asarray(recent_disturbance[-y.size :]) if len(recent_disturbance) >= y.size else None
+        # the controller's disturbance estimates at the window's readings, when it solved at every one
+        with runtime.lock:
+            disturbance = runtime.disturbance_for(seqs)
         result = fine_tune_transition(
             base,
             y,

@@ -216,7 +216,7 @@ def _process(
         map_w, inf_w = window.map_window.copy(), window.infusion_window.copy()
         try:
             outcome = ctx.compute.run(
-                lambda: runtime.solve(map_w, inf_w, previous), ctx.settings.solve_timeout_s
+                lambda: runtime.solve(map_w, inf_w, previous, new[-1].seq), ctx.settings.solve_timeout_s
             )
         except Exception as exc:  # timeout or solver crash: the supervisor turns it into a fallback
             outcome = exc

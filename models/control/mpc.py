@@ -50,6 +50,7 @@ ACTIVE_TOL_MMHG = 0.1  # a margin this close to zero counts as binding
 SATISFIED_TOL_MMHG = 0.01  # "margin >= 0" up to SLSQP's constraint tolerance (MAP is read to 1 mmHg)
 BOUND_TOL_ML_MIN = 1e-3
 SLSQP_STATUS = {0: "optimal", 9: "iteration_limit"}
+SLSQP_LINE_SEARCH_STALLED = 8  # "Positive directional derivative for linesearch"
 
 _blas_limited = False
 _blas_lock = threading.Lock()
@@ -294,11 +295,20 @@ class MPCController:
         if status == "solver_error":
             # SLSQP stopped abnormally: keep its (projected) iterate only if it beats the safe plans
             safe = self._best_safe_plan(model, ctx, prev)
-            if self._merit(safe, prev, ctx.terms) < self._merit(plan, prev, ctx.terms):
-                return self._result(
-                    safe, prev, "fallback", f"SLSQP: {message}; used the best safe plan", iterations, started,
-                    estimate, steady,
-                )  # fmt: skip
+            if res_status == SLSQP_LINE_SEARCH_STALLED and self._merit(plan, prev, ctx.terms) <= self._merit(
+                safe, prev, ctx.terms
+            ):
+                # no descent direction from the iterate (typically u_max bound and an unreachable floor
+                # together): it is the best plan found and no worse than any safe plan
+                status = "optimal"
+                message = f"{message} (line search stalled at the best plan found)"
+            elif self._merit(safe, prev, ctx.terms) < self._merit(plan, prev, ctx.terms):
+                # a candidate plan of the same problem (hold, stop, u_max, the shifted plan) beats the
+                # stalled iterate: it is the best plan found, not a failure. Typical case: MAP far below
+                # an unreachable floor, where the constant u_max plan is the constrained optimum.
+                status = "optimal"
+                message = f"SLSQP: {message}; a candidate plan (hold / stop / u_max / shifted) is better and is used"
+                return self._result(safe, prev, status, message, iterations, started, estimate, steady)
         return self._result(plan, prev, status, message, iterations, started, estimate, steady)
 
     def _slsqp(

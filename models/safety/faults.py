@@ -242,8 +242,12 @@ def run_fault_suite(
     model: Any = None,
     model_version: str | None = None,
     scenarios: tuple[str, ...] = (),
+    controller_config: Any = None,
 ) -> SuiteReport:
     """Run every fault from one shared pre-fault state; deterministic for a given seed.
+
+    ``controller_config`` (a ``ControllerConfig``; default: the controllers' defaults) sets the cost mode
+    and limits of the controller under test.
 
     ``model`` replaces the shipped UVAE-SSM checkpoint (tests use a hand-set model with known behaviour).
     ``scenarios``: names from ``models.safety.scenarios.SCENARIOS`` run after the sensor faults.
@@ -271,7 +275,7 @@ def run_fault_suite(
     cfg = SafetyConfig.for_session(weight_kg=weight, **(config_overrides or {}))
     loop = _Loop(
         patient=patient,
-        controller=make_controller(controller_kind, model),
+        controller=make_controller(controller_kind, model, controller_config),
         safety=SessionSafety(cfg, mode=Mode.CLOSED_LOOP),
         hemorrhage=hemorrhage,
         control_start_min=control_start_min,
@@ -299,10 +303,10 @@ def run_fault_suite(
         },
     )
     longest = max(f.samples for f in faults) + recovery_samples
-    reference = _simulate(loop, None, longest, lambda: make_controller(controller_kind, model), seed)
+    reference = _simulate(loop, None, longest, lambda: make_controller(controller_kind, model, controller_config), seed)
     for spec in faults:
         trace = _simulate(
-            loop, spec, spec.samples + recovery_samples, lambda: make_controller(controller_kind, model), seed
+            loop, spec, spec.samples + recovery_samples, lambda: make_controller(controller_kind, model, controller_config), seed
         )
         report.outcomes.append(_outcome(spec, trace, reference, cfg))
     if scenarios:

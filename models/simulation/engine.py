@@ -178,7 +178,8 @@ def run_closed_loop(
                 holdback_fraction=settings.holdback_fraction,
                 seed=derive_seed(seed, k),
                 reference=model,
-                disturbance_ml_min=disturbance[lo:k].copy(),
+                # the controller's estimates, when it solved at every reading of the window (as the service)
+                disturbance_ml_min=disturbance[lo:k].copy() if lo >= k_on else None,
             )
             events.append(
                 FineTuneEvent(
