@@ -41,6 +41,7 @@ CROSS_FIELD_RULES = [
     (r"readings\.\d+\.time", r"time is earlier than the previous reading"),
     (r"readings\.\d+\.seq", r"jumps \d+ past the previous seq|the first seq of a session may be at most"),
     (r"readings\.\d+\.time", r"before the server clock|past the previous reading"),
+    (r"safety\.clock", r"set when the session is created and cannot change"),
 ]
 
 

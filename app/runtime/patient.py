@@ -127,17 +127,16 @@ class PatientRuntime:
         return reading_s + max(0.0, server_now_s - arrived_s)
 
     def solve(
-        self,
-        map_window: np.ndarray,
-        infusion_window: np.ndarray,
-        previous_rate_ml_min: float,
-        seq: int | None = None,
+        self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float
     ) -> ControlResult:
         with self.solve_lock:
-            result = self.controller.solve(map_window, infusion_window, previous_rate_ml_min)
-            if seq is not None:
-                self.disturbance_history.append((int(seq), float(result.disturbance_ml_min)))
-            return result
+            return self.controller.solve(map_window, infusion_window, previous_rate_ml_min)
+
+    def record_disturbance(self, seq: int, result: Any) -> None:
+        """Keep the disturbance estimate a solve at reading ``seq`` used (for the fine-tune gate)."""
+        value = getattr(result, "disturbance_ml_min", None)
+        if isinstance(value, float | int) and np.isfinite(value):
+            self.disturbance_history.append((int(seq), float(value)))
 
     def disturbance_for(self, seqs: list[int]) -> np.ndarray | None:
         """The controller's disturbance estimate at each of ``seqs``; None unless it solved at every one."""

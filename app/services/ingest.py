@@ -216,8 +216,9 @@ def _process(
         map_w, inf_w = window.map_window.copy(), window.infusion_window.copy()
         try:
             outcome = ctx.compute.run(
-                lambda: runtime.solve(map_w, inf_w, previous, new[-1].seq), ctx.settings.solve_timeout_s
+                lambda: runtime.solve(map_w, inf_w, previous), ctx.settings.solve_timeout_s
             )
+            runtime.record_disturbance(new[-1].seq, outcome)
         except Exception as exc:  # timeout or solver crash: the supervisor turns it into a fallback
             outcome = exc
     decision = safety.decide(outcome, verdict, now_s=now_s)
