@@ -31,13 +31,12 @@ from __future__ import annotations
 import copy
 import math
 from collections import deque
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.optimize import brentq
 
-from models.simulation.scenarios import DT_MIN, HemorrhageEvent, Scenario, get_scenario, step_index
+from models.simulation.patients import CalibratedBleed, calibrate_bleed
+from models.simulation.scenarios import DT_MIN, HemorrhageEvent, Scenario, get_scenario
 
 GENERATOR_VERSION = "baroreflex-1.0.0"
 SUBSTEPS = 4  # Euler substeps of the slow states per 0.1-min reading (fastest lag 0.4 min)
@@ -176,14 +175,6 @@ class BaroreflexCirculation:
         return self.map_mmhg
 
 
-@dataclass(frozen=True)
-class CalibratedBleed:
-    event: HemorrhageEvent
-    rate_ml_min: float
-    requested_fall_mmhg: float
-    achieved_fall_mmhg: float  # from the untouched baseline, no infusion
-
-
 class BaroreflexScenarioPatient:
     """A baroreflex-circulation sheep bled in ml/min at rates calibrated to the scenario's MAP falls."""
 
@@ -205,25 +196,17 @@ class BaroreflexScenarioPatient:
     def from_seed(cls, scenario: Scenario | str, *, seed: int) -> BaroreflexScenarioPatient:
         return cls(draw_circulation_params(seed), scenario, seed=seed)
 
-    def _fall_over_event(self, rate_ml_min: float, n_steps: int) -> float:
-        probe = copy.deepcopy(self._template)
-        start = probe.map_mmhg
-        for _ in range(n_steps):
-            probe.step(0.0, rate_ml_min)
-        return start - probe.map_mmhg
-
     def _calibrate(self, event: HemorrhageEvent) -> CalibratedBleed:
-        """Like ``CohortScenarioPatient._calibrate``: Brent's method on the simulated fall."""
-        n_steps = step_index(event.end_min) - step_index(event.start_min)
-        wanted = event.rate_mmhg_per_min * event.duration_min
-        if wanted <= 0.0:
-            return CalibratedBleed(event, 0.0, 0.0, 0.0)
-        high = 0.5 * self._template.v0 / event.duration_min
-        fall_high = self._fall_over_event(high, n_steps)
-        if fall_high <= wanted:
-            return CalibratedBleed(event, high, wanted, fall_high)
-        rate = float(brentq(lambda r: self._fall_over_event(r, n_steps) - wanted, 0.0, high, xtol=1e-3))
-        return CalibratedBleed(event, rate, wanted, self._fall_over_event(rate, n_steps))
+        """As for the cohort patient: Brent's method on the simulated fall, from the untouched template;
+        upper bracket half the blood volume over the event."""
+        template = self._template
+        return calibrate_bleed(
+            event,
+            lambda: copy.deepcopy(template),
+            lambda body, rate: body.step(0.0, rate),
+            lambda body: float(body.map_mmhg),
+            0.5 * template.v0 / event.duration_min,
+        )
 
     @property
     def time_min(self) -> float:
