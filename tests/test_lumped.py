@@ -82,15 +82,7 @@ def test_prediction_matches_a_direct_recursion() -> None:
 
 def test_fit_recovers_parameters_from_lumped_data(sheep) -> None:
     record = sheep.subjects[3]
-    truth = LumpedParams(
-        alpha_u=2.5,
-        k_u_per_min=0.07,
-        alpha_h=0.9,
-        k_h_per_min=0.02,
-        gain_mmhg_per_ml_kg=1.8,
-        lag_min=1.2,
-        map0_mmhg=98.0,
-    )
+    truth = TRUTH
     clean = simulate_lumped(truth, record.infusion_ml_min, record.hemorrhage_ml_min, record.weight_kg)
     noisy = clean + np.random.default_rng(1).normal(0.0, 0.5, clean.size)
     fit = fit_lumped(noisy, record.infusion_ml_min, record.hemorrhage_ml_min, record.weight_kg)
