@@ -123,7 +123,8 @@ def test_state_is_settable_and_map_gradient_matches_finite_differences(model: BN
     reason=(
         "known defect of bnssm-2.0.0 (issue 10 closing note, docs/models.md 'Why the misses'): the ELBO "
         "posterior is trained on 5-min rollouts and some single weight draws are unstable over 150 min "
-        "(draw 1 falls to 13.6 mmHg with no fluid); remove this marker when the posterior is stable"
+        "(draw 1 falls to 13.6 mmHg with no fluid); remove this marker when the posterior is stable. "
+        "Closed-loop reports draw from the screened population instead (tests/test_virtual_population.py)"
     ),
 )
 def test_shipped_vpg_stays_physiological_for_rates_from_0_to_100() -> None:

@@ -254,7 +254,15 @@ def _family_generator(family: str, bnssm_version: str | None) -> str:
     from models.simulation import circulation
 
     if family == "vpg":
-        return f"BNSSM draws ({bnssm_version})"
+        from models.simulation.virtual_population import PlausibilityCriteria
+
+        c = PlausibilityCriteria()
+        return (
+            f"BNSSM draws ({bnssm_version}) screened for plausibility (models.simulation.virtual_population, "
+            f"acceptance in the JSON meta's vpg_screen: stable within +-{c.rest_band_mmhg:g} mmHg over {c.rest_minutes:g} min at rest, fluid rise >= "
+            f"{c.responsive_rise_mmhg:g} mmHg after {c.responsive_minutes:g} min at "
+            f"{c.responsive_rate_ml_min:g} ml/min)"
+        )
     if family == "cohort":
         return f"cohort generator {cohort.GENERATOR_VERSION} (sheep)"
     return f"baroreflex circulation {circulation.GENERATOR_VERSION} (sheep)"
@@ -319,6 +327,13 @@ def _multi_seed(
         )
     summary = summarise(outcomes)
     bnssm_version = bnssm_card.version if bnssm_card is not None else None
+    vpg_screen: dict[str, Any] | None = None
+    if bnssm is not None:
+        from models.bnssm import VirtualPatientGenerator
+        from models.simulation.virtual_population import VirtualPopulationScreen
+
+        # The filter is never hidden: every VPG report carries its acceptance rate over 100 raw draws.
+        vpg_screen = VirtualPopulationScreen(VirtualPatientGenerator(bnssm)).acceptance(100, seed=0)
     meta: dict[str, Any] = {
         "n_seeds": n_seeds,
         "seeds": list(range(n_seeds)),
@@ -333,6 +348,7 @@ def _multi_seed(
         "cost_mode": cost_mode,
         "horizon_min": horizon_min,
         "vpg_bleed": "BNSSM hemorrhage input in ml/min, calibrated per patient to the scenario's MAP fall",
+        "vpg_screen": vpg_screen,
         "fine_tune": fine_tune,
         "pi_fine_tune": False,
         "metrics_on": "noiseless patient MAP at t >= 30 min, percent of the 80 mmHg target",

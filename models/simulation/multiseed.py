@@ -292,7 +292,15 @@ def render_markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
         lines.append(
             f"{meta.get('n_seeds')} seeds (0..{int(meta.get('n_seeds', 1)) - 1}), cost mode "
             f"{meta.get('cost_mode')}, fine-tuning {'on' if meta.get('fine_tune') else 'off'}, "
-            f"{meta.get('duration_min')} min per run; {meta.get('provenance', '')}"
+            f"{meta.get('duration_min')} min per run, MPC horizon {meta.get('horizon_min', 2.0)} min; "
+            f"{meta.get('provenance', '')}; patients: "
+            f"{meta.get('patient_generators', {}).get(family, family)}"
+            + (
+                f"; {meta['vpg_screen']['accepted']} of {meta['vpg_screen']['candidates']} raw draws "
+                f"({meta['vpg_screen']['acceptance_pct']} %) pass the screen"
+                if family == "vpg" and meta.get("vpg_screen")
+                else ""
+            )
         )
         lines.append("")
         head = ["scen.", "controller"]

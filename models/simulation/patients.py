@@ -129,6 +129,8 @@ class VPGScenarioPatient:
         self._k = 0
         self._map_true = float("nan")
         self._rng = np.random.default_rng(seed)
+        # Set by make_scenario_patient when the draw came from the plausible population (None: raw draw).
+        self.screening: dict[str, Any] | None = None
 
     @property
     def time_min(self) -> float:
@@ -231,6 +233,7 @@ class VPGScenarioPatient:
                 else "latent Newton steps along -grad MAP, per-step drop rate*dt"
             ),
             "bleeds_ml_min": [round(b.rate_ml_min, 3) for b in self.bleeds],
+            "screening": self.screening or "raw posterior draw (no plausibility screen)",
         }
 
 
@@ -389,12 +392,16 @@ def make_scenario_patient(
     species: str = "sheep",
     sensor_noise_sd_mmhg: float = DEFAULT_SENSOR_NOISE_SD_MMHG,
     vpg_bleed: str = "input",
+    vpg_screen: bool = True,
 ) -> ScenarioPatient:
     """A scenario patient, independent of any controller; call ``reset()`` then ``step(rate)``.
 
     ``kind="vpg"`` draws one virtual patient from the BNSSM (``bnssm`` or the shipped checkpoint) with
     ``seed``; ``kind="cohort"`` draws one cohort-generator subject of ``species`` with ``seed``.
     ``vpg_bleed``: "input" (the BNSSM's hemorrhage input in ml/min) or "latent" (the paper's injection).
+    ``vpg_screen``: draw from the plausible virtual population (``models.simulation.virtual_population``:
+    candidates of the seed's stream are tried until one is stable at rest and responds to fluid); False
+    gives the raw posterior draw, as before the screen existed.
     """
     scenario = get_scenario(scenario)
     if seed < 0:
@@ -406,11 +413,27 @@ def make_scenario_patient(
             from models.checkpoints import load_bnssm
 
             bnssm, _ = load_bnssm()
-        (vp,) = VirtualPatientGenerator(bnssm).draw(1, seed=seed)
+        generator = VirtualPatientGenerator(bnssm)
+        screening: dict[str, Any] | None = None
+        if vpg_screen:
+            from models.simulation.virtual_population import VirtualPopulationScreen
+
+            screen = VirtualPopulationScreen(generator)
+            screened = screen.draw(seed)
+            vp = screened.patient
+            screening = {
+                "criteria": screen.describe_criteria(),
+                "candidate_index": screened.candidate_index,
+                "rejected": len(screened.rejected),
+            }
+        else:
+            (vp,) = generator.draw(1, seed=seed)
         window = int(getattr(bnssm, "window", 20))
-        return VPGScenarioPatient(
+        patient = VPGScenarioPatient(
             vp, scenario, seed=seed, window=window, sensor_noise_sd_mmhg=sensor_noise_sd_mmhg, bleed=vpg_bleed
         )
+        patient.screening = screening
+        return patient
     if kind == "cohort":
         from models.cohort import draw_subject_params
 
