@@ -1,0 +1,109 @@
+"""Sensitivity sweep of the tracking sRBF-MPC's weights on tuning seeds the reports never use.
+
+    python benchmarks/tune_tracking.py --variants default,r0.1,tq5,rw1,rw8 --seeds 100,101,102 --json
+
+Each variant changes one setting of ``ControllerConfig`` (``r`` tracking_r, ``s`` tracking_s, ``tq``
+terminal_q, ``conf`` confidence) or of the disturbance estimate (``rw`` its random-walk sd, ml/min per
+reading); every variant and PI run on the same patients (cohort and baroreflex families, the chosen
+scenarios, fine-tuning on for the MPC). The report's seeds are 0..9: tuning on seeds >= 100 keeps
+the report's patients out of the choice. It measures and prints means per (family, scenario,
+variant); nothing passes or fails.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from concurrent.futures import ProcessPoolExecutor
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+app = typer.Typer(add_completion=False, help=__doc__)
+
+_FIELDS = {"r": "tracking_r", "s": "tracking_s", "tq": "terminal_q", "conf": "confidence", "rw": "rw"}
+
+
+def parse_variant(name: str) -> dict[str, float]:
+    """``default`` -> {}; ``r0.1`` -> {"tracking_r": 0.1}; ``rw8`` -> {"rw": 8.0} (longest prefix wins)."""
+    if name == "default":
+        return {}
+    for prefix in sorted(_FIELDS, key=len, reverse=True):
+        if name.startswith(prefix):
+            try:
+                return {_FIELDS[prefix]: float(name[len(prefix) :])}
+            except ValueError:
+                break
+    raise typer.BadParameter(f"unknown variant {name!r}: use default or r|s|tq|conf|rw followed by a number")
+
+
+def _job(args: tuple[str, str, str, int]) -> tuple[str, str, str, int, dict[str, float]]:
+    variant, family, scenario, seed = args
+    import torch
+
+    from models.checkpoints import load_uvae_ssm
+    from models.control import ControllerConfig, make_controller
+    from models.control.disturbance import DisturbanceConfig
+    from models.simulation.engine import FineTuneSettings, run_closed_loop
+    from models.simulation.multiseed import job_metrics
+    from models.simulation.patients import make_scenario_patient
+    from models.simulation.report import scenario_patient_seed
+    from models.simulation.scenarios import get_scenario
+
+    torch.set_num_threads(1)
+    uvae, _ = load_uvae_ssm()
+    sc = get_scenario(scenario)
+    patient = make_scenario_patient(sc, family, seed=scenario_patient_seed(seed, sc.name))
+    if variant == "pi":
+        controller: Any = make_controller("pi", uvae, ControllerConfig())
+        fine_tune = FineTuneSettings(enabled=False)
+    else:
+        overrides = parse_variant(variant)
+        random_walk = overrides.pop("rw", None)
+        controller = make_controller("srbf", uvae, ControllerConfig(**overrides))
+        if random_walk is not None:
+            controller.disturbance_config = DisturbanceConfig(random_walk_sd_ml_min=random_walk)
+        fine_tune = FineTuneSettings(enabled=True)
+    run = run_closed_loop(patient, controller, uvae, seed=seed, fine_tune=fine_tune)
+    return variant, family, scenario, seed, job_metrics(run)
+
+
+@app.command()
+def main(
+    variants: Annotated[
+        str, typer.Option(help="comma-separated: default, r0.1, s0.1, tq5, conf0.8, rw8, ...")
+    ] = ("default,r0.1,tq5,rw1,rw8"),
+    seeds: Annotated[
+        str, typer.Option(help="tuning seeds (keep them out of the report's 0..9)")
+    ] = "100,101,102",
+    scenarios: Annotated[str, typer.Option(help="comma-separated scenarios")] = "2,4",
+    families: Annotated[str, typer.Option(help="comma-separated patient families")] = "cohort,baroreflex",
+    workers: Annotated[int, typer.Option(help="processes")] = 2,
+    as_json: Annotated[bool, typer.Option("--json", help="print the means as JSON")] = False,
+) -> None:
+    names = ["pi", *[v for v in variants.split(",") if v]]
+    for name in names[1:]:
+        parse_variant(name)
+    seed_list = [int(s) for s in seeds.split(",")]
+    if any(s < 10 for s in seed_list):
+        raise typer.BadParameter("tuning seeds must be >= 10: seeds 0..9 are the report's patients")
+    jobs = list(itertools.product(names, families.split(","), scenarios.split(","), seed_list))
+    per_cell: dict[tuple[str, str, str], list[dict[str, float]]] = {}
+    with ProcessPoolExecutor(workers) as pool:
+        for variant, family, scenario, _seed, metrics in pool.map(_job, jobs):
+            per_cell.setdefault((family, scenario, variant), []).append(metrics)
+    keys = ("rmse", "mdpe", "overshoot_pct", "b60", "infusion_ml", "max_map_mmhg")
+    means = {
+        f"{f}|{sc}|{v}": {k: round(float(np.mean([m[k] for m in ms])), 3) for k in keys}
+        for (f, sc, v), ms in sorted(per_cell.items())
+    }
+    if as_json:
+        typer.echo(json.dumps({"seeds": seed_list, "means": means}, indent=2))
+        return
+    for cell, m in means.items():
+        typer.echo(f"{cell:28s} " + " ".join(f"{k}={v:.2f}" for k, v in m.items()))
+
+
+if __name__ == "__main__":
+    app()
