@@ -225,7 +225,8 @@ def _round(value: Any, digits: int = 3) -> Any:
 
 
 def summarise(outcomes: Sequence[JobOutcome], digits: int = 3) -> dict[str, Any]:
-    """``{family: {scenario: {controller: {"n", "mean", "sd", "paired_vs_pi", "paper"}}}}``."""
+    """``{family: {scenario: {controller: {"n", "seeds", "mean", "sd", "median", "per_seed", "paired_vs_pi",
+    "paper"}}}}``."""
     from models.paper import paper_tables
 
     paper = paper_tables()["closed_loop"]["results"]
@@ -239,11 +240,22 @@ def summarise(outcomes: Sequence[JobOutcome], digits: int = 3) -> dict[str, Any]
     out: dict[str, Any] = {}
     for (family, scenario, name), per_seed in table.items():
         seeds = sorted(per_seed)
-        entry: dict[str, Any] = {"n": len(seeds), "seeds": seeds, "mean": {}, "sd": {}, "n_finite": {}}
+        entry: dict[str, Any] = {
+            "n": len(seeds),
+            "seeds": seeds,
+            "mean": {},
+            "sd": {},
+            "median": {},
+            "n_finite": {},
+            "per_seed": {},  # in the order of "seeds": other reports pair against these (e.g. fine-tune off)
+        }
         for key in REPORT_METRICS:
             values = [per_seed[i][key] for i in seeds]
             m, s = mean_sd(values)
             entry["mean"][key], entry["sd"][key] = _round(m, digits), _round(s, digits)
+            finite = _finite(values)
+            entry["median"][key] = _round(float(np.median(finite)) if finite.size else None, digits)
+            entry["per_seed"][key] = [_round(v, digits) if math.isfinite(v) else None for v in values]
             # e.g. time to target is NaN for a seed that never reached it: the mean is over the rest
             entry["n_finite"][key] = int(np.isfinite(np.asarray(values, dtype=np.float64)).sum())
         reference = table.get((family, scenario, reference_name or ""), {})
