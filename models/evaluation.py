@@ -27,9 +27,9 @@ import numpy as np
 import torch
 
 from models.bnssm import BNSSM, VirtualPatientGenerator
-from models.cohort import Cohort, SubjectRecord, report_names
 from models.metrics import band_coverage_pct, prediction_scores
-from models.noise_floor import noise_floor_scores
+from models.physiology.cohort import Cohort, SubjectRecord, report_names
+from models.physiology.noise_floor import noise_floor_scores
 from models.prediction import HorizonPredictions, predict_horizons, targets_of
 from models.training import hold_last_valid
 from models.uvae_ssm import UVAESSM
@@ -312,7 +312,7 @@ def evaluate(
     out["rest_drift_mmhg"] = rest_drift(bnssm)
     out["lumped"] = _lumped(sheep, human, curves) if include_lumped else {}
     if include_lumped:
-        from models.lumped import lumped_population_report
+        from models.physiology.lumped_population import lumped_population_report
 
         out["lumped_population"] = lumped_population_report(sheep, human)
     out["protocol"] = PROTOCOL
@@ -353,7 +353,7 @@ def _nominal_bnssm(bnssm: BNSSM) -> BNSSM:
 def _lumped(sheep: Cohort, human: Cohort, curves: dict[str, dict[str, dict[str, Any]]]) -> dict[str, Any]:
     """The lumped baseline's scores via ``models.lumped`` (absent until that module exists)."""
     try:
-        from models import lumped
+        from models.physiology import lumped
     except ImportError:
         return {}
     result: dict[str, Any] = {}

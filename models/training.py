@@ -814,7 +814,7 @@ def series_from_records(
         h = np.zeros_like(u) if bleed is None else np.asarray(bleed, dtype=np.float64)
         n_rest = round(rest_baseline_min / 0.1)
         if n_rest > 0:
-            from models.cohort import PhysiologyPatient
+            from models.physiology.patient import PhysiologyPatient
 
             sensor_seed = (zlib.crc32(r.subject_id.encode()) + seed) % 2**31
             patient = PhysiologyPatient(r.params, seed=sensor_seed, noise=True)

@@ -129,7 +129,7 @@ def test_state_is_settable_and_map_gradient_matches_finite_differences(model: BN
 )
 def test_shipped_vpg_stays_physiological_for_rates_from_0_to_100() -> None:
     from models.checkpoints import load_bnssm
-    from models.cohort import make_sheep_cohort
+    from models.physiology.cohort import make_sheep_cohort
 
     bnssm, _ = load_bnssm()
     cohort = make_sheep_cohort()

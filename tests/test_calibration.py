@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.calibration import lr_to_hold, validate
-from models.cohort import DEFAULT_SEED, make_sheep_cohort
+from models.physiology.calibration import lr_to_hold, validate
+from models.physiology.cohort import DEFAULT_SEED, make_sheep_cohort
 
 
 @pytest.fixture(scope="module")

@@ -5,18 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.cohort import (
+from models.physiology.cohort import (
     DEFAULT_SEED,
-    DT_MIN,
     GENERATOR_VERSION,
     N_SAMPLES,
-    PhysiologyPatient,
-    draw_subject_params,
     make_human_cohort,
     make_sheep_cohort,
     report_names,
-    static_map_mmhg,
 )
+from models.physiology.params import draw_subject_params
+from models.physiology.patient import DT_MIN, PhysiologyPatient, static_map_mmhg
 
 
 @pytest.fixture(scope="module")
@@ -173,7 +171,7 @@ def test_revised_observation_model_white_noise_and_slow_variation_in_true_state(
 
 def test_data_card_describes_the_revised_observation_model_and_the_noise_floor() -> None:
     from models.cli.cohort_cmd import data_card, data_card_markdown
-    from models.noise_floor import noise_floor_scores
+    from models.physiology.noise_floor import noise_floor_scores
 
     sheep, human = make_sheep_cohort(), make_human_cohort()
     card = data_card([sheep, human], noise=True, artefacts=True)

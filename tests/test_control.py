@@ -70,7 +70,7 @@ def test_rates_are_finite_and_within_bounds_for_random_windows(
 
 @pytest.fixture(scope="module")
 def cohort_records():  # type: ignore[no-untyped-def]
-    from models.cohort import make_sheep_cohort
+    from models.physiology.cohort import make_sheep_cohort
 
     return make_sheep_cohort().subjects
 

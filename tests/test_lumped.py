@@ -8,20 +8,16 @@ import math
 import numpy as np
 import pytest
 
-from models.cohort import SubjectRecord, make_human_cohort, make_sheep_cohort
-from models.lumped import (
-    FilterNoise,
-    LumpedParams,
+from models.physiology.cohort import SubjectRecord, make_human_cohort, make_sheep_cohort
+from models.physiology.lumped import LumpedParams, evaluate_record, fit_lumped, simulate_lumped
+from models.physiology.lumped_kalman import FilterNoise, predict_ahead
+from models.physiology.lumped_population import (
     PopulationModel,
-    evaluate_record,
-    fit_lumped,
     fit_population,
     lumped_population_report,
     lumped_report,
-    predict_ahead,
-    simulate_lumped,
 )
-from models.noise_floor import noise_floor_scores
+from models.physiology.noise_floor import noise_floor_scores
 
 TRUTH = LumpedParams(
     alpha_u=2.5,
@@ -172,7 +168,7 @@ def test_kalman_predictor_is_unbiased_on_a_constant_unmeasured_bleed(sheep) -> N
     assert np.sqrt(np.mean(error**2)) < 0.5
     # the same prediction without the disturbance state (d forced to zero) is biased upward
     no_disturbance = FilterNoise(disturbance_sd=1e-9, measurement_sd_mmhg=0.5, variation_sd_mmhg=0.3)
-    import models.lumped as lumped
+    import models.physiology.lumped_kalman as lumped
 
     original = lumped.D_PRIOR_SD
     try:

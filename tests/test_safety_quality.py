@@ -205,7 +205,7 @@ def test_a_large_jump_must_persist_longer_before_it_is_believed() -> None:
 
 
 def test_screening_against_the_generator_artefacts() -> None:
-    from models.cohort import DEFAULT_SEED
+    from models.physiology.cohort import DEFAULT_SEED
     from models.safety.screening import screen_cohorts
 
     result = screen_cohorts(DEFAULT_SEED, species=("sheep",))  # the human cohort: `models safety screen`

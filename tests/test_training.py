@@ -132,7 +132,7 @@ def test_progress_and_cancellation_callbacks() -> None:
 
 
 def test_optional_rest_baseline_precedes_each_record() -> None:
-    from models.cohort import make_sheep_cohort
+    from models.physiology.cohort import make_sheep_cohort
 
     record = make_sheep_cohort().in_split("train")[0]
     plain, rested = series_from_records([record])[0], series_from_records([record], rest_baseline_min=10.0)[0]

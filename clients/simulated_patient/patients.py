@@ -78,7 +78,7 @@ def make_patients(
 
 def provenance(kind: str, seed: int) -> dict[str, Any]:
     """Which generator and weights produced the patients (every report must say so)."""
-    from models.cohort import GENERATOR_VERSION
+    from models.physiology.cohort import GENERATOR_VERSION
 
     out: dict[str, Any] = {"patient_kind": kind, "seed": seed, "cohort_generator_version": GENERATOR_VERSION}
     if kind in ("vpg", "mixed"):

@@ -133,9 +133,9 @@ def closed_loop(
 
     import torch
 
-    from models import cohort
     from models.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm
     from models.control import ControllerConfig
+    from models.physiology import cohort
     from models.simulation.engine import FineTuneSettings
     from models.simulation.patients import DEFAULT_SENSOR_NOISE_SD_MMHG
     from models.simulation.report import (
@@ -250,7 +250,7 @@ def closed_loop(
 
 def _family_generator(family: str, bnssm_version: str | None) -> str:
     """Which generator produced a patient family (every figure names it)."""
-    from models import cohort
+    from models.physiology import cohort
     from models.simulation import circulation
 
     if family == "vpg":

@@ -13,20 +13,18 @@ from rich.console import Console
 from rich.table import Table
 
 from models.cli.common import check_seed, fail, print_json, writable_dir
-from models.cohort import (
+from models.physiology.cohort import (
     DEFAULT_SEED,
-    DT_MIN,
     DURATION_MIN,
     GENERATOR_VERSION,
-    HUMAN_DISTRIBUTIONS,
-    PARAM_CORRELATIONS,
-    SHEEP_DISTRIBUTIONS,
     Cohort,
     SubjectRecord,
     make_human_cohort,
     make_sheep_cohort,
 )
-from models.noise_floor import noise_floor_scores
+from models.physiology.noise_floor import noise_floor_scores
+from models.physiology.params import HUMAN_DISTRIBUTIONS, PARAM_CORRELATIONS, SHEEP_DISTRIBUTIONS
+from models.physiology.patient import DT_MIN
 
 app = typer.Typer(help="Synthetic sheep and human cohorts: export them, validate them.", no_args_is_help=True)
 
@@ -91,7 +89,7 @@ OBSERVATION_MODEL = {
     ),
     "noise_floor": (
         "every error table states its noise floor: map_true_mmhg scored as a prediction of map_mmhg "
-        "(models.noise_floor.noise_floor_scores)"
+        "(models.physiology.noise_floor.noise_floor_scores)"
     ),
 }
 
@@ -217,7 +215,7 @@ def validate(
     seed: SeedOption = DEFAULT_SEED,
 ) -> None:
     """Measure the published calibration facts on the cohort; exit 1 if any falls outside its range."""
-    from models.calibration import validate as measure
+    from models.physiology.calibration import validate as measure
 
     check_seed(seed)
     facts = measure(seed)

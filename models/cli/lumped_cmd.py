@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.table import Table
 
 from models.cli.common import check_seed, fail, print_json
-from models.cohort import DEFAULT_SEED, make_human_cohort, make_sheep_cohort, report_names
+from models.physiology.cohort import DEFAULT_SEED, make_human_cohort, make_sheep_cohort, report_names
 
 app = typer.Typer(help="Lumped hemodynamic baseline (after Bighamian et al. 2018).", no_args_is_help=True)
 
@@ -30,7 +30,7 @@ def evaluate(
     UVAE-SSM) and protocol B (free run from the start, infusion only).
     Animal: the 2 held-out sheep; human: the 6 evaluation sessions ("Subject1".."Subject6").
     """
-    from models.lumped import lumped_report
+    from models.physiology.lumped_population import lumped_report
 
     check_seed(seed)
     sheep, human = make_sheep_cohort(seed), make_human_cohort(seed)

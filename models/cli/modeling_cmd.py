@@ -47,7 +47,7 @@ def _train_one(
     """Train one model from scratch (runs in a worker process when --jobs 2)."""
     import torch
 
-    from models.cohort import DEFAULT_SEED, make_sheep_cohort
+    from models.physiology.cohort import DEFAULT_SEED, make_sheep_cohort
     from models.training import default_config, series_from_records, train_bnssm, train_uvae_ssm
 
     torch.set_num_threads(threads)
@@ -105,7 +105,7 @@ def train(
     import torch
 
     from models.checkpoints import DEFAULT_DIR, save_model
-    from models.cohort import DEFAULT_SEED, make_sheep_cohort
+    from models.physiology.cohort import DEFAULT_SEED, make_sheep_cohort
 
     directory = writable_dir(out or DEFAULT_DIR)
     started = time.perf_counter()
@@ -164,7 +164,7 @@ def train(
 
 
 def make_human_split() -> list[str]:
-    from models.cohort import DEFAULT_SEED, make_human_cohort
+    from models.physiology.cohort import DEFAULT_SEED, make_human_cohort
 
     return make_human_cohort(DEFAULT_SEED).split["evaluation"]
 
@@ -187,8 +187,8 @@ def evaluate(
     import torch
 
     from models.checkpoints import DEFAULT_DIR, CheckpointError, load_bnssm, load_uvae_ssm, update_metrics
-    from models.cohort import DEFAULT_SEED, make_human_cohort, make_sheep_cohort
     from models.evaluation import evaluate as run_evaluation
+    from models.physiology.cohort import DEFAULT_SEED, make_human_cohort, make_sheep_cohort
 
     torch.set_num_threads(1)
     directory = checkpoints or DEFAULT_DIR

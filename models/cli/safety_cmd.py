@@ -82,7 +82,7 @@ def screen(
     ] = None,
 ) -> None:
     """Run the signal-quality checks over the synthetic cohorts; score them against the injected artefacts."""
-    from models.cohort import DEFAULT_SEED
+    from models.physiology.cohort import DEFAULT_SEED
     from models.safety.screening import screen_cohorts
 
     result = screen_cohorts(check_seed(DEFAULT_SEED if seed is None else seed))

@@ -1,6 +1,6 @@
 """Fault-injection suite: sensor faults on a simulated closed-loop stream through the real safety path.
 
-A synthetic sheep (``models.cohort.PhysiologyPatient``) is bled 16 ml/kg over 15 min (MAP falls to
+A synthetic sheep (``models.physiology.patient.PhysiologyPatient``) is bled 16 ml/kg over 15 min (MAP falls to
 ~65-75 mmHg: below the target, so the controller infuses, and above the floor); the real
 controller (``models.control``, on the shipped UVAE-SSM checkpoint) runs in closed loop from
 ``control_start_min``, every reading passing through ``SessionSafety`` exactly as in the service.
@@ -255,8 +255,10 @@ def run_fault_suite(
     import torch
 
     from models.checkpoints import load_uvae_ssm
-    from models.cohort import GENERATOR_VERSION, PhysiologyPatient, draw_subject_params
     from models.control import make_controller
+    from models.physiology.cohort import GENERATOR_VERSION
+    from models.physiology.params import draw_subject_params
+    from models.physiology.patient import PhysiologyPatient
 
     torch.set_num_threads(1)
     faults = faults if faults is not None else default_faults(long_fault_samples)

@@ -52,8 +52,9 @@ def run_profound_hypotension(
     control_start_min: float = 20.0,
     duration_min: float = 40.0,
 ) -> ScenarioOutcome:
-    from models.cohort import PhysiologyPatient, draw_subject_params
     from models.control import make_controller
+    from models.physiology.params import draw_subject_params
+    from models.physiology.patient import PhysiologyPatient
 
     model = model if model is not None else _shipped_model()
     params = draw_subject_params(np.random.default_rng(seed), "sheep")
@@ -154,8 +155,9 @@ def run_profound_hypotension(
 
 def run_bad_fine_tune(*, seed: int = 0, model: Any = None, epochs: int = 1) -> ScenarioOutcome:
     """20 min of a sheep's readings whose last 50 (the held-back 40 and more) are flagged: refused?"""
-    from models.cohort import PhysiologyPatient, draw_subject_params
     from models.fine_tune import fine_tune_transition
+    from models.physiology.params import draw_subject_params
+    from models.physiology.patient import PhysiologyPatient
 
     model = model if model is not None else _shipped_model()
     params = draw_subject_params(np.random.default_rng(seed), "sheep")

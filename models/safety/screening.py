@@ -43,7 +43,7 @@ class ScreeningRow:
 def screen_cohorts(
     seed: int, cfg: QualityConfig | None = None, species: tuple[str, ...] = ("sheep", "human")
 ) -> dict[str, Any]:
-    from models.cohort import GENERATOR_VERSION, make_human_cohort, make_sheep_cohort
+    from models.physiology.cohort import GENERATOR_VERSION, make_human_cohort, make_sheep_cohort
 
     cfg = cfg or QualityConfig(sample_interval_s=6.0)
     makers = {"sheep": make_sheep_cohort, "human": make_human_cohort}

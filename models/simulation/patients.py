@@ -301,7 +301,7 @@ class CohortScenarioPatient:
         seed: int,
         artefacts: bool = False,
     ) -> None:
-        from models.cohort import PhysiologyPatient
+        from models.physiology.patient import PhysiologyPatient
 
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
@@ -314,7 +314,7 @@ class CohortScenarioPatient:
         self._k = 0
 
     def _calibrate(self, event: HemorrhageEvent) -> CalibratedBleed:
-        from models.cohort import PhysiologyPatient
+        from models.physiology.patient import PhysiologyPatient
 
         # on the noiseless physiology (the slow variation is part of the true MAP in cohort-2);
         # upper bracket: half the blood volume over the event, far beyond any protocol bleed
@@ -435,7 +435,7 @@ def make_scenario_patient(
         patient.screening = screening
         return patient
     if kind == "cohort":
-        from models.cohort import draw_subject_params
+        from models.physiology.params import draw_subject_params
 
         params = draw_subject_params(np.random.default_rng(seed), species)
         return CohortScenarioPatient(params, scenario, seed=seed)

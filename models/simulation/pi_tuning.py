@@ -61,7 +61,7 @@ def training_patients(
     cohort_seed: int, scenarios: Iterable[str], duration_min: float | None = None
 ) -> list[CohortScenarioPatient]:
     """One calibrated patient per (training sheep, scenario); sensor seeds 0.. in that order."""
-    from models.cohort import make_sheep_cohort
+    from models.physiology.cohort import make_sheep_cohort
 
     cohort = make_sheep_cohort(cohort_seed, noise=True, artefacts=False)
     out = []
@@ -116,7 +116,7 @@ def tune_pi(
     duration_min: float | None = None,
 ) -> TuningResult:
     """Grid then Nelder-Mead (log-gains) on the training sheep; deterministic for given arguments."""
-    from models.cohort import GENERATOR_VERSION
+    from models.physiology.cohort import GENERATOR_VERSION
 
     names = list(scenarios)
     patients = training_patients(cohort_seed, names, duration_min)

@@ -12,17 +12,18 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from models.cohort import (
+from models.physiology.cohort import (
     DEFAULT_SEED,
-    DT_MIN,
     N_SAMPLES,
-    RAFIE_BLEEDS,
     Cohort,
-    PhysiologyPatient,
-    ReferenceTitration,
     SubjectRecord,
     make_human_cohort,
     make_sheep_cohort,
+)
+from models.physiology.patient import DT_MIN, PhysiologyPatient
+from models.physiology.protocols import (
+    RAFIE_BLEEDS,
+    ReferenceTitration,
     prepare_human_session,
     rafie_hemorrhage_ml_min,
     run_session,

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from models.cohort import SubjectRecord
 from models.metrics import prediction_scores
+from models.physiology.cohort import SubjectRecord
 
 
 def noise_floor_scores(record: SubjectRecord, index: np.ndarray | None = None) -> dict[str, float]:
