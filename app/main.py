@@ -39,7 +39,7 @@ uncertainty margin, the reasons and the safety layer's caps and alarms. See docs
 def build_context(settings: Settings, clock: Clock) -> ServiceContext:
     import torch
 
-    from models.checkpoints import load_uvae_ssm
+    from models.ssm.checkpoints import load_uvae_ssm
 
     torch.set_num_threads(settings.torch_threads)
     settings.data_dir.mkdir(parents=True, exist_ok=True)

@@ -25,13 +25,13 @@ import numpy as np
 import torch
 import typer
 
-from models.checkpoints import CheckpointError, load_uvae_ssm
 from models.cli.common import fail, print_json
 from models.control import ControllerConfig, ControlResult, make_controller
 from models.control.baseline import FiniteDifferenceSRBF
 from models.control.network import NumpyUVAESSM
 from models.control.uncertainty import monte_carlo_moments, unscented_moments
 from models.physiology.cohort import DEFAULT_SEED, GENERATOR_VERSION, SubjectRecord, make_sheep_cohort
+from models.ssm.checkpoints import CheckpointError, load_uvae_ssm
 
 WINDOW = 20
 HISTORY = 50  # encoder window + the disturbance estimate's fit stretch

@@ -86,8 +86,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = parser.parse_args(argv)
 
-    from models.checkpoints import load_uvae_ssm
     from models.control import make_controller
+    from models.ssm.checkpoints import load_uvae_ssm
 
     env = gym.make(ENV_ID, kind=args.kind, duration_min=args.duration_min)
     model, card = load_uvae_ssm()

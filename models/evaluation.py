@@ -4,7 +4,7 @@ Two prediction protocols (both reported; the "animal"/"human" tables use protoco
 
 A. ``ahead``: the 20-step-ahead (2-min) prediction from re-encoded measured windows, the way the
    controller uses the model. UVAE-SSM: exactly the controller's prediction
-   (``models.prediction.predict_horizons``): at every reading the disturbance is estimated online from
+   (``models.ssm.prediction.predict_horizons``): at every reading the disturbance is estimated online from
    MAP and infusion only, the window is encoded, and the sigma points are rolled 20 steps under the
    measured infusion with the disturbance held at its estimate; mean and the calibrated predictive
    sigma. VPG (the simulator): 50 virtual patients (one transition-weight draw each) with the
@@ -26,13 +26,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from models.bnssm import BNSSM, VirtualPatientGenerator
 from models.metrics import band_coverage_pct, prediction_scores
 from models.physiology.cohort import Cohort, SubjectRecord, report_names
 from models.physiology.noise_floor import noise_floor_scores
-from models.prediction import HorizonPredictions, predict_horizons, targets_of
-from models.training import hold_last_valid
-from models.uvae_ssm import UVAESSM
+from models.ssm.bnssm import BNSSM, VirtualPatientGenerator
+from models.ssm.prediction import HorizonPredictions, predict_horizons, targets_of
+from models.ssm.uvae_ssm import UVAESSM
+from models.ssm.windows import hold_last_valid
 
 AHEAD_STEPS = 20
 N_SAMPLES = 50

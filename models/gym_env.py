@@ -45,8 +45,8 @@ from models.simulation.patients import ScenarioPatient, make_scenario_patient
 from models.simulation.scenarios import DT_MIN, get_scenario, paper_scenarios, step_index
 
 if TYPE_CHECKING:
-    from models.bnssm import BNSSM
     from models.control import MPCController
+    from models.ssm.bnssm import BNSSM
 
 ENV_ID = "rdss/FluidResuscitation-v0"
 MAP_BOUNDS_MMHG = (0.0, 400.0)
@@ -59,7 +59,7 @@ TRACKING_SCALE_MMHG = 10.0
 @cache
 def _shipped_bnssm() -> BNSSM:
     # One load per process: every VPG episode draws its patient from the same shipped BNSSM.
-    from models.checkpoints import load_bnssm
+    from models.ssm.checkpoints import load_bnssm
 
     model, _ = load_bnssm()
     return model

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from models.training import Series
+from models.ssm.windows import Series
 
 
 def toy_series(n_subjects: int = 3, n_samples: int = 240, seed: int = 0) -> list[Series]:

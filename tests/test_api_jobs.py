@@ -11,12 +11,12 @@ import pytest
 import torch
 from fastapi.testclient import TestClient
 
-import models.fine_tune
+import models.ssm.fine_tune
 from app.runtime.clock import ManualClock
 from tests.conftest import T0, new_session, new_token, post, reading
 
 N_READINGS = 81
-REAL_FINE_TUNE = models.fine_tune.fine_tune_transition
+REAL_FINE_TUNE = models.ssm.fine_tune.fine_tune_transition
 
 
 def fill(
@@ -44,7 +44,7 @@ def forced(accepted: bool) -> Any:
 def test_on_demand_fine_tune_swaps_in_a_new_version(
     client: TestClient, admin: dict[str, str], clock: ManualClock, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(models.fine_tune, "fine_tune_transition", forced(True))
+    monkeypatch.setattr(models.ssm.fine_tune, "fine_tune_transition", forced(True))
     s = new_session(client, admin, fine_tune={"enabled": False})
     early = client.post(f"/v1/sessions/{s['id']}/fine-tunes", json={}, headers=admin)
     assert early.status_code == 409 and early.json()["error"] == "no_data"
@@ -79,7 +79,7 @@ def test_on_demand_fine_tune_swaps_in_a_new_version(
 def test_a_rejected_fine_tune_keeps_the_model_and_raises_an_alarm(
     client: TestClient, admin: dict[str, str], clock: ManualClock, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(models.fine_tune, "fine_tune_transition", forced(False))
+    monkeypatch.setattr(models.ssm.fine_tune, "fine_tune_transition", forced(False))
     s = new_session(client, admin, fine_tune={"enabled": False})
     fill(client, clock, s["id"], admin)
     job = wait_job(
@@ -105,7 +105,7 @@ def test_cancel_a_running_job_and_refuse_to_cancel_a_finished_one(
             time.sleep(0.02)
         return dataclasses.replace(REAL_FINE_TUNE(model, y, u, epochs=0, seed=0), cancelled=stop())
 
-    monkeypatch.setattr(models.fine_tune, "fine_tune_transition", slow)
+    monkeypatch.setattr(models.ssm.fine_tune, "fine_tune_transition", slow)
     s = new_session(client, admin, fine_tune={"enabled": False})
     fill(client, clock, s["id"], admin)
     job = client.post(f"/v1/sessions/{s['id']}/fine-tunes", headers=admin).json()
@@ -157,7 +157,7 @@ def test_ingest_continues_on_the_old_model_while_a_fine_tune_trains(
         release.wait(30)
         return dataclasses.replace(REAL_FINE_TUNE(*args, **kwargs), accepted=True)
 
-    monkeypatch.setattr(models.fine_tune, "fine_tune_transition", gated)
+    monkeypatch.setattr(models.ssm.fine_tune, "fine_tune_transition", gated)
     s = new_session(client, admin, fine_tune={"enabled": False})
     fill(client, clock, s["id"], admin)
     job = client.post(f"/v1/sessions/{s['id']}/fine-tunes", headers=admin).json()

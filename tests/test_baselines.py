@@ -298,7 +298,7 @@ _TINY = {"duration_min": 31.0, "fine_tune": False}
 
 
 def test_pool_gives_the_same_numbers_as_one_process() -> None:
-    from models.checkpoints import load_uvae_ssm
+    from models.ssm.checkpoints import load_uvae_ssm
 
     uvae, _ = load_uvae_ssm()
     specs = plan_jobs(["baroreflex"], ["2"], ["q"], 2, **_TINY)  # type: ignore[arg-type]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.bnssm import BNSSM, BayesianLinear, VirtualPatientGenerator
+from models.ssm.bnssm import BNSSM, BayesianLinear, VirtualPatientGenerator
 
 torch.set_num_threads(1)  # tiny networks: threads only add contention on the shared 2-core machine
 
@@ -128,8 +128,8 @@ def test_state_is_settable_and_map_gradient_matches_finite_differences(model: BN
     ),
 )
 def test_shipped_vpg_stays_physiological_for_rates_from_0_to_100() -> None:
-    from models.checkpoints import load_bnssm
     from models.physiology.cohort import make_sheep_cohort
+    from models.ssm.checkpoints import load_bnssm
 
     bnssm, _ = load_bnssm()
     cohort = make_sheep_cohort()

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from models.bnssm import BNSSM
-from models.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm, save_model
-from models.uvae_ssm import UVAESSM
+from models.ssm.bnssm import BNSSM
+from models.ssm.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm, save_model
+from models.ssm.uvae_ssm import UVAESSM
 
 torch.set_num_threads(1)  # tiny networks: threads only add contention on the shared 2-core machine
 
@@ -115,10 +115,10 @@ def test_cli_reports_a_bad_checkpoint_folder_without_a_traceback(tmp_path: Path)
 
 def test_shipped_checkpoints_reproduce_the_figures_in_their_model_card() -> None:
     """Issue 10 item 7: a small part of `evaluate --record`, recomputed from the shipped weights."""
-    from models.checkpoints import DEFAULT_DIR, read_cards
     from models.evaluation import score, uvae_ahead, vpg_ahead
     from models.physiology.cohort import DEFAULT_SEED, make_sheep_cohort, report_names
     from models.physiology.noise_floor import noise_floor_scores
+    from models.ssm.checkpoints import DEFAULT_DIR, read_cards
 
     cards = read_cards(DEFAULT_DIR)
     uvae, _ = load_uvae_ssm()

@@ -77,7 +77,7 @@ def cohort_records():  # type: ignore[no-untyped-def]
 
 @pytest.fixture(scope="module")
 def shipped_model():  # type: ignore[no-untyped-def]
-    from models.checkpoints import load_uvae_ssm
+    from models.ssm.checkpoints import load_uvae_ssm
 
     return load_uvae_ssm()[0]
 

@@ -12,7 +12,7 @@ from models.control.config import ControllerConfig
 from models.control.network import NumpyUVAESSM
 from models.control.problem import CostTerms, Linearisation, evaluate, gauss_newton_scaling, rbf_basis
 from models.control.uncertainty import unscented_moments
-from models.uvae_ssm import UVAESSM
+from models.ssm.uvae_ssm import UVAESSM
 from tests.control_helpers import monotone_model, random_model
 
 HORIZON = 20

@@ -23,9 +23,7 @@ from app.main import create_app
 from app.runtime.clock import ManualClock
 from app.services.finetune import job_seed
 from app.settings import Settings
-from models.checkpoints import load_uvae_ssm
 from models.control import make_controller
-from models.fine_tune import fine_tune_transition
 from models.simulation import (
     FineTuneSettings,
     HemorrhageEvent,
@@ -35,6 +33,8 @@ from models.simulation import (
 )
 from models.simulation.engine import run_closed_loop
 from models.simulation.scenarios import DT_MIN, step_index
+from models.ssm.checkpoints import load_uvae_ssm
+from models.ssm.fine_tune import fine_tune_transition
 from tests.conftest import T0, bearer, iso
 
 PATIENT_SEED = 7

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from models.fine_tune import FineTuneGate, fine_tune_transition
-from models.uvae_ssm import UVAESSM
+from models.ssm.fine_tune import FineTuneGate, fine_tune_transition
+from models.ssm.uvae_ssm import UVAESSM
 from tests.modeling_toy import toy_series
 
 torch.set_num_threads(1)  # tiny networks: threads only add contention on the shared 2-core machine

@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 import torch
 
-from models.checkpoints import load_bnssm, load_uvae_ssm
 from models.control import ControllerConfig, make_controller
 from models.control.disturbance import estimate_disturbance
 from models.control.network import NumpyUVAESSM
 from models.simulation.engine import FineTuneSettings, run_closed_loop
 from models.simulation.patients import make_scenario_patient
 from models.simulation.scenarios import HemorrhageEvent, Scenario
+from models.ssm.checkpoints import load_bnssm, load_uvae_ssm
 
 torch.set_num_threads(1)
 

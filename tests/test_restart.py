@@ -7,7 +7,7 @@ import pytest
 import torch
 from fastapi.testclient import TestClient
 
-import models.fine_tune
+import models.ssm.fine_tune
 from app.db.tables import JobRow
 from app.main import create_app
 from app.runtime.clock import ManualClock
@@ -19,7 +19,7 @@ from tests.test_api_jobs import N_READINGS, fill, forced, wait_job
 def test_a_fine_tuned_session_comes_back_with_its_version(
     settings: Settings, clock: ManualClock, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(models.fine_tune, "fine_tune_transition", forced(True))
+    monkeypatch.setattr(models.ssm.fine_tune, "fine_tune_transition", forced(True))
     with TestClient(create_app(settings, clock=clock)) as client:
         admin = bearer(settings.admin_token_file.read_text().strip())
         s = new_session(client, admin, fine_tune={"enabled": False})

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-import models.fine_tune
+import models.ssm.fine_tune
 from app.runtime.clock import ManualClock
 from app.runtime.patient import PatientRuntime
 from models.control import ControlResult
@@ -188,7 +188,7 @@ def test_rejected_fine_tune_raises_an_alarm_and_an_audit_entry(
     client: TestClient, admin: dict[str, str], clock: ManualClock, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     def rejecting(model, map_mmhg, infusion_ml_min, **kwargs):
-        return models.fine_tune.FineTuneResult(
+        return models.ssm.fine_tune.FineTuneResult(
             accepted=False,
             model=model,
             rmse_before_mmhg=2.0,
@@ -199,7 +199,7 @@ def test_rejected_fine_tune_raises_an_alarm_and_an_audit_entry(
             cancelled=False,
         )
 
-    monkeypatch.setattr(models.fine_tune, "fine_tune_transition", rejecting)
+    monkeypatch.setattr(models.ssm.fine_tune, "fine_tune_transition", rejecting)
     s = new_session(client, admin, fine_tune={"enabled": False})
     warm(client, clock, s["id"], admin, n=40)
     job = client.post(f"/v1/sessions/{s['id']}/fine-tunes", headers=admin)

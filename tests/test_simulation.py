@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models.checkpoints import load_bnssm
 from models.simulation import (
     CohortScenarioPatient,
     VPGScenarioPatient,
@@ -18,6 +17,7 @@ from models.simulation import (
     paper_scenarios,
 )
 from models.simulation.scenarios import DT_MIN, HemorrhageEvent, Scenario
+from models.ssm.checkpoints import load_bnssm
 
 SHARED_TABLES = Path("/work/shared/paper/tables.json")
 
@@ -174,7 +174,7 @@ class RecordingFineTuner:
         self.calls: list[dict] = []
 
     def __call__(self, model, map_mmhg, infusion_ml_min, **kwargs):
-        from models.fine_tune import FineTuneResult
+        from models.ssm.fine_tune import FineTuneResult
 
         accepted = self.accept[len(self.calls)]
         self.calls.append({"model": model, "y": map_mmhg, "u": infusion_ml_min, **kwargs})
@@ -184,7 +184,7 @@ class RecordingFineTuner:
 
 @pytest.fixture(scope="module")
 def uvae():
-    from models.checkpoints import load_uvae_ssm
+    from models.ssm.checkpoints import load_uvae_ssm
 
     model, _ = load_uvae_ssm()
     return model

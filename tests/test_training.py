@@ -8,20 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from models.bnssm import BNSSM
-from models.training import (
-    TrainConfig,
-    bnssm_stage_specs,
-    build_windows,
-    hold_last_valid,
-    kl_beta,
-    normalisation_of,
-    run_stage,
-    series_from_records,
-    train_uvae_ssm,
-    uvae_stage_specs,
-)
-from models.uvae_ssm import UVAESSM
+from models.ssm.bnssm import BNSSM
+from models.ssm.curriculum import bnssm_stage_specs, train_uvae_ssm, uvae_stage_specs
+from models.ssm.losses import kl_beta
+from models.ssm.stage_loop import run_stage
+from models.ssm.train_config import TrainConfig
+from models.ssm.uvae_ssm import UVAESSM
+from models.ssm.windows import build_windows, hold_last_valid, normalisation_of, series_from_records
 from tests.modeling_toy import toy_series
 
 torch.set_num_threads(1)  # tiny networks: threads only add contention on the shared 2-core machine
@@ -146,7 +139,8 @@ def test_optional_rest_baseline_precedes_each_record() -> None:
 def test_the_rollout_likelihoods_train_the_noise_terms_and_see_the_bleeding() -> None:
     """The process noise (UVAE-SSM) and the observation std (BNSSM) get gradients from the multi-step
     likelihood, and the recorded bleeding enters both transitions as the disturbance input."""
-    from models.training import Series, bnssm_kl_weight, bnssm_rollout_loss, uvae_rollout_loss
+    from models.ssm.losses import bnssm_kl_weight, bnssm_rollout_loss, uvae_rollout_loss
+    from models.ssm.windows import Series
 
     base = toy_series(1, 200, seed=2)[0]
     bleeding = np.zeros(200)

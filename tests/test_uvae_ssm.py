@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from models.nets import export_layers, mlp_forward_numpy
-from models.uvae_ssm import SIGMA_FLOOR, U_SCALE, UVAESSM
+from models.ssm.nets import export_layers, mlp_forward_numpy
+from models.ssm.uvae_ssm import SIGMA_FLOOR, U_SCALE, UVAESSM
 
 torch.set_num_threads(1)  # tiny networks: threads only add contention on the shared 2-core machine
 

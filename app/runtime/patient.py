@@ -17,7 +17,7 @@ import numpy as np
 
 from models.control import Controller, ControllerConfig, ControlResult, make_controller
 from models.safety import Mode, SafetyConfig, SessionSafety
-from models.uvae_ssm import UVAESSM
+from models.ssm.uvae_ssm import UVAESSM
 
 DISTURBANCE_HISTORY = 1200  # solves: the longest fine-tune window at one reading per 6 s (2 h)
 

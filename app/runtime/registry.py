@@ -11,7 +11,7 @@ from app.runtime import weights
 from app.runtime.patient import PatientRuntime, PatientSettings
 from models.control import make_controller
 from models.safety import Mode, Reading, SessionSafety
-from models.uvae_ssm import UVAESSM
+from models.ssm.uvae_ssm import UVAESSM
 
 # Enough history for the encoder window, the flat-line check and the jump baseline (SAFETY_API: >= 40).
 RESTORE_READINGS = 60

@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-from models.uvae_ssm import UVAESSM
+from models.ssm.uvae_ssm import UVAESSM
 
 
 def to_bytes(model: UVAESSM) -> bytes:

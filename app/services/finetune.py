@@ -221,8 +221,8 @@ def _training_rows(
 
 
 def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
-    from models.fine_tune import fine_tune_transition
     from models.safety import fine_tune_rejected_alarm
+    from models.ssm.fine_tune import fine_tune_transition
 
     try:
         with ctx.db.write() as db:

@@ -62,7 +62,7 @@ def make_patients(
     kinds = [patient_kind(kind, i) for i in range(n)]
     bnssm = None
     if "vpg" in kinds:
-        from models.checkpoints import load_bnssm
+        from models.ssm.checkpoints import load_bnssm
 
         bnssm, _ = load_bnssm()
     patients = []
@@ -82,7 +82,7 @@ def provenance(kind: str, seed: int) -> dict[str, Any]:
 
     out: dict[str, Any] = {"patient_kind": kind, "seed": seed, "cohort_generator_version": GENERATOR_VERSION}
     if kind in ("vpg", "mixed"):
-        from models.checkpoints import load_bnssm
+        from models.ssm.checkpoints import load_bnssm
 
         _, card = load_bnssm()
         out["bnssm_version"] = card.version

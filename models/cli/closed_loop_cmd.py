@@ -133,7 +133,6 @@ def closed_loop(
 
     import torch
 
-    from models.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm
     from models.control import ControllerConfig
     from models.physiology import cohort
     from models.simulation.engine import FineTuneSettings
@@ -146,6 +145,7 @@ def closed_loop(
         run_metrics,
         run_scenarios,
     )
+    from models.ssm.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm
 
     torch.set_num_threads(1)
     try:
@@ -285,8 +285,8 @@ def _multi_seed(
 ) -> None:
     import torch
 
-    from models.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm
     from models.simulation.multiseed import plan_jobs, render_markdown, run_jobs, summarise
+    from models.ssm.checkpoints import CheckpointError, load_bnssm, load_uvae_ssm
 
     torch.set_num_threads(1)
     try:

@@ -48,7 +48,9 @@ def _train_one(
     import torch
 
     from models.physiology.cohort import DEFAULT_SEED, make_sheep_cohort
-    from models.training import default_config, series_from_records, train_bnssm, train_uvae_ssm
+    from models.ssm.curriculum import train_bnssm, train_uvae_ssm
+    from models.ssm.train_config import default_config
+    from models.ssm.windows import series_from_records
 
     torch.set_num_threads(threads)
     cfg = default_config(kind, seed, quick=quick)
@@ -104,8 +106,8 @@ def train(
         fail(f"--jobs must be 1 or 2, got {jobs}")
     import torch
 
-    from models.checkpoints import DEFAULT_DIR, save_model
     from models.physiology.cohort import DEFAULT_SEED, make_sheep_cohort
+    from models.ssm.checkpoints import DEFAULT_DIR, save_model
 
     directory = writable_dir(out or DEFAULT_DIR)
     started = time.perf_counter()
@@ -128,8 +130,8 @@ def train(
         "quick": quick,
     }
     # the UVAE-SSM's per-step sigma calibration on the validation animals (training subjects never fitted)
-    from models.sigma_calibration import fit_sigma_scale
-    from models.training import series_from_records, split_validation
+    from models.ssm.sigma_calibration import fit_sigma_scale
+    from models.ssm.windows import series_from_records, split_validation
 
     uvae_model, uvae_report, uvae_cfg = trained["uvae_ssm"]
     records = cohort.in_split("train")
@@ -140,7 +142,7 @@ def train(
     calibration = fit_sigma_scale(uvae_model, [r for r in records if r.subject_id in validation_ids])
     calibration["seconds"] = round(time.perf_counter() - calibration_started, 1)
     uvae_report["sigma_calibration"] = calibration
-    from models.bnssm import posterior_summary
+    from models.ssm.bnssm import posterior_summary
 
     trained["bnssm"][1]["posterior"] = posterior_summary(trained["bnssm"][0])
     wall = time.perf_counter() - started
@@ -186,9 +188,9 @@ def evaluate(
     check_seed(seed)
     import torch
 
-    from models.checkpoints import DEFAULT_DIR, CheckpointError, load_bnssm, load_uvae_ssm, update_metrics
     from models.evaluation import evaluate as run_evaluation
     from models.physiology.cohort import DEFAULT_SEED, make_human_cohort, make_sheep_cohort
+    from models.ssm.checkpoints import DEFAULT_DIR, CheckpointError, load_bnssm, load_uvae_ssm, update_metrics
 
     torch.set_num_threads(1)
     directory = checkpoints or DEFAULT_DIR

@@ -52,9 +52,9 @@ def faults(
     if recovery_samples < 0:
         fail(f"--recovery-samples must be >= 0, got {recovery_samples}")
 
-    from models.checkpoints import CheckpointError
     from models.safety.faults import run_fault_suite
     from models.safety.scenarios import SCENARIOS
+    from models.ssm.checkpoints import CheckpointError
 
     try:
         report = run_fault_suite(

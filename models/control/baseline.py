@@ -24,7 +24,7 @@ from scipy.optimize import minimize
 from models.control.config import ControllerConfig, ControlResult
 from models.control.problem import CostTerms, rbf_basis, tracking_cost
 from models.control.uncertainty import SIGMA_POINT_KAPPA
-from models.uvae_ssm import UVAESSM
+from models.ssm.uvae_ssm import UVAESSM
 
 CACHE_SIZE = 64
 PAPER_TERMS = CostTerms.of(ControllerConfig(cost_mode="paper"), None)

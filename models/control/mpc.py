@@ -41,7 +41,7 @@ from models.control.problem import (
     tracking_cost,
 )
 from models.control.uncertainty import PredictiveMoments, unscented_moments
-from models.uvae_ssm import UVAESSM
+from models.ssm.uvae_ssm import UVAESSM
 
 LINEARISATION_TOL_MMHG = 0.1  # re-linearise when the frozen uncertainty terms are off by more than this
 SLACK_CURVATURE = 100.0  # per-step slacks only: normalised cost per mmHg^2, beside the linear penalty

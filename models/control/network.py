@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from models.nets import MLP, export_layers, mlp_forward_numpy
-from models.uvae_ssm import MAX_SIGMA_STEPS, UVAESSM
+from models.ssm.nets import MLP, export_layers, mlp_forward_numpy
+from models.ssm.uvae_ssm import MAX_SIGMA_STEPS, UVAESSM
 
 
 @dataclass(frozen=True)

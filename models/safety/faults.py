@@ -254,11 +254,11 @@ def run_fault_suite(
     """
     import torch
 
-    from models.checkpoints import load_uvae_ssm
     from models.control import make_controller
     from models.physiology.cohort import GENERATOR_VERSION
     from models.physiology.params import draw_subject_params
     from models.physiology.patient import PhysiologyPatient
+    from models.ssm.checkpoints import load_uvae_ssm
 
     torch.set_num_threads(1)
     faults = faults if faults is not None else default_faults(long_fault_samples)

@@ -5,7 +5,7 @@
   the rescue rate within ``profound_confirm_count`` readings of the first reading below 30 and keep
   every rate within the ceiling and the volume cap, until the model takes over again.
 - ``bad_fine_tune``: a fine-tune over a window whose held-back slice is all flagged (carried-forward
-  values) must be refused by the fine-tune gate (``models.fine_tune.fine_tune_transition``) rather
+  values) must be refused by the fine-tune gate (``models.ssm.fine_tune.fine_tune_transition``) rather
   than accepted on a meaningless "0.000 -> 0.000" RMSE.
 """
 
@@ -155,9 +155,9 @@ def run_profound_hypotension(
 
 def run_bad_fine_tune(*, seed: int = 0, model: Any = None, epochs: int = 1) -> ScenarioOutcome:
     """20 min of a sheep's readings whose last 50 (the held-back 40 and more) are flagged: refused?"""
-    from models.fine_tune import fine_tune_transition
     from models.physiology.params import draw_subject_params
     from models.physiology.patient import PhysiologyPatient
+    from models.ssm.fine_tune import fine_tune_transition
 
     model = model if model is not None else _shipped_model()
     params = draw_subject_params(np.random.default_rng(seed), "sheep")
@@ -197,7 +197,7 @@ def _finite(value: float) -> float | None:
 
 
 def _shipped_model() -> Any:
-    from models.checkpoints import load_uvae_ssm
+    from models.ssm.checkpoints import load_uvae_ssm
 
     model, _ = load_uvae_ssm()
     return model

@@ -24,8 +24,8 @@ from models.simulation.scenarios import DT_MIN, step_index
 
 if TYPE_CHECKING:
     from models.control import ControlResult, MPCController
-    from models.fine_tune import FineTuneResult
-    from models.uvae_ssm import UVAESSM
+    from models.ssm.fine_tune import FineTuneResult
+    from models.ssm.uvae_ssm import UVAESSM
 
 FineTuner = Callable[..., "FineTuneResult"]
 ProgressCallback = Callable[[int, int], None]
@@ -113,7 +113,7 @@ def derive_seed(*parts: int) -> int:
 
 
 def _default_fine_tuner() -> FineTuner:
-    from models.fine_tune import fine_tune_transition
+    from models.ssm.fine_tune import fine_tune_transition
 
     return fine_tune_transition
 

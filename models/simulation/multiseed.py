@@ -28,9 +28,9 @@ from models.simulation.report import run_metrics, scenario_patient_seed
 from models.simulation.scenarios import get_scenario
 
 if TYPE_CHECKING:
-    from models.bnssm import BNSSM
     from models.control import MPCController
-    from models.uvae_ssm import UVAESSM
+    from models.ssm.bnssm import BNSSM
+    from models.ssm.uvae_ssm import UVAESSM
 
 REFERENCE_KIND = "pi"
 # Metric key in the report -> (label for tables, unit)
@@ -117,7 +117,7 @@ _WORKER_MODELS: dict[str, Any] = {}
 def _init_worker(checkpoints: str | None, need_bnssm: bool) -> None:
     import torch
 
-    from models.checkpoints import load_bnssm, load_uvae_ssm
+    from models.ssm.checkpoints import load_bnssm, load_uvae_ssm
 
     torch.set_num_threads(1)
     folder = Path(checkpoints) if checkpoints is not None else None

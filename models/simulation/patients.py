@@ -36,7 +36,7 @@ from scipy.optimize import brentq
 from models.simulation.scenarios import DT_MIN, HemorrhageEvent, Scenario, get_scenario, step_index
 
 if TYPE_CHECKING:
-    from models.bnssm import BNSSM, VirtualPatient
+    from models.ssm.bnssm import BNSSM, VirtualPatient
 
 DEFAULT_SENSOR_NOISE_SD_MMHG = 0.5  # the revised observation model (PHYSIOLOGY.md): 0.3-0.8 mmHg, sheep
 # Sheep baselines (docs PHYSIOLOGY.md: 85-105 mmHg); the VPG's start window is drawn in this range.
@@ -407,10 +407,10 @@ def make_scenario_patient(
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
     if kind == "vpg":
-        from models.bnssm import VirtualPatientGenerator
+        from models.ssm.bnssm import VirtualPatientGenerator
 
         if bnssm is None:
-            from models.checkpoints import load_bnssm
+            from models.ssm.checkpoints import load_bnssm
 
             bnssm, _ = load_bnssm()
         generator = VirtualPatientGenerator(bnssm)

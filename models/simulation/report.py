@@ -19,9 +19,9 @@ from models.simulation.patients import DEFAULT_SENSOR_NOISE_SD_MMHG, ScenarioPat
 from models.simulation.scenarios import DT_MIN, get_scenario
 
 if TYPE_CHECKING:
-    from models.bnssm import BNSSM
     from models.control import ControllerConfig, MPCController
-    from models.uvae_ssm import UVAESSM
+    from models.ssm.bnssm import BNSSM
+    from models.ssm.uvae_ssm import UVAESSM
 
 # Table order: the PI reference, then Q-MPC, sQ-MPC, sRBF-MPC.
 CONTROLLER_KINDS: dict[str, str] = {"pi": "PI", "q": "Q-MPC", "sq": "sQ-MPC", "srbf": "sRBF-MPC"}

@@ -27,7 +27,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from models.nets import MLP
+from models.ssm.nets import MLP
 
 DT_MIN = 0.1
 U_SCALE = 100.0  # ml/min: infusion rates enter every network as u / U_SCALE
@@ -119,7 +119,7 @@ class UVAESSM(LatentMAPModel):
         # process noise per 0.1-min step, log of the variance in y_std^2 units (learned in stages 2-3)
         self.log_process_var = nn.Parameter(torch.tensor(-9.0))
         # split-conformal scale of the predictive sigma per horizon step (1..MAX_SIGMA_STEPS), fitted on
-        # the validation animals after training (models.calibration_sigma) and shipped in the checkpoint
+        # the validation animals after training (models.ssm.sigma_calibration) and shipped in the checkpoint
         self.register_buffer("sigma_scale", torch.ones(MAX_SIGMA_STEPS))
         # A small last transition layer starts the dynamics near "state stays put".
         with torch.no_grad():

@@ -19,10 +19,10 @@ from typing import Any, Literal
 
 import torch
 
-from models.bnssm import BNSSM
-from models.uvae_ssm import UVAESSM
+from models.ssm.bnssm import BNSSM
+from models.ssm.uvae_ssm import UVAESSM
 
-DEFAULT_DIR = Path(__file__).resolve().parent / "checkpoints"
+DEFAULT_DIR = Path(__file__).resolve().parents[1] / "checkpoints"  # models/checkpoints/: the shipped weights
 CARD_FILE = "model_card.json"
 CARD_MARKDOWN = "model_card.md"
 MODEL_VERSION = "2.0.0"  # 2: disturbance input, process noise, calibrated sigma (cohort-2)

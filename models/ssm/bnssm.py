@@ -23,8 +23,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from models.nets import MLP, export_layers, mlp_forward_numpy
-from models.uvae_ssm import DT_MIN, U_SCALE, LatentMAPModel, encoder_input, transition_input
+from models.ssm.nets import MLP, export_layers, mlp_forward_numpy
+from models.ssm.uvae_ssm import DT_MIN, U_SCALE, LatentMAPModel, encoder_input, transition_input
 
 BNSSM_FORMAT = "bnssm-2"
 RHO_INIT = -5.0  # softplus(-5) ~ 6.7e-3: start close to a deterministic network
@@ -66,7 +66,7 @@ class BayesianLinear(nn.Module):
 
 
 class BayesianMLP(nn.Module):
-    """``BayesianLinear -> tanh -> ... -> BayesianLinear`` (same shape convention as ``models.nets.MLP``)."""
+    """``BayesianLinear -> tanh -> ... -> BayesianLinear`` (same shape convention as ``models.ssm.nets.MLP``)."""
 
     def __init__(self, n_in: int, n_hidden: int, n_out: int, n_hidden_layers: int = 2) -> None:
         super().__init__()

@@ -5,7 +5,7 @@ estimate the next one's prior, exactly as the controller does), the newest windo
 sigma points are rolled ``steps`` ahead under the *measured* future infusion with the disturbance held
 at its estimate. The predictive mean and both sigmas are returned: ``sigma_raw`` before the shipped
 per-step calibration and ``sigma`` after it. The evaluation (Tables II/III, coverage by step) and the
-split-conformal calibration (``models.sigma_calibration``) both use this one function, so that what is
+split-conformal calibration (``models.ssm.sigma_calibration``) both use this one function, so that what is
 calibrated is what the controller uses.
 """
 
@@ -18,8 +18,8 @@ import numpy as np
 from models.control.disturbance import DisturbanceConfig, estimate_disturbance
 from models.control.network import NumpyUVAESSM
 from models.control.uncertainty import sigma_points
-from models.training import hold_last_valid
-from models.uvae_ssm import UVAESSM
+from models.ssm.uvae_ssm import UVAESSM
+from models.ssm.windows import hold_last_valid
 
 
 @dataclass

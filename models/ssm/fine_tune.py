@@ -30,8 +30,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from models.training import Series, StopFn, TrainConfig, WindowSet, build_windows, uvae_rollout_loss
-from models.uvae_ssm import UVAESSM
+from models.ssm.losses import uvae_rollout_loss
+from models.ssm.train_config import StopFn, TrainConfig
+from models.ssm.uvae_ssm import UVAESSM
+from models.ssm.windows import Series, WindowSet, build_windows
 
 FINE_TUNE_HORIZON = 20  # steps: the controller's 2-min prediction horizon
 GAIN_STEP_ML_MIN = 20.0

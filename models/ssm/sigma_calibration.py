@@ -4,7 +4,7 @@ Training learns the decoder's noise and the transition's process noise, but the 
 predictive sigma also has to carry what training does not see: the error of the online disturbance
 estimate, which grows along the horizon. So after training, on the validation animals (training
 subjects never fitted, the same ones early stopping used), the controller's own predictions
-(``models.prediction.predict_horizons``) are compared with the readings, and for each step ``j`` the
+(``models.ssm.prediction.predict_horizons``) are compared with the readings, and for each step ``j`` the
 scale ``c_j`` is the one that makes the one-sided 95 % bound ``mean - 1.645 c_j sigma_j`` fail on 5 %
 of the validation readings (a split-conformal quantile, Vovk et al. 2005; Angelopoulos & Bates 2021).
 The scales are stored in the checkpoint (``UVAESSM.sigma_scale``) and applied wherever sigma is used.
@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from models.prediction import predict_horizons, targets_of
-from models.uvae_ssm import MAX_SIGMA_STEPS, UVAESSM
+from models.ssm.prediction import predict_horizons, targets_of
+from models.ssm.uvae_ssm import MAX_SIGMA_STEPS, UVAESSM
 
 LOWER_TAIL = 0.05
 
