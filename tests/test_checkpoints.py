@@ -115,7 +115,7 @@ def test_cli_reports_a_bad_checkpoint_folder_without_a_traceback(tmp_path: Path)
 
 def test_shipped_checkpoints_reproduce_the_figures_in_their_model_card() -> None:
     """Issue 10 item 7: a small part of `evaluate --record`, recomputed from the shipped weights."""
-    from models.evaluation import score, uvae_ahead, vpg_ahead
+    from models.evaluation.predictions import score, uvae_ahead, vpg_ahead
     from models.physiology.cohort import DEFAULT_SEED, make_sheep_cohort, report_names
     from models.physiology.noise_floor import noise_floor_scores
     from models.ssm.checkpoints import DEFAULT_DIR, read_cards

@@ -188,7 +188,7 @@ def evaluate(
     check_seed(seed)
     import torch
 
-    from models.evaluation import evaluate as run_evaluation
+    from models.evaluation.report import evaluate as run_evaluation
     from models.physiology.cohort import DEFAULT_SEED, make_human_cohort, make_sheep_cohort
     from models.ssm.checkpoints import DEFAULT_DIR, CheckpointError, load_bnssm, load_uvae_ssm, update_metrics
 
