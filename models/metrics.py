@@ -16,16 +16,12 @@ DT_MIN = 0.1
 
 
 def _pe(values: ArrayLike, reference: ArrayLike) -> np.ndarray:
+    """PE_i = 100 (y_i - r_i) / |r_i|, the per-sample performance error in percent."""
     y = np.asarray(values, dtype=float)
     r = np.broadcast_to(np.asarray(reference, dtype=float), y.shape)
     if y.ndim != 1 or y.size == 0:
         raise ValueError(f"expected a non-empty 1-D array, got shape {y.shape}")
     return 100.0 * (y - r) / np.abs(r)
-
-
-def performance_errors_pct(values: ArrayLike, reference: ArrayLike) -> np.ndarray:
-    """PE_i = 100 (y_i - r_i) / |r_i|, the per-sample performance error in percent."""
-    return _pe(values, reference)
 
 
 def rmse_pct(values: ArrayLike, reference: ArrayLike) -> float:
@@ -80,6 +76,16 @@ def total_infusion_ml(infusion_ml_min: ArrayLike, dt_min: float = DT_MIN) -> flo
     return float(np.sum(np.asarray(infusion_ml_min, dtype=float)) * dt_min)
 
 
+def _target_reached(
+    map_mmhg: ArrayLike, time_min: ArrayLike, target_mmhg: float, start_min: float, tolerance_mmhg: float
+) -> tuple[np.ndarray, np.ndarray, int | None]:
+    """(MAP, time, index of the first sample from ``start_min`` with MAP >= target - tolerance or None)."""
+    y = np.asarray(map_mmhg, dtype=float)
+    t = np.asarray(time_min, dtype=float)
+    hit = np.flatnonzero(_after(t, start_min, y.size) & (y >= target_mmhg - tolerance_mmhg))
+    return y, t, int(hit[0]) if hit.size else None
+
+
 def time_to_target_min(
     map_mmhg: ArrayLike,
     time_min: ArrayLike,
@@ -89,10 +95,8 @@ def time_to_target_min(
     tolerance_mmhg: float = 5.0,
 ) -> float:
     """Minutes from ``start_min`` to the first sample with MAP >= target - tolerance; NaN if never reached."""
-    y = np.asarray(map_mmhg, dtype=float)
-    t = np.asarray(time_min, dtype=float)
-    hit = np.flatnonzero(_after(t, start_min, y.size) & (y >= target_mmhg - tolerance_mmhg))
-    return float(t[hit[0]] - start_min) if hit.size else float("nan")
+    _, t, hit = _target_reached(map_mmhg, time_min, target_mmhg, start_min, tolerance_mmhg)
+    return float(t[hit] - start_min) if hit is not None else float("nan")
 
 
 def overshoot_pct(
@@ -107,12 +111,10 @@ def overshoot_pct(
 
     "Reaching the target" is the first sample counted by ``time_to_target_min``.
     """
-    y = np.asarray(map_mmhg, dtype=float)
-    t = np.asarray(time_min, dtype=float)
-    hit = np.flatnonzero(_after(t, start_min, y.size) & (y >= target_mmhg - tolerance_mmhg))
-    if hit.size == 0:
+    y, _, hit = _target_reached(map_mmhg, time_min, target_mmhg, start_min, tolerance_mmhg)
+    if hit is None:
         return 0.0
-    return float(100.0 * max(0.0, float(np.max(y[hit[0] :])) - target_mmhg) / target_mmhg)
+    return float(100.0 * max(0.0, float(np.max(y[hit:])) - target_mmhg) / target_mmhg)
 
 
 def band_coverage_pct(reference: ArrayLike, mean: ArrayLike, sigma: ArrayLike, *, k: float = 2.0) -> float:

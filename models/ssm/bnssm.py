@@ -127,10 +127,7 @@ class BNSSM(LatentMAPModel):
     def config(self) -> dict[str, Any]:
         return {
             "format": BNSSM_FORMAT,
-            "window": self.window,
-            "latent_dim": self.latent_dim,
-            "hidden": self.hidden,
-            "n_hidden_layers": self.n_hidden_layers,
+            **self.sizes(),
             "prior_sigma": self.prior_sigma,
             "u_scale": U_SCALE,
             "dt_min": DT_MIN,
@@ -138,13 +135,7 @@ class BNSSM(LatentMAPModel):
 
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> BNSSM:
-        return cls(
-            window=int(config["window"]),
-            latent_dim=int(config["latent_dim"]),
-            hidden=int(config["hidden"]),
-            n_hidden_layers=int(config["n_hidden_layers"]),
-            prior_sigma=float(config["prior_sigma"]),
-        )
+        return cls(**cls.sizes_of(config), prior_sigma=float(config["prior_sigma"]))
 
     def encode(self, map_window: torch.Tensor, infusion_window: torch.Tensor) -> torch.Tensor:
         """Deterministic latent state ``[B, L]`` at the newest reading of the window."""

@@ -84,6 +84,19 @@ class LatentMAPModel(nn.Module):
         self.register_buffer("y_mean", torch.tensor(float(y_mean)))
         self.register_buffer("y_std", torch.tensor(float(y_std)))
 
+    def sizes(self) -> dict[str, int]:
+        """The layer sizes, as every ``config`` records them (``sizes_of`` reads them back)."""
+        return {
+            "window": self.window,
+            "latent_dim": self.latent_dim,
+            "hidden": self.hidden,
+            "n_hidden_layers": self.n_hidden_layers,
+        }
+
+    @staticmethod
+    def sizes_of(config: dict[str, Any]) -> dict[str, int]:
+        return {key: int(config[key]) for key in ("window", "latent_dim", "hidden", "n_hidden_layers")}
+
     def set_normalisation(self, y_mean: float, y_std: float) -> None:
         """Set the MAP normalisation (from training subjects only)."""
         if not np.isfinite(y_mean) or not np.isfinite(y_std) or y_std <= 0:
@@ -131,10 +144,7 @@ class UVAESSM(LatentMAPModel):
         """Everything needed to rebuild the architecture (weights and buffers live in the state dict)."""
         return {
             "format": UVAE_SSM_FORMAT,
-            "window": self.window,
-            "latent_dim": self.latent_dim,
-            "hidden": self.hidden,
-            "n_hidden_layers": self.n_hidden_layers,
+            **self.sizes(),
             "u_scale": U_SCALE,
             "sigma_floor": SIGMA_FLOOR,
             "log_std_bounds": [LOG_STD_MIN, LOG_STD_MAX],
@@ -143,12 +153,7 @@ class UVAESSM(LatentMAPModel):
 
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> UVAESSM:
-        return cls(
-            window=int(config["window"]),
-            latent_dim=int(config["latent_dim"]),
-            hidden=int(config["hidden"]),
-            n_hidden_layers=int(config["n_hidden_layers"]),
-        )
+        return cls(**cls.sizes_of(config))
 
     # --- the three networks -------------------------------------------------------------------------
     def encode(
