@@ -4,7 +4,7 @@
                                 [--horizon-min 2]
 
 Windows are consecutive receding-horizon steps (0.1 min apart) from a cohort subject's record
-(``models.cohort``, the shipped generator version and seed) starting at ``--start-min``; each controller
+(``models.physiology.cohort``, the shipped generator version and seed) starting at ``--start-min``; each controller
 keeps its warm start from step to step as it would at the bedside.  The three controllers run in the
 default ``tracking`` cost mode (disturbance estimate and steady-state target included in the time);
 sRBF-MPC also runs in ``paper`` mode, the problem the finite-difference baseline solves, for the

@@ -103,7 +103,7 @@ def data_card(cohorts: list[Cohort], *, noise: bool, artefacts: bool) -> dict[st
         "dt_min": DT_MIN,
         "duration_min": DURATION_MIN,
         "columns": list(CSV_COLUMNS),
-        "note": "synthetic data from models/cohort.py; not the Rafie 2004 or Drobin & Hahn 1999 records",
+        "note": "synthetic data from models/physiology/; not the Rafie 2004 or Drobin & Hahn 1999 records",
         "observation_model": OBSERVATION_MODEL
         if noise
         else {"measurement": "noise off: map_mmhg = map_true_mmhg"},
