@@ -17,6 +17,7 @@ from models.safety.codes import (
     ReasonCode,
 )
 from models.safety.config import CapConfig, FallbackConfig, QualityConfig, SafetyConfig
+from models.safety.decision import ControlResultLike, SafetyDecision, SessionSafetyState, SolverTimeout
 from models.safety.quality import (
     EncoderWindow,
     QualityVerdict,
@@ -28,14 +29,7 @@ from models.safety.quality import (
     valid_until,
 )
 from models.safety.session import SessionSafety, readings_to_restore
-from models.safety.supervisor import (
-    ControlResultLike,
-    SafetyDecision,
-    SessionSafetyState,
-    SolverTimeout,
-    stale_decision,
-    supervise,
-)
+from models.safety.supervisor import stale_decision, supervise
 
 __all__ = [
     "ARTEFACT_CODES",

@@ -21,9 +21,9 @@ import numpy as np
 
 from models.safety.codes import ARTEFACT_CODES, Mode, ReasonCode
 from models.safety.config import SafetyConfig
+from models.safety.decision import SafetyDecision
 from models.safety.quality import Reading
 from models.safety.session import SessionSafety
-from models.safety.supervisor import SafetyDecision
 
 DT_MIN = 0.1
 DT_S = 6.0

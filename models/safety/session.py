@@ -10,14 +10,9 @@ from collections.abc import Iterable
 
 from models.safety.codes import Mode
 from models.safety.config import SafetyConfig
+from models.safety.decision import ControlResultLike, SafetyDecision, SessionSafetyState
 from models.safety.quality import EncoderWindow, QualityVerdict, Reading, SignalQualityMonitor
-from models.safety.supervisor import (
-    ControlResultLike,
-    SafetyDecision,
-    SessionSafetyState,
-    stale_decision,
-    supervise,
-)
+from models.safety.supervisor import stale_decision, supervise
 
 
 def readings_to_restore(*, sample_interval_s: float, volume_period_min: float, window: int = 20) -> int:

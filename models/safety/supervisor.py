@@ -7,126 +7,27 @@ and in [0, u_max]. The controller's output is only ever lowered by caps or repla
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from models.safety.alarms import AlarmSpec, alarm_key
-from models.safety.caps import CapBinding, VolumeLedger, apply_caps, effective_ceiling_ml_min
+from models.safety.alarms import AlarmSpec
+from models.safety.caps import apply_caps, effective_ceiling_ml_min
 from models.safety.codes import (
     ARTEFACT_CODES,
     EPISODE_ALARM_TYPES,
     SOLVER_FAILURE_CODES,
     AlarmType,
-    FallbackPolicy,
     Level,
     Mode,
     Reason,
     ReasonCode,
 )
 from models.safety.config import SafetyConfig
+from models.safety.decision import ControlResultLike, SafetyDecision, SessionSafetyState
+from models.safety.fallback import fallback_base, rescue_rate, rescue_reason
 from models.safety.quality import EncoderWindow, QualityVerdict, valid_until
-
-
-class SolverTimeout(TimeoutError):
-    """The app passes (or raises) this when ``solve()`` exceeded its time budget."""
-
-
-class ControlResultLike(Protocol):
-    """The fields of models.control.ControlResult the supervisor reads (docs/CONTRACTS.md)."""
-
-    controller: str
-    rate_ml_min: float
-    lower_mmhg: np.ndarray
-    mean_mmhg: np.ndarray
-    solver_status: str
-
-
-@dataclass
-class SessionSafetyState:
-    """What the supervisor remembers between decisions for one session."""
-
-    mode: Mode = Mode.ADVISORY
-    last_enacted_rate_ml_min: float | None = None
-    last_enacted_s: float | None = None
-    ledger: VolumeLedger = field(default_factory=VolumeLedger)
-    active_alarm_keys: set[str] = field(default_factory=set)
-    alarm_last_seen_s: dict[str, float] = field(default_factory=dict)  # when each open key last held
-    last_recommended_rate_ml_min: float | None = None  # the previous decision's rate
-    latest_map_mmhg: float | None = None  # the newest physiological MAP (usable, or a profound low)
-    # (time, rate) each time the enacted rate was set: to find the rate in force before suspect data began
-    enacted_history: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=256))
-
-    def set_enacted(self, rate_ml_min: float, time_s: float) -> None:
-        self.last_enacted_rate_ml_min = max(0.0, rate_ml_min)
-        if math.isfinite(time_s):
-            self.last_enacted_s = time_s
-            self.enacted_history.append((time_s, self.last_enacted_rate_ml_min))
-
-    def rate_in_force_at(self, time_s: float) -> float | None:
-        """The enacted rate as of ``time_s`` (the latest set at or before it), if still remembered."""
-        found = None
-        for when, rate in self.enacted_history:
-            if when > time_s:
-                break
-            found = rate
-        return found
-
-    def volume_in_period_ml(self, now_s: float, period_min: float) -> float:
-        """Delivered volume over the trailing period, plus what the last rate has run since the ledger ends."""
-        if not math.isfinite(now_s):
-            return math.inf
-        volume = self.ledger.volume_ml(now_s - period_min * 60.0, now_s)
-        last_end = self.ledger.last_end_s
-        running = self.last_enacted_rate_ml_min
-        if last_end is not None and running is not None and math.isfinite(running) and now_s > last_end:
-            start = max(last_end, now_s - period_min * 60.0)
-            volume += max(0.0, running) * max(0.0, now_s - start) / 60.0
-        return volume
-
-
-@dataclass(frozen=True)
-class SafetyDecision:
-    rate_ml_min: float
-    suggested_rate_ml_min: float | None
-    fallback: bool
-    fallback_reason: ReasonCode | None
-    reasons: tuple[Reason, ...]
-    caps_bound: tuple[CapBinding, ...]
-    alarms: tuple[AlarmSpec, ...]
-    cleared_alarm_keys: tuple[str, ...]
-    issued_s: float
-    valid_until_s: float
-    fresh: bool
-    mode: Mode
-    based_on_seq: int | None
-    controller: str | None = None
-    solver_status: str | None = None
-
-    def reason_codes(self) -> list[str]:
-        return [r.code.value for r in self.reasons]
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "rate_ml_min": self.rate_ml_min,
-            "suggested_rate_ml_min": self.suggested_rate_ml_min,
-            "fallback": self.fallback,
-            "fallback_reason": self.fallback_reason.value if self.fallback_reason else None,
-            "reasons": [r.to_dict() for r in self.reasons],
-            "caps_bound": [b.to_dict() for b in self.caps_bound],
-            "alarms": [a.to_dict() for a in self.alarms],
-            "cleared_alarm_keys": list(self.cleared_alarm_keys),
-            "issued_s": self.issued_s,
-            "valid_until_s": self.valid_until_s,
-            "fresh": self.fresh,
-            "mode": self.mode.value,
-            "based_on_seq": self.based_on_seq,
-            "controller": self.controller,
-            "solver_status": self.solver_status,
-        }
 
 
 def _finite_or(value: float, default: float) -> float:
@@ -135,6 +36,13 @@ def _finite_or(value: float, default: float) -> float:
     except (TypeError, ValueError):
         return default
     return value if math.isfinite(value) else default
+
+
+def _recommend(rate_ml_min: float, cfg: SafetyConfig, state: SessionSafetyState) -> float:
+    """The decision's rate: finite, in [0, u_max], remembered as the last recommendation."""
+    rate = min(max(_finite_or(rate_ml_min, 0.0), 0.0), cfg.caps.u_max_ml_min)
+    state.last_recommended_rate_ml_min = rate
+    return rate
 
 
 def _all_finite(values: Any) -> bool:
@@ -189,57 +97,6 @@ def _predicted_breach(result: Any, rate: float, ceiling: float, cfg: SafetyConfi
     return None
 
 
-def _fallback_base(
-    cfg: SafetyConfig,
-    state: SessionSafetyState,
-    suspect_since_s: float | None = None,
-    map_mmhg: float | None = None,
-) -> tuple[float, str]:
-    base, how = _policy_base(cfg, state, suspect_since_s)
-    floor = cfg.fallback.floor_mmhg
-    if map_mmhg is None or not math.isfinite(map_mmhg) or map_mmhg >= floor:
-        return base, how
-    # Below the floor a fallback never cuts the fluid: at least what was last recommended or enacted.
-    candidates = [
-        (rate, what)
-        for rate, what in (
-            (state.last_recommended_rate_ml_min, "recommended"),
-            (state.last_enacted_rate_ml_min, "enacted"),
-        )
-        if rate is not None and math.isfinite(rate) and rate > base
-    ]
-    if not candidates:
-        return base, how
-    rate, what = max(candidates)
-    return (
-        rate,
-        f"MAP {map_mmhg:.1f} mmHg is below the {floor:.0f} mmHg floor: holding the last {what} rate "
-        f"{rate:.1f} ml/min (a fallback below the floor never reduces the rate)",
-    )
-
-
-def _policy_base(
-    cfg: SafetyConfig, state: SessionSafetyState, suspect_since_s: float | None = None
-) -> tuple[float, str]:
-    last = state.last_enacted_rate_ml_min
-    if cfg.fallback.policy == FallbackPolicy.HOLD_LAST and last is not None and math.isfinite(last):
-        last = max(0.0, last)
-        if suspect_since_s is not None and math.isfinite(suspect_since_s):
-            # The stuck readings before the detection already steered the rate: go back to the rate
-            # in force before they began if that is lower (never higher).
-            before = state.rate_in_force_at(suspect_since_s)
-            if before is not None and before < last:
-                return (
-                    before,
-                    f"back to {before:.1f} ml/min, the rate in force before the stuck readings began",
-                )
-        return last, f"holding the last enacted rate {last:.1f} ml/min"
-    return (
-        cfg.fallback.safe_rate_ml_min,
-        f"using the configured safe rate {cfg.fallback.safe_rate_ml_min:.1f} ml/min",
-    )
-
-
 def _alarm_for(
     reason: Reason, alarm_type: AlarmType, level: Level, now_s: float, seq: int | None
 ) -> AlarmSpec:
@@ -274,24 +131,6 @@ def _edge_trigger(
     for key in cleared:
         state.alarm_last_seen_s.pop(key, None)
     return new, cleared
-
-
-def _rescue_rate(cfg: SafetyConfig, volume_ml: float) -> float:
-    configured = cfg.fallback.rescue_rate_ml_min
-    return configured if configured is not None else effective_ceiling_ml_min(cfg.caps, volume_ml)
-
-
-def _rescue_reason(cfg: SafetyConfig, map_mmhg: float | None) -> Reason:
-    shown = f"{map_mmhg:.1f}" if map_mmhg is not None and math.isfinite(map_mmhg) else "?"
-    rate = cfg.fallback.rescue_rate_ml_min
-    what = f"rescue rate {rate:.1f} ml/min" if rate is not None else "rescue rate = the maximum allowed"
-    return Reason(
-        ReasonCode.RESCUE_PROFOUND_HYPOTENSION,
-        Level.URGENT,
-        f"rescue: profound hypotension (MAP {shown} mmHg, below the {cfg.fallback.floor_mmhg:.0f} mmHg "
-        f"floor and outside the model's range); {what} until MAP is back in range and the encoder "
-        "window refills",
-    )
 
 
 def _stale_level(mode: Mode) -> Level:
@@ -355,7 +194,7 @@ def supervise(
         fallback = stale
         conditions.append(_alarm_for(stale, AlarmType.STALE_DATA, stale.level, issued, seq))
     elif rescue:
-        fallback = _rescue_reason(cfg, state.latest_map_mmhg)
+        fallback = rescue_reason(cfg, state.latest_map_mmhg)
     elif not verdict.usable:
         fallback = Reason(
             ReasonCode.FLAGGED_INPUT, Level.WARNING, "newest reading flagged: not fed to the model"
@@ -413,7 +252,7 @@ def supervise(
         # An emergency, not a model move: u_max, the session max and the volume cap apply, the
         # per-step increase limit does not (in advisory mode it would pin the rescue at +25 ml/min).
         capped = apply_caps(
-            _rescue_rate(cfg, volume),
+            rescue_rate(cfg, volume),
             cfg.caps,
             last_enacted_ml_min=state.last_enacted_rate_ml_min,
             volume_in_period_ml=volume,
@@ -423,7 +262,7 @@ def supervise(
         assert fallback is not None
         # A detected stuck run: the low MAP is the suspect data itself, so the go-back rule wins.
         known_map = state.latest_map_mmhg if verdict.suspect_since_s is None else None
-        base, how = _fallback_base(cfg, state, verdict.suspect_since_s, known_map)
+        base, how = fallback_base(cfg, state, verdict.suspect_since_s, known_map)
         reasons.append(Reason(fallback.code, fallback.level, f"fallback: {fallback.detail}; {how}"))
         capped = apply_caps(
             base,
@@ -446,9 +285,7 @@ def supervise(
     alarms, cleared = _edge_trigger(
         state, conditions, now_s=issued, clear_after_s=cfg.fallback.alarm_clear_after_s
     )
-    rate = _finite_or(capped.rate_ml_min, 0.0)
-    rate = min(max(rate, 0.0), cfg.caps.u_max_ml_min)
-    state.last_recommended_rate_ml_min = rate
+    rate = _recommend(capped.rate_ml_min, cfg, state)
     return SafetyDecision(
         rate_ml_min=rate,
         suggested_rate_ml_min=suggested,
@@ -485,7 +322,7 @@ def stale_decision(
     )
     until = min(valid_until(anchor, cfg.quality), issued)
     stale = _stale_reason(issued - anchor, cfg, state.mode)
-    base, how = _fallback_base(cfg, state, map_mmhg=state.latest_map_mmhg)
+    base, how = fallback_base(cfg, state, map_mmhg=state.latest_map_mmhg)
     capped = apply_caps(
         base,
         cfg.caps,
@@ -504,8 +341,7 @@ def stale_decision(
         clear_after_s=cfg.fallback.alarm_clear_after_s,
         keep=set(state.active_alarm_keys),
     )
-    rate = min(max(_finite_or(capped.rate_ml_min, 0.0), 0.0), cfg.caps.u_max_ml_min)
-    state.last_recommended_rate_ml_min = rate
+    rate = _recommend(capped.rate_ml_min, cfg, state)
     return SafetyDecision(
         rate_ml_min=rate,
         suggested_rate_ml_min=None,
@@ -523,12 +359,4 @@ def stale_decision(
     )
 
 
-__all__ = [
-    "ControlResultLike",
-    "SafetyDecision",
-    "SessionSafetyState",
-    "SolverTimeout",
-    "alarm_key",
-    "stale_decision",
-    "supervise",
-]
+__all__ = ["stale_decision", "supervise"]
