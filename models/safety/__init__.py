@@ -6,6 +6,15 @@ The API is documented in docs/SAFETY_API.md, the checks in docs/safety.md.
 
 from models.safety.alarms import AlarmSpec, alarm_key, fine_tune_rejected_alarm
 from models.safety.caps import CapBinding, CapOutcome, VolumeLedger, apply_caps, effective_ceiling_ml_min
+from models.safety.checks import (
+    EncoderWindow,
+    QualityVerdict,
+    Reading,
+    check_timestamp,
+    check_value,
+    is_stale,
+    valid_until,
+)
 from models.safety.codes import (
     ARTEFACT_CODES,
     SOLVER_FAILURE_CODES,
@@ -18,16 +27,7 @@ from models.safety.codes import (
 )
 from models.safety.config import CapConfig, FallbackConfig, QualityConfig, SafetyConfig
 from models.safety.decision import ControlResultLike, SafetyDecision, SessionSafetyState, SolverTimeout
-from models.safety.quality import (
-    EncoderWindow,
-    QualityVerdict,
-    Reading,
-    SignalQualityMonitor,
-    check_timestamp,
-    check_value,
-    is_stale,
-    valid_until,
-)
+from models.safety.quality import SignalQualityMonitor
 from models.safety.session import SessionSafety, readings_to_restore
 from models.safety.supervisor import stale_decision, supervise
 

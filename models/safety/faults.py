@@ -19,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
+from models.safety.checks import Reading
 from models.safety.codes import ARTEFACT_CODES, Mode, ReasonCode
 from models.safety.config import SafetyConfig
 from models.safety.decision import SafetyDecision
-from models.safety.quality import Reading
 from models.safety.session import SessionSafety
 
 DT_MIN = 0.1

@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
+from models.safety.checks import Reading
 from models.safety.codes import Mode, ReasonCode
 from models.safety.config import SafetyConfig
-from models.safety.quality import Reading
 from models.safety.session import SessionSafety
 
 DT_MIN = 0.1

@@ -11,8 +11,9 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from models.safety.checks import Reading
 from models.safety.config import QualityConfig
-from models.safety.quality import Reading, SignalQualityMonitor
+from models.safety.quality import SignalQualityMonitor
 
 
 @dataclass

@@ -8,10 +8,11 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 
+from models.safety.checks import EncoderWindow, QualityVerdict, Reading
 from models.safety.codes import Mode
 from models.safety.config import SafetyConfig
 from models.safety.decision import ControlResultLike, SafetyDecision, SessionSafetyState
-from models.safety.quality import EncoderWindow, QualityVerdict, Reading, SignalQualityMonitor
+from models.safety.quality import SignalQualityMonitor
 from models.safety.supervisor import stale_decision, supervise
 
 

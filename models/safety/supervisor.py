@@ -14,6 +14,7 @@ import numpy as np
 
 from models.safety.alarms import AlarmSpec
 from models.safety.caps import apply_caps, effective_ceiling_ml_min
+from models.safety.checks import EncoderWindow, QualityVerdict, valid_until
 from models.safety.codes import (
     ARTEFACT_CODES,
     EPISODE_ALARM_TYPES,
@@ -27,7 +28,6 @@ from models.safety.codes import (
 from models.safety.config import SafetyConfig
 from models.safety.decision import ControlResultLike, SafetyDecision, SessionSafetyState
 from models.safety.fallback import fallback_base, rescue_rate, rescue_reason
-from models.safety.quality import EncoderWindow, QualityVerdict, valid_until
 
 
 def _finite_or(value: float, default: float) -> float:
