@@ -42,7 +42,7 @@ import numpy as np
 from gymnasium import spaces
 
 from models.simulation.patients import ScenarioPatient, make_scenario_patient
-from models.simulation.scenarios import DT_MIN, get_scenario, paper_scenarios, step_index
+from models.simulation.scenarios import DT_MIN, get_scenario, step_index
 
 if TYPE_CHECKING:
     from models.control import MPCController
@@ -202,10 +202,6 @@ class MPCPolicy:
         maps, rates = split_observation(obs, self.history)
         result = self.controller.solve(maps, rates, float(rates[-1]))
         return np.array([result.rate_ml_min], dtype=np.float32)
-
-
-def scenario_names() -> list[str]:
-    return list(paper_scenarios())
 
 
 gym.register(id=ENV_ID, entry_point="models.gym_env:FluidResuscitationEnv")

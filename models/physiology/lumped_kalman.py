@@ -21,7 +21,6 @@ from models.physiology.patient import DT_MIN, zoh_coefficients
 AHEAD_STEPS = 20  # protocol A horizon (2 min), as models.evaluation.predictions
 WINDOW = 20  # the UVAE-SSM encoder window: protocol A targets start at WINDOW + AHEAD_STEPS
 MAP0_READINGS = 10  # map0 of a record = median of its first 10 valid readings (1 min)
-STATE_NAMES = ("v_u", "r_u", "v_h", "r_h", "p", "e", "d", "m0")
 D_PRIOR_SD = 1.0  # ml/kg/min: prior SD of the unmeasured net loss rate at the start of a record
 M0_PRIOR_SD = 3.0  # mmHg: prior SD of the baseline around the first valid reading
 
