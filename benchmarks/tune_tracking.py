@@ -42,7 +42,6 @@ def _job(args: tuple[str, str, str, int]) -> tuple[str, str, str, int, dict[str,
     variant, family, scenario, seed = args
     import torch
 
-    from models.checkpoints import load_uvae_ssm
     from models.control import ControllerConfig, make_controller
     from models.control.disturbance import DisturbanceConfig
     from models.simulation.engine import FineTuneSettings, run_closed_loop
@@ -50,6 +49,7 @@ def _job(args: tuple[str, str, str, int]) -> tuple[str, str, str, int, dict[str,
     from models.simulation.patients import make_scenario_patient
     from models.simulation.report import scenario_patient_seed
     from models.simulation.scenarios import get_scenario
+    from models.ssm.checkpoints import load_uvae_ssm
 
     torch.set_num_threads(1)
     uvae, _ = load_uvae_ssm()

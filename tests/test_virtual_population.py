@@ -8,8 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from models.bnssm import BNSSM, VirtualPatientGenerator
-from models.checkpoints import load_bnssm
 from models.simulation.patients import make_scenario_patient
 from models.simulation.virtual_population import (
     SCREEN_BASELINE_MMHG,
@@ -17,6 +15,8 @@ from models.simulation.virtual_population import (
     VirtualPopulationScreen,
     screen_patient,
 )
+from models.ssm.bnssm import BNSSM, VirtualPatientGenerator
+from models.ssm.checkpoints import load_bnssm
 
 torch.set_num_threads(1)
 
@@ -48,7 +48,7 @@ def test_screened_patients_are_stable_at_rest_and_physiological_for_rates_from_0
     shipped: BNSSM,
 ) -> None:
     # The criterion the raw draws fail (tests/test_bnssm.py, strict xfail), from the same held-out window.
-    from models.cohort import make_sheep_cohort
+    from models.physiology.cohort import make_sheep_cohort
 
     cohort = make_sheep_cohort()
     record = cohort.subject(cohort.split["held_out"][0])

@@ -329,8 +329,8 @@ def _multi_seed(
     bnssm_version = bnssm_card.version if bnssm_card is not None else None
     vpg_screen: dict[str, Any] | None = None
     if bnssm is not None:
-        from models.bnssm import VirtualPatientGenerator
         from models.simulation.virtual_population import VirtualPopulationScreen
+        from models.ssm.bnssm import VirtualPatientGenerator
 
         # The filter is never hidden: every VPG report carries its acceptance rate over 100 raw draws.
         vpg_screen = VirtualPopulationScreen(VirtualPatientGenerator(bnssm)).acceptance(100, seed=0)

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from models.bnssm import VirtualPatient, VirtualPatientGenerator
+from models.ssm.bnssm import VirtualPatient, VirtualPatientGenerator
 
 # The scenario patients start from a steady baseline in VPG_BASELINE_RANGE_MMHG (88-98 mmHg).
 SCREEN_BASELINE_MMHG = 93.0
