@@ -29,7 +29,7 @@ from clients.bedside.errors import BedsideError
 from clients.bedside.retry import RetryPolicy
 from clients.bedside.types import Alarm, ReadingIn, Session, parse_time
 from clients.bedside.view import LiveView, Row, alarms_text, plain_line, recommendation_text
-from models.cli.common import fail
+from clients.common.cli import fail
 
 app = typer.Typer(
     name="bedside",

@@ -31,13 +31,13 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from clients.common.cli import fail, print_json
 from clients.loadtest.loopback import NotLoopbackError, require_loopback_url
 from clients.loadtest.monitor import ResourceMonitor
 from clients.loadtest.server import ServerStartError, find_listening_pid, log_tail, start_server
 from clients.loadtest.stats import LatencyRecorder, summarize_latencies
 from clients.simulated_patient.driver import DriveConfig, PatientRun, StepRecord, drive_patients
 from clients.simulated_patient.patients import PATIENT_KINDS, make_patients, provenance
-from models.cli.common import fail, print_json
 
 MAX_PATIENTS = 2000
 MAX_DURATION_S = 3600.0

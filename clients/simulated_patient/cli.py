@@ -17,10 +17,10 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from clients.common.cli import fail, print_json
 from clients.loadtest.server import ServerStartError, start_server
 from clients.simulated_patient.driver import DT_MIN, DriveConfig, PatientRun, drive_patients
 from clients.simulated_patient.patients import PATIENT_KINDS, make_patients, provenance
-from models.cli.common import fail, print_json
 from models.metrics import b60_pct, rmse_pct, total_infusion_ml
 
 MAX_PATIENTS = 200
