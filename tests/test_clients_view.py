@@ -33,6 +33,13 @@ def _rec(**overrides: Any) -> Recommendation:
     return Recommendation.from_json(data)
 
 
+def _result(last_seq: int, status: str, needed: int, rec: Recommendation | None) -> IngestResult:
+    return IngestResult(
+        accepted=1, duplicates=0, last_seq=last_seq, status=status, readings_needed=needed, readings=[],
+        recommendation=rec,
+    )  # fmt: skip
+
+
 def _session() -> Session:
     return Session.from_json({
         "id": "ses_1", "patient_label": "bed 4", "weight_kg": 40.0, "controller": "srbf", "target_map_mmhg": 80.0,
@@ -54,12 +61,12 @@ def test_reasons_list_controller_bounds_caps_and_fallback() -> None:
 
 
 def test_plain_line_shows_rate_margin_band_model_and_alarms() -> None:
-    result = IngestResult(1, 0, 41, "ok", 0, [], _rec())
+    result = _result(41, "ok", 0, _rec())
     line = plain_line(Row(41, 4.1, 68.2, 30.0, result, 35.2), [])
     for expected in ("seq    41", "MAP   68.2", "rate   35.2 ml/min", "controller 47.0", "min margin 3.1",
                      "band 66.0-74.0", "uvae-ssm-1.0.0+abc", "enacted 35.2", "alarms: none"):  # fmt: skip
         assert expected in line, (expected, line)
-    warming = plain_line(Row(3, 0.3, 90.0, 0.0, IngestResult(1, 0, 3, "warming_up", 17, [], None), None), [])
+    warming = plain_line(Row(3, 0.3, 90.0, 0.0, _result(3, "warming_up", 17, None), None), [])
     assert "warming up: 17 more readings needed" in warming
 
 
@@ -72,7 +79,7 @@ def test_live_view_renders_rows_and_alarms() -> None:
         "acknowledged_by": None, "acknowledged_at": None, "silenced_until": None, "active": True,
     })  # fmt: skip
     view = LiveView(_session())
-    view.add(Row(41, 4.1, 55.0, 30.0, IngestResult(1, 0, 41, "ok", 0, [], _rec()), None), [alarm])
+    view.add(Row(41, 4.1, 55.0, 30.0, _result(41, "ok", 0, _rec()), None), [alarm])
     console = Console(width=200, record=True)
     console.print(view.render())
     text = console.export_text()

@@ -137,7 +137,7 @@ def list_sessions(limit: int | None, offset: int | None, status: str | None) -> 
     return Call(
         "GET",
         "/v1/sessions",
-        _as(lambda d: Page.parse(d, Session.from_json, "SessionPage")),
+        _as(Page[Session].from_json),
         params=_params(limit=limit, offset=offset, status=status),
     )
 
@@ -177,7 +177,7 @@ def list_readings(session_id: str, since_seq: int | None, limit: int | None) -> 
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/readings",
-        _as(lambda d: Page.parse(d, Reading.from_json, "ReadingPage")),
+        _as(Page[Reading].from_json),
         params=_params(since_seq=since_seq, limit=limit),
     )
 
@@ -192,7 +192,7 @@ def list_recommendations(
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/recommendations",
-        _as(lambda d: Page.parse(d, Recommendation.from_json, "RecommendationPage")),
+        _as(Page[Recommendation].from_json),
         params=_params(since_seq=since_seq, limit=limit),
     )
 
@@ -219,7 +219,7 @@ def list_infusions(session_id: str, limit: int | None, offset: int | None) -> Ca
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/infusions",
-        _as(lambda d: Page.parse(d, Infusion.from_json, "InfusionPage")),
+        _as(Page[Infusion].from_json),
         params=_params(limit=limit, offset=offset),
     )
 
@@ -244,7 +244,7 @@ def list_jobs(session_id: str) -> Call[list[Job]]:
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/jobs",
-        _as(lambda d: Page.parse(d, Job.from_json, "JobPage").items),
+        _as(lambda d: Page[Job].from_json(d).items),
     )
 
 
@@ -252,7 +252,7 @@ def model_versions(session_id: str) -> Call[list[ModelVersion]]:
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/model-versions",
-        _as(lambda d: Page.parse(d, ModelVersion.from_json, "ModelVersionPage").items),
+        _as(lambda d: Page[ModelVersion].from_json(d).items),
     )
 
 
@@ -265,7 +265,7 @@ def list_alarms(
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/alarms",
-        _as(lambda d: Page.parse(d, Alarm.from_json, "AlarmPage")),
+        _as(Page[Alarm].from_json),
         params=_params(active_only=active_only, limit=limit, offset=offset),
     )
 

@@ -12,13 +12,13 @@ import json
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, is_dataclass
 from datetime import UTC, datetime, timedelta
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from pydantic import BaseModel
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
@@ -117,8 +117,8 @@ def _say_retry(attempt: int, error: BaseException, wait_s: float) -> None:
 
 
 def _jsonable(value: Any) -> Any:
-    if is_dataclass(value) and not isinstance(value, type):
-        return _jsonable(asdict(value))
+    if isinstance(value, BaseModel):
+        return _jsonable(value.model_dump())
     if isinstance(value, dict):
         return {k: _jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):

@@ -107,6 +107,6 @@ def _cpu(proc: psutil.Process) -> float | None:
 
 def _rss_mb(proc: psutil.Process) -> float:
     try:
-        return proc.memory_info().rss / 2**20
+        return float(proc.memory_info().rss) / 2**20
     except psutil.Error:
         return 0.0
