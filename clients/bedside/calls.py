@@ -20,12 +20,14 @@ from clients.bedside.types import (
     History,
     Infusion,
     IngestResult,
+    ItemList,
     Job,
     ModelVersion,
     Page,
     Reading,
     ReadingIn,
     Recommendation,
+    SeqPage,
     Session,
     format_time,
 )
@@ -173,11 +175,11 @@ def post_readings(session_id: str, readings: Iterable[ReadingIn]) -> Call[Ingest
     )
 
 
-def list_readings(session_id: str, since_seq: int | None, limit: int | None) -> Call[Page[Reading]]:
+def list_readings(session_id: str, since_seq: int | None, limit: int | None) -> Call[SeqPage[Reading]]:
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/readings",
-        _as(Page[Reading].from_json),
+        _as(SeqPage[Reading].from_json),
         params=_params(since_seq=since_seq, limit=limit),
     )
 
@@ -188,11 +190,11 @@ def latest_recommendation(session_id: str) -> Call[Recommendation]:
 
 def list_recommendations(
     session_id: str, since_seq: int | None, limit: int | None
-) -> Call[Page[Recommendation]]:
+) -> Call[SeqPage[Recommendation]]:
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/recommendations",
-        _as(Page[Recommendation].from_json),
+        _as(SeqPage[Recommendation].from_json),
         params=_params(since_seq=since_seq, limit=limit),
     )
 
@@ -244,7 +246,7 @@ def list_jobs(session_id: str) -> Call[list[Job]]:
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/jobs",
-        _as(lambda d: Page[Job].from_json(d).items),
+        _as(lambda d: ItemList[Job].from_json(d).items),
     )
 
 
@@ -252,7 +254,7 @@ def model_versions(session_id: str) -> Call[list[ModelVersion]]:
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/model-versions",
-        _as(lambda d: Page[ModelVersion].from_json(d).items),
+        _as(lambda d: ItemList[ModelVersion].from_json(d).items),
     )
 
 

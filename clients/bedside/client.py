@@ -33,6 +33,7 @@ from clients.bedside.types import (
     Reading,
     ReadingIn,
     Recommendation,
+    SeqPage,
     Session,
 )
 
@@ -141,7 +142,7 @@ class BedsideClient:
 
     def list_readings(
         self, session_id: str, *, since_seq: int | None = None, limit: int | None = None
-    ) -> Page[Reading]:
+    ) -> SeqPage[Reading]:
         return self.run(calls.list_readings(session_id, since_seq, limit))
 
     def latest_recommendation(self, session_id: str) -> Recommendation:
@@ -149,7 +150,7 @@ class BedsideClient:
 
     def list_recommendations(
         self, session_id: str, *, since_seq: int | None = None, limit: int | None = None
-    ) -> Page[Recommendation]:
+    ) -> SeqPage[Recommendation]:
         return self.run(calls.list_recommendations(session_id, since_seq, limit))
 
     # infusions
@@ -305,7 +306,7 @@ class AsyncBedsideClient:
 
     async def list_readings(
         self, session_id: str, *, since_seq: int | None = None, limit: int | None = None
-    ) -> Page[Reading]:
+    ) -> SeqPage[Reading]:
         return await self.run(calls.list_readings(session_id, since_seq, limit))
 
     async def latest_recommendation(self, session_id: str) -> Recommendation:
@@ -313,7 +314,7 @@ class AsyncBedsideClient:
 
     async def list_recommendations(
         self, session_id: str, *, since_seq: int | None = None, limit: int | None = None
-    ) -> Page[Recommendation]:
+    ) -> SeqPage[Recommendation]:
         return await self.run(calls.list_recommendations(session_id, since_seq, limit))
 
     async def record_infusion(

@@ -146,13 +146,23 @@ class Session(Wire):
     safety: Extras = Field(default_factory=dict)
 
 
-class Page(Wire, Generic[T]):
-    """One page of a list route (``total`` is None where the route does not count)."""
+class ItemList(Wire, Generic[T]):
+    """A list route's answer (jobs, model versions); the pages below add how they page."""
 
     items: list[T]
+
+
+class Page(ItemList[T]):
+    """One page of a route paged by offset (sessions, infusions, alarms)."""
+
     total: StrictInt | None = None
     limit: StrictInt | None = None
     offset: StrictInt | None = None
+
+
+class SeqPage(ItemList[T]):
+    """One page of a route paged by seq (readings, recommendations): the next page is after ``next_since_seq``."""
+
     next_since_seq: StrictInt | None = None
 
 

@@ -224,7 +224,7 @@ class StreamClient:
         except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
             raise ConnectionError(f"cannot open {self.url}: {exc}") from exc
         try:
-            await ws.send(json.dumps({"type": "auth", "token": self._token, "since_seq": since_seq}))
+            await ws.send(_auth_frame(self._token, since_seq))
             first = parse_frame(json.loads(await asyncio.wait_for(ws.recv(), self._open_timeout)))
         except TimeoutError:
             await ws.close()
@@ -373,6 +373,10 @@ class StreamClient:
     def _raise_if_stopped(self) -> None:
         if self._failure is not None:
             raise self._failure
+
+
+def _auth_frame(token: str, since_seq: int | None) -> str:
+    return json.dumps({"type": "auth", "token": token, "since_seq": since_seq})
 
 
 def _reading_frame(reading: ReadingIn) -> str:
