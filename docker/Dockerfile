@@ -24,7 +24,8 @@ COPY app ./app
 COPY clients ./clients
 COPY migrations ./migrations
 COPY docker/prestart.sh /usr/local/bin/rdss-prestart
-RUN pip install -e . \
+# server: the service; loadtest: what the compose file's loadtest profile runs in this image.
+RUN pip install -e ".[server,loadtest]" \
     && chmod 0755 /usr/local/bin/rdss-prestart \
     && useradd --create-home --uid 10001 --shell /usr/sbin/nologin rdss \
     && mkdir -p /data \

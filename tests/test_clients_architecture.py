@@ -8,9 +8,12 @@ clients, which a bedside machine installs with ``pip install .[clients]``, load 
 from __future__ import annotations
 
 import ast
+import importlib.metadata
 import json
+import re
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 CLIENTS = Path(__file__).resolve().parents[1] / "clients"
@@ -88,3 +91,31 @@ def test_bedside_program_help_runs_without_the_science() -> None:
     )
     assert out.returncode == 0, out.stderr
     assert "stream" in out.stdout and "export" in out.stdout
+
+
+def _requirement_names(requirements: list[str]) -> set[str]:
+    return {re.split(r"[\s\[<>=!~;@]", r, maxsplit=1)[0].lower().replace("_", "-") for r in requirements}
+
+
+def test_the_clients_extra_covers_what_the_wire_clients_import_and_brings_no_science() -> None:
+    """``pip install .[clients]`` (the core and the clients extra) is enough for the bedside and stream clients."""
+    project = tomllib.loads((CLIENTS.parent / "pyproject.toml").read_text())["project"]
+    installed = _requirement_names(project["dependencies"] + project["optional-dependencies"]["clients"])
+    assert not installed & {"torch", "numpy", "scipy", "numba", "matplotlib", "gymnasium"}, installed
+    stdlib = set(sys.stdlib_module_names)
+    imported: set[str] = set()
+    for folder in ("bedside", "stream", "common"):
+        for path in (CLIENTS / folder).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, ast.Import):
+                    imported |= {alias.name.split(".")[0] for alias in node.names}
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    imported.add(node.module.split(".")[0])
+    third_party = imported - stdlib - {"clients", "__future__"}
+    distributions = importlib.metadata.packages_distributions()
+    missing = {
+        module: distributions.get(module)
+        for module in sorted(third_party)
+        if not {d.lower().replace("_", "-") for d in distributions.get(module, [module])} & installed
+    }
+    assert missing == {}, f"imported by the wire clients but not in the core or the clients extra: {missing}"
