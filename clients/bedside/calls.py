@@ -12,25 +12,8 @@ from typing import Any, Generic, TypeVar
 
 import httpx
 
+from clients.bedside import types as wire
 from clients.bedside.errors import ProtocolError, error_from_response
-from clients.bedside.types import (
-    Alarm,
-    AuditPage,
-    CreatedToken,
-    History,
-    Infusion,
-    IngestResult,
-    ItemList,
-    Job,
-    ModelVersion,
-    Page,
-    Reading,
-    ReadingIn,
-    Recommendation,
-    SeqPage,
-    Session,
-    format_time,
-)
 
 T = TypeVar("T")
 
@@ -122,79 +105,87 @@ def ready() -> Call[dict[str, Any]]:
 # --- sessions -------------------------------------------------------------------------------------
 
 
-def create_session(patient_label: str, weight_kg: float, options: dict[str, Any]) -> Call[Session]:
+def create_session(patient_label: str, weight_kg: float, options: dict[str, Any]) -> Call[wire.Session]:
     unknown = set(options) - SESSION_OPTIONS
     if unknown:
         raise TypeError(f"unknown session options: {', '.join(sorted(unknown))}")
     body = {"patient_label": patient_label, "weight_kg": weight_kg}
     body.update({k: v for k, v in options.items() if v is not None})
-    return Call("POST", "/v1/sessions", _as(Session.from_json), json=body)
+    return Call("POST", "/v1/sessions", _as(wire.Session.from_json), json=body)
 
 
-def get_session(session_id: str) -> Call[Session]:
-    return Call("GET", f"/v1/sessions/{session_id}", _as(Session.from_json))
+def get_session(session_id: str) -> Call[wire.Session]:
+    return Call("GET", f"/v1/sessions/{session_id}", _as(wire.Session.from_json))
 
 
-def list_sessions(limit: int | None, offset: int | None, status: str | None) -> Call[Page[Session]]:
+def list_sessions(limit: int | None, offset: int | None, status: str | None) -> Call[wire.Page[wire.Session]]:
     return Call(
         "GET",
         "/v1/sessions",
-        _as(Page[Session].from_json),
+        _as(wire.Page[wire.Session].from_json),
         params=_params(limit=limit, offset=offset, status=status),
     )
 
 
-def update_session(session_id: str, changes: dict[str, Any]) -> Call[Session]:
+def update_session(session_id: str, changes: dict[str, Any]) -> Call[wire.Session]:
     unknown = set(changes) - PATCHABLE
     if unknown:
         raise TypeError(f"these session fields cannot be changed: {', '.join(sorted(unknown))}")
-    return Call("PATCH", f"/v1/sessions/{session_id}", _as(Session.from_json), json=changes)
+    return Call("PATCH", f"/v1/sessions/{session_id}", _as(wire.Session.from_json), json=changes)
 
 
-def set_mode(session_id: str, mode: str, by: str, reason: str | None) -> Call[Session]:
+def set_mode(session_id: str, mode: str, by: str, reason: str | None) -> Call[wire.Session]:
     body: dict[str, Any] = {"mode": mode, "by": by}
     if reason is not None:
         body["reason"] = reason
-    return Call("PUT", f"/v1/sessions/{session_id}/mode", _as(Session.from_json), json=body)
+    return Call("PUT", f"/v1/sessions/{session_id}/mode", _as(wire.Session.from_json), json=body)
 
 
-def close_session(session_id: str) -> Call[Session]:
-    return Call("POST", f"/v1/sessions/{session_id}/close", _as(Session.from_json))
+def close_session(session_id: str) -> Call[wire.Session]:
+    return Call("POST", f"/v1/sessions/{session_id}/close", _as(wire.Session.from_json))
 
 
 # --- readings and recommendations -----------------------------------------------------------------
 
 
-def post_readings(session_id: str, readings: Iterable[ReadingIn]) -> Call[IngestResult]:
+def post_readings(session_id: str, readings: Iterable[wire.ReadingIn]) -> Call[wire.IngestResult]:
     body = {"readings": [r.to_json() for r in readings]}
     if not body["readings"]:
         raise ValueError("post_readings needs at least one reading")
     # Idempotent by (session, seq): a repeated batch is answered with the original result.
     return Call(
-        "POST", f"/v1/sessions/{session_id}/readings", _as(IngestResult.from_json), json=body, retry_safe=True
+        "POST",
+        f"/v1/sessions/{session_id}/readings",
+        _as(wire.IngestResult.from_json),
+        json=body,
+        retry_safe=True,
     )
 
 
-def list_readings(session_id: str, since_seq: int | None, limit: int | None) -> Call[SeqPage[Reading]]:
+def list_readings(
+    session_id: str, since_seq: int | None, limit: int | None
+) -> Call[wire.SeqPage[wire.Reading]]:
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/readings",
-        _as(SeqPage[Reading].from_json),
+        _as(wire.SeqPage[wire.Reading].from_json),
         params=_params(since_seq=since_seq, limit=limit),
     )
 
 
-def latest_recommendation(session_id: str) -> Call[Recommendation]:
-    return Call("GET", f"/v1/sessions/{session_id}/recommendations/latest", _as(Recommendation.from_json))
+def latest_recommendation(session_id: str) -> Call[wire.Recommendation]:
+    return Call(
+        "GET", f"/v1/sessions/{session_id}/recommendations/latest", _as(wire.Recommendation.from_json)
+    )
 
 
 def list_recommendations(
     session_id: str, since_seq: int | None, limit: int | None
-) -> Call[SeqPage[Recommendation]]:
+) -> Call[wire.SeqPage[wire.Recommendation]]:
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/recommendations",
-        _as(SeqPage[Recommendation].from_json),
+        _as(wire.SeqPage[wire.Recommendation].from_json),
         params=_params(since_seq=since_seq, limit=limit),
     )
 
@@ -208,20 +199,20 @@ def record_infusion(
     by: str | None,
     recommendation_id: str | None,
     started_at: datetime | None,
-) -> Call[Infusion]:
+) -> Call[wire.Infusion]:
     body: dict[str, Any] = {"rate_ml_min": float(rate_ml_min), "recommendation_id": recommendation_id}
     if by is not None:
         body["by"] = by
     if started_at is not None:
-        body["started_at"] = format_time(started_at)
-    return Call("POST", f"/v1/sessions/{session_id}/infusions", _as(Infusion.from_json), json=body)
+        body["started_at"] = wire.format_time(started_at)
+    return Call("POST", f"/v1/sessions/{session_id}/infusions", _as(wire.Infusion.from_json), json=body)
 
 
-def list_infusions(session_id: str, limit: int | None, offset: int | None) -> Call[Page[Infusion]]:
+def list_infusions(session_id: str, limit: int | None, offset: int | None) -> Call[wire.Page[wire.Infusion]]:
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/infusions",
-        _as(Page[Infusion].from_json),
+        _as(wire.Page[wire.Infusion].from_json),
         params=_params(limit=limit, offset=offset),
     )
 
@@ -229,32 +220,32 @@ def list_infusions(session_id: str, limit: int | None, offset: int | None) -> Ca
 # --- jobs -----------------------------------------------------------------------------------------
 
 
-def request_fine_tune(session_id: str, epochs: int | None, window_min: float | None) -> Call[Job]:
+def request_fine_tune(session_id: str, epochs: int | None, window_min: float | None) -> Call[wire.Job]:
     body = {k: v for k, v in {"epochs": epochs, "window_min": window_min}.items() if v is not None}
-    return Call("POST", f"/v1/sessions/{session_id}/fine-tunes", _as(Job.from_json), json=body)
+    return Call("POST", f"/v1/sessions/{session_id}/fine-tunes", _as(wire.Job.from_json), json=body)
 
 
-def get_job(job_id: str) -> Call[Job]:
-    return Call("GET", f"/v1/jobs/{job_id}", _as(Job.from_json))
+def get_job(job_id: str) -> Call[wire.Job]:
+    return Call("GET", f"/v1/jobs/{job_id}", _as(wire.Job.from_json))
 
 
-def cancel_job(job_id: str) -> Call[Job]:
-    return Call("POST", f"/v1/jobs/{job_id}/cancel", _as(Job.from_json))
+def cancel_job(job_id: str) -> Call[wire.Job]:
+    return Call("POST", f"/v1/jobs/{job_id}/cancel", _as(wire.Job.from_json))
 
 
-def list_jobs(session_id: str) -> Call[list[Job]]:
+def list_jobs(session_id: str) -> Call[list[wire.Job]]:
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/jobs",
-        _as(lambda d: ItemList[Job].from_json(d).items),
+        _as(lambda d: wire.ItemList[wire.Job].from_json(d).items),
     )
 
 
-def model_versions(session_id: str) -> Call[list[ModelVersion]]:
+def model_versions(session_id: str) -> Call[list[wire.ModelVersion]]:
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/model-versions",
-        _as(lambda d: ItemList[ModelVersion].from_json(d).items),
+        _as(lambda d: wire.ItemList[wire.ModelVersion].from_json(d).items),
     )
 
 
@@ -263,25 +254,25 @@ def model_versions(session_id: str) -> Call[list[ModelVersion]]:
 
 def list_alarms(
     session_id: str, active_only: bool, limit: int | None, offset: int | None
-) -> Call[Page[Alarm]]:
+) -> Call[wire.Page[wire.Alarm]]:
     return Call(
         "GET",
         f"/v1/sessions/{session_id}/alarms",
-        _as(Page[Alarm].from_json),
+        _as(wire.Page[wire.Alarm].from_json),
         params=_params(active_only=active_only, limit=limit, offset=offset),
     )
 
 
-def acknowledge_alarm(alarm_id: str, by: str, silence_min: float | None) -> Call[Alarm]:
+def acknowledge_alarm(alarm_id: str, by: str, silence_min: float | None) -> Call[wire.Alarm]:
     body: dict[str, Any] = {"by": by}
     if silence_min is not None:
         body["silence_min"] = silence_min
-    return Call("POST", f"/v1/alarms/{alarm_id}/ack", _as(Alarm.from_json), json=body)
+    return Call("POST", f"/v1/alarms/{alarm_id}/ack", _as(wire.Alarm.from_json), json=body)
 
 
-def history_json(session_id: str) -> Call[History]:
+def history_json(session_id: str) -> Call[wire.History]:
     return Call(
-        "GET", f"/v1/sessions/{session_id}/history", _as(History.from_json), params={"format": "json"}
+        "GET", f"/v1/sessions/{session_id}/history", _as(wire.History.from_json), params={"format": "json"}
     )
 
 
@@ -291,18 +282,18 @@ def history_raw(session_id: str, fmt: str) -> Call[str]:
     return Call("GET", f"/v1/sessions/{session_id}/history", _text, params={"format": fmt})
 
 
-def audit(session_id: str | None, limit: int | None, before_id: int | None) -> Call[AuditPage]:
+def audit(session_id: str | None, limit: int | None, before_id: int | None) -> Call[wire.AuditPage]:
     return Call(
         "GET",
         "/v1/audit",
-        _as(AuditPage.from_json),
+        _as(wire.AuditPage.from_json),
         params=_params(session_id=session_id, limit=limit, before_id=before_id),
     )
 
 
-def create_token(role: str, label: str | None, session_id: str | None) -> Call[CreatedToken]:
+def create_token(role: str, label: str | None, session_id: str | None) -> Call[wire.CreatedToken]:
     body = {"role": role, "label": label, "session_id": session_id}
-    return Call("POST", "/v1/tokens", _as(CreatedToken.from_json), json=body)
+    return Call("POST", "/v1/tokens", _as(wire.CreatedToken.from_json), json=body)
 
 
 def grant_session(session_id: str, token_id: str) -> Call[None]:

@@ -11,7 +11,7 @@ import contextlib
 import json
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from datetime import UTC, datetime, timedelta
 from enum import StrEnum
 from pathlib import Path
@@ -133,16 +133,28 @@ def _emit_json(value: Any) -> None:
     sys.stdout.flush()
 
 
-def _session_table(sessions: list[Session]) -> Table:
+def _table(columns: tuple[str, ...], rows: Iterable[tuple[str, ...]]) -> Table:
     table = Table(header_style="bold")
-    for name in ("id", "label", "controller", "mode", "status", "readings", "last seq", "model version"):
+    for name in columns:
         table.add_column(name)
-    for s in sessions:
-        table.add_row(
-            s.id, s.patient_label, s.controller, s.mode, s.status, str(s.readings_count),
-            "-" if s.last_seq is None else str(s.last_seq), s.model_version,
-        )  # fmt: skip
+    for row in rows:
+        table.add_row(*row)
     return table
+
+
+def _dash(value: int | None) -> str:
+    return "-" if value is None else str(value)
+
+
+def _session_table(sessions: list[Session]) -> Table:
+    return _table(
+        ("id", "label", "controller", "mode", "status", "readings", "last seq", "model version"),
+        (
+            (s.id, s.patient_label, s.controller, s.mode, s.status, str(s.readings_count), _dash(s.last_seq),
+             s.model_version)
+            for s in sessions
+        ),
+    )  # fmt: skip
 
 
 @app.command()
@@ -360,15 +372,14 @@ def alarms(
 
 
 def _alarm_table(items: list[Alarm]) -> Table:
-    table = Table(header_style="bold")
-    for name in ("id", "type", "level", "after seq", "created", "message", "acknowledged by", "active"):
-        table.add_column(name)
-    for a in items:
-        table.add_row(
-            a.id, a.type, a.level, "-" if a.after_seq is None else str(a.after_seq),
-            a.created_at.strftime("%H:%M:%S"), a.message, a.acknowledged_by or "-", "yes" if a.active else "no",
-        )  # fmt: skip
-    return table
+    return _table(
+        ("id", "type", "level", "after seq", "created", "message", "acknowledged by", "active"),
+        (
+            (a.id, a.type, a.level, _dash(a.after_seq), a.created_at.strftime("%H:%M:%S"), a.message,
+             a.acknowledged_by or "-", "yes" if a.active else "no")
+            for a in items
+        ),
+    )  # fmt: skip
 
 
 @app.command()

@@ -17,25 +17,10 @@ from typing import Any, Self, TypeVar
 import httpx
 
 from clients.bedside import calls
+from clients.bedside import types as wire
 from clients.bedside.calls import Call
 from clients.bedside.errors import RequestTimeout, TransportError
 from clients.bedside.retry import RetryPolicy, is_retry_safe
-from clients.bedside.types import (
-    Alarm,
-    AuditPage,
-    CreatedToken,
-    History,
-    Infusion,
-    IngestResult,
-    Job,
-    ModelVersion,
-    Page,
-    Reading,
-    ReadingIn,
-    Recommendation,
-    SeqPage,
-    Session,
-)
 
 T = TypeVar("T")
 DEFAULT_TIMEOUT_S = 30.0
@@ -115,42 +100,42 @@ class BedsideClient:
         return self.run(calls.ready())
 
     # sessions
-    def create_session(self, patient_label: str, weight_kg: float, **options: Any) -> Session:
+    def create_session(self, patient_label: str, weight_kg: float, **options: Any) -> wire.Session:
         """Open a session; ``options`` are the optional fields of ``POST /v1/sessions`` (docs/API.md)."""
         return self.run(calls.create_session(patient_label, weight_kg, options))
 
-    def get_session(self, session_id: str) -> Session:
+    def get_session(self, session_id: str) -> wire.Session:
         return self.run(calls.get_session(session_id))
 
     def list_sessions(
         self, *, limit: int | None = None, offset: int | None = None, status: str | None = None
-    ) -> Page[Session]:
+    ) -> wire.Page[wire.Session]:
         return self.run(calls.list_sessions(limit, offset, status))
 
-    def update_session(self, session_id: str, **changes: Any) -> Session:
+    def update_session(self, session_id: str, **changes: Any) -> wire.Session:
         return self.run(calls.update_session(session_id, changes))
 
-    def set_mode(self, session_id: str, mode: str, *, by: str, reason: str | None = None) -> Session:
+    def set_mode(self, session_id: str, mode: str, *, by: str, reason: str | None = None) -> wire.Session:
         return self.run(calls.set_mode(session_id, mode, by, reason))
 
-    def close_session(self, session_id: str) -> Session:
+    def close_session(self, session_id: str) -> wire.Session:
         return self.run(calls.close_session(session_id))
 
     # readings and recommendations
-    def post_readings(self, session_id: str, readings: Iterable[ReadingIn]) -> IngestResult:
+    def post_readings(self, session_id: str, readings: Iterable[wire.ReadingIn]) -> wire.IngestResult:
         return self.run(calls.post_readings(session_id, readings))
 
     def list_readings(
         self, session_id: str, *, since_seq: int | None = None, limit: int | None = None
-    ) -> SeqPage[Reading]:
+    ) -> wire.SeqPage[wire.Reading]:
         return self.run(calls.list_readings(session_id, since_seq, limit))
 
-    def latest_recommendation(self, session_id: str) -> Recommendation:
+    def latest_recommendation(self, session_id: str) -> wire.Recommendation:
         return self.run(calls.latest_recommendation(session_id))
 
     def list_recommendations(
         self, session_id: str, *, since_seq: int | None = None, limit: int | None = None
-    ) -> SeqPage[Recommendation]:
+    ) -> wire.SeqPage[wire.Recommendation]:
         return self.run(calls.list_recommendations(session_id, since_seq, limit))
 
     # infusions
@@ -162,30 +147,30 @@ class BedsideClient:
         by: str | None = None,
         recommendation_id: str | None = None,
         started_at: datetime | None = None,
-    ) -> Infusion:
+    ) -> wire.Infusion:
         return self.run(calls.record_infusion(session_id, rate_ml_min, by, recommendation_id, started_at))
 
     def list_infusions(
         self, session_id: str, *, limit: int | None = None, offset: int | None = None
-    ) -> Page[Infusion]:
+    ) -> wire.Page[wire.Infusion]:
         return self.run(calls.list_infusions(session_id, limit, offset))
 
     # jobs
     def request_fine_tune(
         self, session_id: str, *, epochs: int | None = None, window_min: float | None = None
-    ) -> Job:
+    ) -> wire.Job:
         return self.run(calls.request_fine_tune(session_id, epochs, window_min))
 
-    def get_job(self, job_id: str) -> Job:
+    def get_job(self, job_id: str) -> wire.Job:
         return self.run(calls.get_job(job_id))
 
-    def cancel_job(self, job_id: str) -> Job:
+    def cancel_job(self, job_id: str) -> wire.Job:
         return self.run(calls.cancel_job(job_id))
 
-    def list_jobs(self, session_id: str) -> list[Job]:
+    def list_jobs(self, session_id: str) -> list[wire.Job]:
         return self.run(calls.list_jobs(session_id))
 
-    def model_versions(self, session_id: str) -> list[ModelVersion]:
+    def model_versions(self, session_id: str) -> list[wire.ModelVersion]:
         return self.run(calls.model_versions(session_id))
 
     # alarms, history, audit, tokens
@@ -196,13 +181,13 @@ class BedsideClient:
         active_only: bool = False,
         limit: int | None = None,
         offset: int | None = None,
-    ) -> Page[Alarm]:
+    ) -> wire.Page[wire.Alarm]:
         return self.run(calls.list_alarms(session_id, active_only, limit, offset))
 
-    def acknowledge_alarm(self, alarm_id: str, *, by: str, silence_min: float | None = None) -> Alarm:
+    def acknowledge_alarm(self, alarm_id: str, *, by: str, silence_min: float | None = None) -> wire.Alarm:
         return self.run(calls.acknowledge_alarm(alarm_id, by, silence_min))
 
-    def history(self, session_id: str) -> History:
+    def history(self, session_id: str) -> wire.History:
         return self.run(calls.history_json(session_id))
 
     def history_text(self, session_id: str, fmt: str = "csv") -> str:
@@ -211,12 +196,12 @@ class BedsideClient:
 
     def audit(
         self, *, session_id: str | None = None, limit: int | None = None, before_id: int | None = None
-    ) -> AuditPage:
+    ) -> wire.AuditPage:
         return self.run(calls.audit(session_id, limit, before_id))
 
     def create_token(
         self, role: str, *, label: str | None = None, session_id: str | None = None
-    ) -> CreatedToken:
+    ) -> wire.CreatedToken:
         return self.run(calls.create_token(role, label, session_id))
 
     def grant_session(self, session_id: str, token_id: str) -> None:
@@ -281,40 +266,42 @@ class AsyncBedsideClient:
     async def ready(self) -> dict[str, Any]:
         return await self.run(calls.ready())
 
-    async def create_session(self, patient_label: str, weight_kg: float, **options: Any) -> Session:
+    async def create_session(self, patient_label: str, weight_kg: float, **options: Any) -> wire.Session:
         return await self.run(calls.create_session(patient_label, weight_kg, options))
 
-    async def get_session(self, session_id: str) -> Session:
+    async def get_session(self, session_id: str) -> wire.Session:
         return await self.run(calls.get_session(session_id))
 
     async def list_sessions(
         self, *, limit: int | None = None, offset: int | None = None, status: str | None = None
-    ) -> Page[Session]:
+    ) -> wire.Page[wire.Session]:
         return await self.run(calls.list_sessions(limit, offset, status))
 
-    async def update_session(self, session_id: str, **changes: Any) -> Session:
+    async def update_session(self, session_id: str, **changes: Any) -> wire.Session:
         return await self.run(calls.update_session(session_id, changes))
 
-    async def set_mode(self, session_id: str, mode: str, *, by: str, reason: str | None = None) -> Session:
+    async def set_mode(
+        self, session_id: str, mode: str, *, by: str, reason: str | None = None
+    ) -> wire.Session:
         return await self.run(calls.set_mode(session_id, mode, by, reason))
 
-    async def close_session(self, session_id: str) -> Session:
+    async def close_session(self, session_id: str) -> wire.Session:
         return await self.run(calls.close_session(session_id))
 
-    async def post_readings(self, session_id: str, readings: Iterable[ReadingIn]) -> IngestResult:
+    async def post_readings(self, session_id: str, readings: Iterable[wire.ReadingIn]) -> wire.IngestResult:
         return await self.run(calls.post_readings(session_id, readings))
 
     async def list_readings(
         self, session_id: str, *, since_seq: int | None = None, limit: int | None = None
-    ) -> SeqPage[Reading]:
+    ) -> wire.SeqPage[wire.Reading]:
         return await self.run(calls.list_readings(session_id, since_seq, limit))
 
-    async def latest_recommendation(self, session_id: str) -> Recommendation:
+    async def latest_recommendation(self, session_id: str) -> wire.Recommendation:
         return await self.run(calls.latest_recommendation(session_id))
 
     async def list_recommendations(
         self, session_id: str, *, since_seq: int | None = None, limit: int | None = None
-    ) -> SeqPage[Recommendation]:
+    ) -> wire.SeqPage[wire.Recommendation]:
         return await self.run(calls.list_recommendations(session_id, since_seq, limit))
 
     async def record_infusion(
@@ -325,31 +312,31 @@ class AsyncBedsideClient:
         by: str | None = None,
         recommendation_id: str | None = None,
         started_at: datetime | None = None,
-    ) -> Infusion:
+    ) -> wire.Infusion:
         return await self.run(
             calls.record_infusion(session_id, rate_ml_min, by, recommendation_id, started_at)
         )
 
     async def list_infusions(
         self, session_id: str, *, limit: int | None = None, offset: int | None = None
-    ) -> Page[Infusion]:
+    ) -> wire.Page[wire.Infusion]:
         return await self.run(calls.list_infusions(session_id, limit, offset))
 
     async def request_fine_tune(
         self, session_id: str, *, epochs: int | None = None, window_min: float | None = None
-    ) -> Job:
+    ) -> wire.Job:
         return await self.run(calls.request_fine_tune(session_id, epochs, window_min))
 
-    async def get_job(self, job_id: str) -> Job:
+    async def get_job(self, job_id: str) -> wire.Job:
         return await self.run(calls.get_job(job_id))
 
-    async def cancel_job(self, job_id: str) -> Job:
+    async def cancel_job(self, job_id: str) -> wire.Job:
         return await self.run(calls.cancel_job(job_id))
 
-    async def list_jobs(self, session_id: str) -> list[Job]:
+    async def list_jobs(self, session_id: str) -> list[wire.Job]:
         return await self.run(calls.list_jobs(session_id))
 
-    async def model_versions(self, session_id: str) -> list[ModelVersion]:
+    async def model_versions(self, session_id: str) -> list[wire.ModelVersion]:
         return await self.run(calls.model_versions(session_id))
 
     async def list_alarms(
@@ -359,13 +346,15 @@ class AsyncBedsideClient:
         active_only: bool = False,
         limit: int | None = None,
         offset: int | None = None,
-    ) -> Page[Alarm]:
+    ) -> wire.Page[wire.Alarm]:
         return await self.run(calls.list_alarms(session_id, active_only, limit, offset))
 
-    async def acknowledge_alarm(self, alarm_id: str, *, by: str, silence_min: float | None = None) -> Alarm:
+    async def acknowledge_alarm(
+        self, alarm_id: str, *, by: str, silence_min: float | None = None
+    ) -> wire.Alarm:
         return await self.run(calls.acknowledge_alarm(alarm_id, by, silence_min))
 
-    async def history(self, session_id: str) -> History:
+    async def history(self, session_id: str) -> wire.History:
         return await self.run(calls.history_json(session_id))
 
     async def history_text(self, session_id: str, fmt: str = "csv") -> str:
@@ -373,12 +362,12 @@ class AsyncBedsideClient:
 
     async def audit(
         self, *, session_id: str | None = None, limit: int | None = None, before_id: int | None = None
-    ) -> AuditPage:
+    ) -> wire.AuditPage:
         return await self.run(calls.audit(session_id, limit, before_id))
 
     async def create_token(
         self, role: str, *, label: str | None = None, session_id: str | None = None
-    ) -> CreatedToken:
+    ) -> wire.CreatedToken:
         return await self.run(calls.create_token(role, label, session_id))
 
     async def grant_session(self, session_id: str, token_id: str) -> None:

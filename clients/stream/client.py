@@ -37,16 +37,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from clients.bedside.errors import BedsideError, ProtocolError
 from clients.bedside.types import ReadingIn, Recommendation
-from clients.stream.frames import (
-    AckFrame,
-    AlarmFrame,
-    ErrorFrame,
-    Frame,
-    JobFrame,
-    ReadyFrame,
-    RecommendationFrame,
-    parse_frame,
-)
+from clients.stream import frames as wire
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +56,7 @@ class StreamAuthRefused(StreamClosed):
 class ReadingRejected(BedsideError):
     """The server answered a reading with an ``error`` frame (the connection stays open)."""
 
-    def __init__(self, frame: ErrorFrame) -> None:
+    def __init__(self, frame: wire.ErrorFrame) -> None:
         self.frame = frame
         where = f" (field {frame.field!r})" if frame.field else ""
         super().__init__(f"reading {frame.seq} rejected: {frame.error}: {frame.detail}{where}")
@@ -73,7 +64,7 @@ class ReadingRejected(BedsideError):
 
 @dataclass(frozen=True)
 class ReadingOutcome:
-    ack: AckFrame
+    ack: wire.AckFrame
     recommendation: Recommendation | None
 
 
@@ -123,16 +114,16 @@ class StreamClient:
 
         self._outbox: dict[int, ReadingIn] = {}
         self._pending: dict[int, asyncio.Future[ReadingOutcome]] = {}
-        self._acks: dict[int, AckFrame] = {}
+        self._acks: dict[int, wire.AckFrame] = {}
         self._recent: OrderedDict[int, Recommendation] = OrderedDict()
         self._delivered_recs: set[int] = set()
         self._delivered_acks: set[int] = set()
         self._delivered_alarms: set[str] = set()
         self._delivered_jobs: set[tuple[str, str]] = set()
         self._max_seq: int | None = None
-        self._subscribers: list[asyncio.Queue[Frame | None]] = []
+        self._subscribers: list[asyncio.Queue[wire.Frame | None]] = []
 
-        self.ready: ReadyFrame | None = None
+        self.ready: wire.ReadyFrame | None = None
         self.reconnects = 0
         self.duplicates_dropped = 0
 
@@ -200,13 +191,13 @@ class StreamClient:
 
     # ------------------------------------------------------------------------------------- receiving
 
-    def subscribe(self, maxsize: int = 0) -> asyncio.Queue[Frame | None]:
+    def subscribe(self, maxsize: int = 0) -> asyncio.Queue[wire.Frame | None]:
         """A queue of every delivered frame (deduplicated); ``None`` marks the end of the stream."""
-        queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize)
+        queue: asyncio.Queue[wire.Frame | None] = asyncio.Queue(maxsize)
         self._subscribers.append(queue)
         return queue
 
-    async def frames(self) -> AsyncIterator[Frame]:
+    async def frames(self) -> AsyncIterator[wire.Frame]:
         """Iterate over delivered frames until the stream stops."""
         queue = self.subscribe()
         try:
@@ -225,7 +216,7 @@ class StreamClient:
             raise ConnectionError(f"cannot open {self.url}: {exc}") from exc
         try:
             await ws.send(_auth_frame(self._token, since_seq))
-            first = parse_frame(json.loads(await asyncio.wait_for(ws.recv(), self._open_timeout)))
+            first = wire.parse_frame(json.loads(await asyncio.wait_for(ws.recv(), self._open_timeout)))
         except TimeoutError:
             await ws.close()
             raise ConnectionError(
@@ -238,7 +229,7 @@ class StreamClient:
         except BaseException:
             await ws.close()
             raise
-        if not isinstance(first, ReadyFrame):
+        if not isinstance(first, wire.ReadyFrame):
             await ws.close()
             raise ProtocolError(f"expected a 'ready' frame after auth, got {first!r}"[:300])
         self.ready = first
@@ -255,7 +246,7 @@ class StreamClient:
             assert ws is not None
             try:
                 async for message in ws:
-                    self._handle(parse_frame(json.loads(message)))
+                    self._handle(wire.parse_frame(json.loads(message)))
                 close_code = ws.close_code
             except ConnectionClosed as exc:
                 close_code = _close_code(exc)
@@ -298,10 +289,10 @@ class StreamClient:
 
     # ------------------------------------------------------------------------------------- frames
 
-    def _handle(self, frame: Frame) -> None:
-        if isinstance(frame, ReadyFrame):
+    def _handle(self, frame: wire.Frame) -> None:
+        if isinstance(frame, wire.ReadyFrame):
             return
-        if isinstance(frame, AckFrame):
+        if isinstance(frame, wire.AckFrame):
             self._outbox.pop(frame.seq, None)
             duplicate = frame.seq in self._delivered_acks
             if frame.seq in self._pending:
@@ -311,7 +302,7 @@ class StreamClient:
                 self.duplicates_dropped += 1
                 return
             self._delivered_acks.add(frame.seq)
-        elif isinstance(frame, RecommendationFrame):
+        elif isinstance(frame, wire.RecommendationFrame):
             self._outbox.pop(frame.seq, None)
             if frame.seq in self._delivered_recs:
                 self.duplicates_dropped += 1
@@ -322,20 +313,20 @@ class StreamClient:
             while len(self._recent) > _RECENT_RECOMMENDATIONS:
                 self._recent.popitem(last=False)
             self._resolve(frame.seq)
-        elif isinstance(frame, AlarmFrame):
+        elif isinstance(frame, wire.AlarmFrame):
             if frame.alarm.id in self._delivered_alarms:
                 self.duplicates_dropped += 1
                 return
             self._delivered_alarms.add(frame.alarm.id)
             if frame.seq is not None:
                 self._bump(frame.seq)
-        elif isinstance(frame, JobFrame):
+        elif isinstance(frame, wire.JobFrame):
             key = (frame.job.id, frame.job.status)
             if key in self._delivered_jobs:
                 self.duplicates_dropped += 1
                 return
             self._delivered_jobs.add(key)
-        elif isinstance(frame, ErrorFrame) and frame.seq is not None:
+        elif isinstance(frame, wire.ErrorFrame) and frame.seq is not None:
             self._outbox.pop(frame.seq, None)
             future = self._pending.get(frame.seq)
             if future is not None and not future.done():
@@ -356,7 +347,7 @@ class StreamClient:
             return  # the recommendation frame is still to come (live or in the replay)
         future.set_result(ReadingOutcome(ack, recommendation))
 
-    def _deliver(self, frame: Frame | None) -> None:
+    def _deliver(self, frame: wire.Frame | None) -> None:
         for queue in self._subscribers:
             with contextlib.suppress(asyncio.QueueFull):
                 queue.put_nowait(frame)
