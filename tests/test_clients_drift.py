@@ -99,8 +99,8 @@ def _options(schema: Schema, root: Schema) -> list[Schema]:
     return [schema]
 
 
-def _frame_tag(schema: Schema) -> str | None:
-    tag = schema.get("properties", {}).get("type", {})
+def _frame_tag(schema: Schema, root: Schema) -> str | None:
+    tag = _resolve(schema.get("properties", {}).get("type", {}), root)  # a Literal, or a one-member enum
     if "const" in tag:
         return str(tag["const"])
     enum = tag.get("enum")
@@ -134,7 +134,7 @@ def _server_frames(mode: str) -> dict[str, tuple[Schema, Schema]]:
         except Exception:
             continue
         for node in _walk(document):
-            tag = _frame_tag(node) if "properties" in node else None
+            tag = _frame_tag(node, document) if isinstance(node.get("properties"), dict) else None
             if tag is not None:
                 found.setdefault(tag, (node, document))
     return found
