@@ -88,8 +88,6 @@ def _as_text(value: Any) -> Any:
 Time = Annotated[datetime, BeforeValidator(_rfc3339)]
 Codes = Annotated[list[Annotated[str, BeforeValidator(str)]], _null_as([])]  # flags: any value as text
 Extras = Annotated[dict[str, Any], _null_as({})]  # a free-form object; null reads as {}
-
-
 Items = Annotated[list[T], _null_as([])]  # a list that may be missing or null (read as empty)
 
 
