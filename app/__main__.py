@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 from datetime import timedelta
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, cast
 
 import typer
 from pydantic import ValidationError
 
 from app.settings import Settings
 from models.cli.common import fail
+
+if TYPE_CHECKING:
+    from app.schemas.enums import Role
 
 cli = typer.Typer(
     name="app",
@@ -62,7 +65,7 @@ def serve(
     _migrate(settings)
     configure_json_logs(settings.log_level)
     uvicorn.run(
-        create_app(settings),
+        create_app(settings, migrate=False),  # migrated just above: once per start
         host=host or settings.host,
         port=port or settings.port,
         log_level=settings.log_level.lower(),
@@ -87,8 +90,9 @@ def tokens_create(
     from app.db.engine import Database, make_engine
     from app.errors import ServiceError
     from app.runtime.clock import SystemClock
+    from app.schemas.enums import ROLES
     from app.services.audit import record
-    from app.services.auth import ROLES, create_token
+    from app.services.tokens import create_token
 
     if role not in ROLES:
         fail(f"--role must be one of {', '.join(ROLES)}, got {role!r}")
@@ -100,7 +104,7 @@ def tokens_create(
     try:
         with db.write() as s:
             row, raw = create_token(
-                s, role=role, label=label, session_id=session, now=now, expires_at=expires
+                s, role=cast(Role, role), label=label, session_id=session, now=now, expires_at=expires
             )
             record(
                 s,

@@ -13,6 +13,9 @@ ServiceError
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 
 class ServiceError(Exception):
     status_code = 500
@@ -73,3 +76,18 @@ class RateLimited(ServiceError):
 class NotReady(ServiceError):
     status_code = 503
     code = "not_ready"
+
+
+def validation_field(errors: Sequence[Any]) -> tuple[str | None, str]:
+    """The first error's dotted location (without the body/query prefix) and a readable message."""
+    if not errors:
+        return None, "invalid input"
+    first = errors[0]
+    loc = [str(p) for p in first.get("loc", ()) if p not in ("body",)]
+    if loc and loc[0] in ("query", "path", "header"):
+        loc = loc[1:]
+    field = ".".join(loc) or None
+    detail = f"{field}: {first.get('msg', 'invalid')}" if field else str(first.get("msg", "invalid"))
+    if len(errors) > 1:
+        detail += f" (and {len(errors) - 1} more)"
+    return field, detail

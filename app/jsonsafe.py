@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from datetime import datetime
 from typing import Any
 
 
@@ -33,3 +34,8 @@ def dumps(value: Any, **kwargs: Any) -> str:
 def loads(text: str | bytes) -> Any:
     # Rows written before this module existed may hold NaN literals; they come back as null.
     return finite(json.loads(text))
+
+
+def rfc3339(moment: datetime | None) -> str | None:
+    """A time as on the wire (UTC with a trailing Z), for JSON that no schema serialises (audit details)."""
+    return None if moment is None else moment.isoformat().replace("+00:00", "Z")

@@ -10,7 +10,7 @@ from collections.abc import AsyncIterator
 from anyio import to_thread
 from fastapi import FastAPI
 
-from app.api import dashboard, fhir, health, jobs, openapi, readings, sessions, stream
+from app.api import alarms, audit, dashboard, fhir, health, jobs, openapi, readings, sessions, stream, tokens
 from app.api import errors as api_errors
 from app.api import metrics as metrics_api
 from app.db.engine import Database, make_engine
@@ -23,20 +23,21 @@ from app.runtime.jobs import JobRunner
 from app.runtime.limits import Admission
 from app.runtime.offload import ComputePool
 from app.runtime.registry import Registry
-from app.services import finetune, ingest, records
+from app.services import finetune, ingest
 from app.services import sessions as session_service
+from app.services import tokens as token_service
 from app.services.context import ServiceContext
 from app.settings import Settings
 
 log = logging.getLogger("app")
-WATCHDOG_PERIOD_S = 1.0
 
 DESCRIPTION = """Decision support for closed-loop fluid resuscitation: stream MAP readings, receive a
 recommended infusion rate from a chance-constrained sRBF-MPC on a per-patient UVAE-SSM, with the
 uncertainty margin, the reasons and the safety layer's caps and alarms. See docs/API.md."""
 
 
-def build_context(settings: Settings, clock: Clock) -> ServiceContext:
+def build_context(settings: Settings, clock: Clock, *, migrate: bool = True) -> ServiceContext:
+    """``migrate``: bring the database to head first (embedded use and tests; `serve` has done it)."""
     import torch
 
     from models.checkpoints import load_uvae_ssm
@@ -44,7 +45,8 @@ def build_context(settings: Settings, clock: Clock) -> ServiceContext:
     torch.set_num_threads(settings.torch_threads)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     url = settings.resolved_database_url()
-    upgrade(url)  # idempotent; `serve` has already run it, tests and embedded use rely on this
+    if migrate:
+        upgrade(url)
     db = Database(make_engine(url, busy_timeout_ms=settings.sqlite_busy_timeout_ms))
     model, card = load_uvae_ssm(settings.checkpoint_path)
     registry = Registry(
@@ -74,31 +76,37 @@ def start(ctx: ServiceContext) -> None:
     restored = session_service.restore_all(ctx)
     log.info("serving %s; %d open session(s) restored", ctx.registry.base_version, restored)
     if ctx.settings.bootstrap_admin_token:
-        path = records.bootstrap_admin(ctx)
+        path = token_service.bootstrap_admin(ctx)
         if path:
             log.warning("created the first admin token; it is in %s (mode 0600)", path)
 
 
+def watch_once(ctx: ServiceContext) -> None:
+    """One watchdog pass: the stale-data alarm for every stopped stream, due escalations."""
+    for runtime in ctx.registry.all():
+        try:
+            ingest.stale_check(ctx, runtime)
+        except Exception:
+            log.exception("stale check failed for %s", runtime.session_id)
+
+
 async def _watchdog(ctx: ServiceContext) -> None:
-    """Raise the stale-data alarm when a stream stops (checked every second)."""
+    """``watch_once`` every RDSS_WATCHDOG_PERIOD_S (real time), off the event loop."""
     while True:
-        await asyncio.sleep(WATCHDOG_PERIOD_S)
-        for runtime in ctx.registry.all():
-            try:
-                await to_thread.run_sync(ingest.stale_check, ctx, runtime)
-            except Exception:
-                log.exception("stale check failed for %s", runtime.session_id)
+        await asyncio.sleep(ctx.settings.watchdog_period_s)
+        await to_thread.run_sync(watch_once, ctx)
 
 
-def create_app(settings: Settings | None = None, *, clock: Clock | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, *, clock: Clock | None = None, migrate: bool = True) -> FastAPI:
+    """``migrate=False``: the caller has brought the database to head (``python -m app serve``)."""
     settings = settings or Settings()
     clock = clock or SystemClock()
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        ctx = await to_thread.run_sync(build_context, settings, clock)
+        ctx = await to_thread.run_sync(lambda: build_context(settings, clock, migrate=migrate))
         await to_thread.run_sync(start, ctx)
-        app.state.ctx = ctx
+        app.state.ctx = ctx  # read through app.api.deps.service_context (typed)
         metrics.LIVE.track(ctx)
         watchdog = asyncio.create_task(_watchdog(ctx))
         try:
@@ -126,7 +134,9 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         sessions.router,
         readings.router,
         jobs.router,
-        jobs.admin_router,
+        alarms.router,
+        audit.router,
+        tokens.router,
         stream.router,
         metrics_api.router,
         fhir.router,

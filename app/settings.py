@@ -149,6 +149,12 @@ class Settings(BaseSettings):
         le=3600,
         description="An open WebSocket re-checks its token this often (and on every frame); revoked: 1008.",
     )
+    watchdog_period_s: float = Field(
+        default=1.0,
+        gt=0,
+        le=60,
+        description="How often the watchdog checks every open session for a stopped stream and due escalations.",
+    )
     sqlite_busy_timeout_ms: int = Field(
         default=5000, ge=0, le=600000, description="SQLite busy_timeout for every connection."
     )

@@ -1,7 +1,6 @@
 #!/bin/sh
-# Container entrypoint: bring the database to the latest migration, then serve in the foreground.
-# Arguments, if any, are passed to `python -m app serve` (e.g. --port 9000).
+# Container entrypoint: serve in the foreground. `python -m app serve` brings the database to the latest
+# migration first (once per start). Arguments, if any, are passed to it (e.g. --port 9000).
 set -eu
 
-python -m app migrate
 exec python -m app serve "$@"

@@ -185,9 +185,9 @@ def test_csv_export_neutralises_formula_cells_but_keeps_negative_numbers(
     rows = list(csv.DictReader(io.StringIO(text)))
     bys = [r["by"] for r in rows if r["record_type"] == "infusion"]
     assert bys == ['\'=HYPERLINK("http://x")', "'+1+1", "'-2+3", "'@SUM(A1)", "'\tcmd", "nurse b"]
-    from app.services.records import _cell
+    from app.services.history import _cell
 
-    assert _cell(-1.5, True) == "-1.5" and _cell(-3, True) == "-3"
+    assert _cell(-1.5) == "-1.5" and _cell(-3) == "-3"
 
 
 # --- item 16: Allow on 405, 413 for chunked bodies, the real batch limit in the OpenAPI ------------------

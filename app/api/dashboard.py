@@ -9,13 +9,13 @@ the API would refuse.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from fastapi import APIRouter, FastAPI
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.api.deps import PrincipalDep
+from app.schemas.admin import DashboardMe
 
 STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
 router = APIRouter(include_in_schema=False)
@@ -28,14 +28,14 @@ def dashboard_page() -> FileResponse:
 
 
 @router.get("/dashboard/api/me")
-def me(principal: PrincipalDep) -> dict[str, Any]:
+def me(principal: PrincipalDep) -> DashboardMe:
     privileged = principal.role in ("admin", "clinician")
-    return {
-        "role": principal.role,
-        "session_id": principal.session_id,
-        "may_acknowledge": privileged,
-        "may_read_history": privileged,
-    }
+    return DashboardMe(
+        role=principal.role,
+        session_id=principal.session_id,
+        may_acknowledge=privileged,
+        may_read_history=privileged,
+    )
 
 
 def install(app: FastAPI) -> None:

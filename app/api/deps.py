@@ -2,28 +2,34 @@
 
 from __future__ import annotations
 
-import threading
 from typing import Annotated, Any
 
 from fastapi import Depends, Path, Query, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.types import ASGIApp
 
-from app.errors import Unauthorized
+from app.errors import NotReady, Unauthorized
 from app.schemas import examples as ex
 from app.schemas.base import ErrorBody
-from app.services import audit
-from app.services.auth import Principal, authenticate_cached
+from app.services.auth import Principal
 from app.services.context import ServiceContext
+from app.services.tokens import principal_from_token
 
 _bearer = HTTPBearer(
     auto_error=False, description="A token from `python -m app tokens create` or POST /v1/tokens."
 )
-_seen_tokens: set[str] = set()
-_seen_lock = threading.Lock()
+
+
+def service_context(app: ASGIApp) -> ServiceContext:
+    """The context the lifespan built (``app.state.ctx``), typed; 503 while the service is starting."""
+    ctx = getattr(getattr(app, "state", None), "ctx", None)
+    if not isinstance(ctx, ServiceContext):
+        raise NotReady("the service is starting; retry shortly")
+    return ctx
 
 
 def get_ctx(request: Request) -> ServiceContext:
-    return request.app.state.ctx
+    return service_context(request.app)
 
 
 CtxDep = Annotated[ServiceContext, Depends(get_ctx)]
@@ -50,23 +56,6 @@ def get_principal(
     if admission is not None:
         admission.admit_token(principal.token_id)
     return principal
-
-
-def principal_from_token(ctx: ServiceContext, raw: str | None) -> Principal:
-    principal = authenticate_cached(ctx.tokens, ctx.db.read, raw, ctx.clock.now())
-    _audit_first_use(ctx, principal)
-    return principal
-
-
-def _audit_first_use(ctx: ServiceContext, principal: Principal) -> None:
-    """Token use is audited once per token per process (every request would flood the log)."""
-    key = f"{id(ctx)}:{principal.token_id}"
-    with _seen_lock:
-        if key in _seen_tokens:
-            return
-        _seen_tokens.add(key)
-    with ctx.db.write() as db:
-        audit.record(db, principal, "token.use", at=ctx.clock.now(), session_id=principal.session_id)
 
 
 PrincipalDep = Annotated[Principal, Depends(get_principal)]

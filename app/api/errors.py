@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -13,7 +12,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.errors import RateLimited, ServiceError
+from app.errors import RateLimited, ServiceError, validation_field
 from app.jsonsafe import finite
 from app.runtime.limits import retry_after_header
 
@@ -54,21 +53,6 @@ class SafeJSONResponse(JSONResponse):
 
 def error_response(status: int, code: str, detail: str, field: str | None = None) -> JSONResponse:
     return JSONResponse(status_code=status, content={"error": code, "detail": detail, "field": field})
-
-
-def validation_field(errors: Sequence[Any]) -> tuple[str | None, str]:
-    """The first error's dotted location (without the body/query prefix) and a readable message."""
-    if not errors:
-        return None, "invalid input"
-    first = errors[0]
-    loc = [str(p) for p in first.get("loc", ()) if p not in ("body",)]
-    if loc and loc[0] in ("query", "path", "header"):
-        loc = loc[1:]
-    field = ".".join(loc) or None
-    detail = f"{field}: {first.get('msg', 'invalid')}" if field else str(first.get("msg", "invalid"))
-    if len(errors) > 1:
-        detail += f" (and {len(errors) - 1} more)"
-    return field, detail
 
 
 def install(app: FastAPI) -> None:

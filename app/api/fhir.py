@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from typing import Any
 
 from fastapi import APIRouter, Request
 from starlette.concurrency import run_in_threadpool
@@ -66,7 +65,7 @@ OBSERVATION_EXAMPLE = {
 )
 async def post_observations(
     session_id: SessionIdPath, request: Request, ctx: CtxDep, principal: PrincipalDep
-) -> Any:
+) -> IngestOut:
     raw = await request.body()
     try:
         body = json.loads(raw)

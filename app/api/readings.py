@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Body, status
 
@@ -21,13 +21,10 @@ from app.schemas import examples as ex
 from app.schemas.jobs import InfusionIn, InfusionOut, InfusionPage
 from app.schemas.readings import IngestOut, ReadingBatch, ReadingPage
 from app.schemas.recommendations import RecommendationOut, RecommendationPage
-from app.services import ingest, records
+from app.services import infusions, ingest, readings
+from app.services import recommendations as served
 
 router = APIRouter(prefix="/v1/sessions/{session_id}", tags=["readings"], responses=ERRORS)
-
-
-def to_inputs(body: ReadingBatch) -> list[ingest.ReadingInput]:
-    return [ingest.ReadingInput(r.seq, r.time, r.map_mmhg, r.delivered_rate_ml_min) for r in body.readings]
 
 
 @router.post(
@@ -55,8 +52,8 @@ def post_readings(
     ],
     ctx: CtxDep,
     principal: PrincipalDep,
-) -> Any:
-    return ingest.ingest(ctx, principal, session_id, to_inputs(body))
+) -> IngestOut:
+    return ingest.ingest(ctx, principal, session_id, body.readings)
 
 
 @router.get("/readings", response_model=ReadingPage, summary="Stored readings after since_seq")
@@ -66,13 +63,13 @@ def get_readings(
     principal: PrincipalDep,
     since_seq: SinceSeq = -1,
     limit: Limit = 500,
-) -> Any:
-    return records.readings_page(ctx, principal, session_id, since_seq, limit)
+) -> ReadingPage:
+    return readings.page(ctx, principal, session_id, since_seq, limit)
 
 
 @router.get("/recommendations/latest", response_model=RecommendationOut, summary="The latest recommendation")
-def latest(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
-    return records.latest_recommendation(ctx, principal, session_id)
+def latest(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep) -> RecommendationOut:
+    return served.latest(ctx, principal, session_id)
 
 
 @router.get("/recommendations", response_model=RecommendationPage, summary="Recommendations after since_seq")
@@ -82,8 +79,8 @@ def recommendations(
     principal: PrincipalDep,
     since_seq: SinceSeq = -1,
     limit: Limit = 200,
-) -> Any:
-    return records.recommendations_page(ctx, principal, session_id, since_seq, limit)
+) -> RecommendationPage:
+    return served.page(ctx, principal, session_id, since_seq, limit)
 
 
 @router.post(
@@ -92,12 +89,14 @@ def recommendations(
     status_code=status.HTTP_201_CREATED,
     summary="Record what was actually started (enacted)",
 )
-def post_infusion(session_id: SessionIdPath, body: InfusionIn, ctx: CtxDep, principal: PrincipalDep) -> Any:
-    return records.create_infusion(ctx, principal, session_id, body.model_dump())
+def post_infusion(
+    session_id: SessionIdPath, body: InfusionIn, ctx: CtxDep, principal: PrincipalDep
+) -> InfusionOut:
+    return infusions.create(ctx, principal, session_id, body)
 
 
 @router.get("/infusions", response_model=InfusionPage, summary="Enacted infusions")
 def get_infusions(
     session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep, limit: Limit = 100, offset: Offset = 0
-) -> Any:
-    return records.infusions_page(ctx, principal, session_id, limit, offset)
+) -> InfusionPage:
+    return infusions.page(ctx, principal, session_id, limit, offset)

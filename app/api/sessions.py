@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from datetime import UTC, datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Body, Query, Response, status
 
+from app import jsonsafe
 from app.api.deps import (
     ERRORS,
     CtxDep,
@@ -19,15 +21,18 @@ from app.api.deps import (
 )
 from app.schemas import examples as ex
 from app.schemas.admin import GrantIn
+from app.schemas.enums import SessionStatus
 from app.schemas.history import HistoryExport
 from app.schemas.jobs import ModelVersionList
 from app.schemas.sessions import ModeChange, SessionCreate, SessionOut, SessionPage, SessionUpdate
-from app.services import fhir, records, sessions
+from app.services import fhir, sessions, tokens
+from app.services import history as history_service
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"], responses=ERRORS)
-# The CSV export of the JSON example, written by the exporter itself.
-HISTORY_CSV_EXAMPLE = records.history_csv(ex.HISTORY)
-HISTORY_FHIR_EXAMPLE = fhir.history_bundle(ex.HISTORY, datetime(2026, 12, 13, 9, 30, tzinfo=UTC))
+# The CSV and FHIR exports of the JSON example, written by the exporters themselves.
+_HISTORY_EXAMPLE = HistoryExport.model_validate(ex.HISTORY)
+HISTORY_CSV_EXAMPLE = history_service.to_csv(_HISTORY_EXAMPLE)
+HISTORY_FHIR_EXAMPLE = fhir.history_bundle(_HISTORY_EXAMPLE, datetime(2026, 12, 13, 9, 30, tzinfo=UTC))
 
 
 @router.post(
@@ -54,8 +59,8 @@ def create_session(
     ],
     ctx: CtxDep,
     principal: PrincipalDep,
-) -> Any:
-    return sessions.create(ctx, principal, body.model_dump())
+) -> SessionOut:
+    return sessions.create(ctx, principal, body)
 
 
 @router.get("", response_model=SessionPage, summary="List the sessions this token may see")
@@ -65,19 +70,19 @@ def list_sessions(
     limit: Limit = 50,
     offset: Offset = 0,
     status_filter: Annotated[
-        Literal["open", "closed"] | None,
+        SessionStatus | None,
         Query(
             alias="status",
             description="Only open or only closed sessions (default: both).",
             openapi_examples=named_examples(open=("sessions still running", "open")),
         ),
     ] = None,
-) -> Any:
+) -> SessionPage:
     return sessions.list_page(ctx, principal, status=status_filter, limit=limit, offset=offset)
 
 
 @router.get("/{session_id}", response_model=SessionOut, summary="Read a session")
-def get_session(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
+def get_session(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep) -> SessionOut:
     return sessions.get(ctx, principal, session_id)
 
 
@@ -111,8 +116,8 @@ def update_session(
     ],
     ctx: CtxDep,
     principal: PrincipalDep,
-) -> Any:
-    return sessions.update(ctx, principal, session_id, body.model_dump(exclude_unset=True, exclude_none=True))
+) -> SessionOut:
+    return sessions.update(ctx, principal, session_id, body)
 
 
 @router.put(
@@ -125,8 +130,8 @@ def update_session(
         )
     },
 )
-def set_mode(session_id: SessionIdPath, body: ModeChange, ctx: CtxDep, principal: PrincipalDep) -> Any:
-    return sessions.set_mode(ctx, principal, session_id, body.model_dump())
+def set_mode(session_id: SessionIdPath, body: ModeChange, ctx: CtxDep, principal: PrincipalDep) -> SessionOut:
+    return sessions.set_mode(ctx, principal, session_id, body)
 
 
 @router.post(
@@ -135,7 +140,7 @@ def set_mode(session_id: SessionIdPath, body: ModeChange, ctx: CtxDep, principal
     summary="Close a session",
     responses={200: example_response("The closed session", closed=("status closed", ex.SESSION_CLOSED))},
 )
-def close_session(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
+def close_session(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep) -> SessionOut:
     return sessions.close(ctx, principal, session_id)
 
 
@@ -143,14 +148,14 @@ def close_session(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDe
     "/{session_id}/grants", status_code=status.HTTP_204_NO_CONTENT, summary="Grant a clinician token"
 )
 def grant(session_id: SessionIdPath, body: GrantIn, ctx: CtxDep, principal: PrincipalDep) -> Response:
-    records.grant(ctx, principal, session_id, body.token_id)
+    tokens.grant(ctx, principal, session_id, body.token_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @router.get(
     "/{session_id}/model-versions", response_model=ModelVersionList, summary="The session's model lineage"
 )
-def model_versions(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep) -> Any:
+def model_versions(session_id: SessionIdPath, ctx: CtxDep, principal: PrincipalDep) -> ModelVersionList:
     return sessions.model_versions(ctx, principal, session_id)
 
 
@@ -198,18 +203,14 @@ def history(
         ),
     ] = "json",
 ) -> Response:
-    import json
-
-    from app.services.serialize import jsonable
-
-    export = records.history(ctx, principal, session_id)
+    export = history_service.export(ctx, principal, session_id)
     if format == "fhir":
         bundle = fhir.history_bundle(export, ctx.clock.now())
         return Response(json.dumps(bundle, allow_nan=False), media_type=fhir.FHIR_JSON)
     if format == "csv":
         return Response(
-            records.history_csv(export),
+            history_service.to_csv(export),
             media_type="text/csv",
             headers={"Content-Disposition": f'attachment; filename="{session_id}.csv"'},
         )
-    return Response(json.dumps(jsonable(export), allow_nan=False), media_type="application/json")
+    return Response(jsonsafe.dumps(export.model_dump(mode="json")), media_type="application/json")

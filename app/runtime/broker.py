@@ -6,7 +6,8 @@ import asyncio
 import threading
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Any
+
+from app.schemas.stream import ServerFrame
 
 QUEUE_LIMIT = 256
 
@@ -16,7 +17,7 @@ class Subscription:
     session_id: str
     loop: asyncio.AbstractEventLoop
     limit: int = QUEUE_LIMIT
-    queue: asyncio.Queue[dict[str, Any]] = field(init=False)
+    queue: asyncio.Queue[ServerFrame] = field(init=False)
     overflowed: bool = False
     # Set on overflow so the writer wakes up at once (it may be blocked on a send, not on the queue).
     overflow_event: asyncio.Event = field(init=False)
@@ -45,14 +46,14 @@ class EventBroker:
         with self._lock:
             return sum(len(subs) for subs in self._subs.values())
 
-    def publish(self, session_id: str, frame: dict[str, Any]) -> None:
+    def publish(self, session_id: str, frame: ServerFrame) -> None:
         with self._lock:
             subs = list(self._subs.get(session_id, ()))
         for sub in subs:
             sub.loop.call_soon_threadsafe(_offer, sub, frame)
 
 
-def _offer(sub: Subscription, frame: dict[str, Any]) -> None:
+def _offer(sub: Subscription, frame: ServerFrame) -> None:
     # A consumer that cannot keep up is cut off (it reconnects with since_seq) rather than growing memory.
     try:
         sub.queue.put_nowait(frame)

@@ -1,8 +1,9 @@
 """One patient's in-process state: its own UVAE-SSM copy, controller, safety supervisor and lock.
 
-Lock order: ``lock`` (ingest, settings, model swap; held for the whole ingest of a batch) is taken
-before ``solve_lock`` (the controller object itself: a solve abandoned after its timeout keeps it
-until it finishes, so a later solve cannot run on the same warm start concurrently).
+One lock per concern: ``lock`` orders ingest, settings changes and the model swap (held for the whole
+ingest of a batch). The controller guards itself (each controller's methods hold its own lock,
+docs/CONTRACTS.md): a solve abandoned after its timeout keeps that lock until it finishes, so no later
+solve or weight update runs on the same warm start concurrently, and a rebuilt controller is a new object.
 """
 
 from __future__ import annotations
@@ -14,7 +15,9 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
+from pydantic import ConfigDict
 
+from app.schemas.sessions import SessionSettings
 from models.control import Controller, ControllerConfig, ControlResult, make_controller
 from models.safety import Mode, SafetyConfig, SessionSafety
 from models.uvae_ssm import UVAESSM
@@ -22,35 +25,11 @@ from models.uvae_ssm import UVAESSM
 DISTURBANCE_HISTORY = 1200  # solves: the longest fine-tune window at one reading per 6 s (2 h)
 
 
-@dataclass(frozen=True)
-class PatientSettings:
-    """The parts of a session row the runtime needs (rebuilt on every settings change)."""
+class PatientSettings(SessionSettings):
+    """The session's settings as the runtime runs them (rebuilt from the row on every change): the
+    fields of ``SessionSettings``, typed, and what the controller and the safety layer are built from."""
 
-    weight_kg: float
-    controller: str
-    cost_mode: str
-    target_map_mmhg: float
-    floor_map_mmhg: float
-    confidence: float
-    u_max_ml_min: float
-    sample_interval_s: float
-    safety: dict[str, Any]
-    fine_tune: dict[str, Any]
-
-    @classmethod
-    def from_row(cls, row: Any) -> PatientSettings:
-        return cls(
-            weight_kg=row.weight_kg,
-            controller=row.controller,
-            cost_mode=row.cost_mode,
-            target_map_mmhg=row.target_map_mmhg,
-            floor_map_mmhg=row.floor_map_mmhg,
-            confidence=row.confidence,
-            u_max_ml_min=row.u_max_ml_min,
-            sample_interval_s=row.sample_interval_s,
-            safety=dict(row.safety),
-            fine_tune=dict(row.fine_tune),
-        )
+    model_config = ConfigDict(frozen=True, from_attributes=True)
 
     def controller_config(self) -> ControllerConfig:
         return ControllerConfig(
@@ -63,10 +42,10 @@ class PatientSettings:
 
     def safety_config(self, absolute_u_max_ml_min: float, future_tolerance_s: float) -> SafetyConfig:
         s = self.safety
-        session_max = min(self.u_max_ml_min, s.get("max_rate_ml_min") or self.u_max_ml_min)
+        session_max = min(self.u_max_ml_min, s.max_rate_ml_min or self.u_max_ml_min)
         # "off" for the optional caps = a limit that can never bind.
-        step = s.get("max_step_increase_ml_min") or 10 * absolute_u_max_ml_min
-        volume = s.get("volume_cap_ml_kg") or 1e9
+        step = s.max_step_increase_ml_min or 10 * absolute_u_max_ml_min
+        volume = s.volume_cap_ml_kg or 1e9
         return SafetyConfig.for_session(
             weight_kg=self.weight_kg,
             u_max_ml_min=session_max,
@@ -76,16 +55,16 @@ class PatientSettings:
             future_tolerance_s=future_tolerance_s,
             max_step_increase_ml_min=step,
             volume_cap_ml_per_kg=volume,
-            volume_period_min=s.get("volume_period_min", 60.0),
-            policy=s.get("fallback", "hold_last"),
-            safe_rate_ml_min=s.get("safe_rate_ml_min", 0.0),
-            rescue_rate_ml_min=s.get("rescue_rate_ml_min"),
+            volume_period_min=s.volume_period_min,
+            policy=s.fallback,
+            safe_rate_ml_min=s.safe_rate_ml_min,
+            rescue_rate_ml_min=s.rescue_rate_ml_min,
         )
 
     @property
     def readings_clock(self) -> bool:
         """The session's clock is its readings' own times (replay, simulators), not the server's."""
-        return self.safety.get("clock", "server") == "readings"
+        return self.safety.clock == "readings"
 
 
 @dataclass
@@ -112,7 +91,6 @@ class PatientRuntime:
         default_factory=lambda: deque(maxlen=DISTURBANCE_HISTORY)
     )
     lock: threading.RLock = field(default_factory=threading.RLock)
-    solve_lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
     def mode(self) -> Mode:
@@ -129,8 +107,7 @@ class PatientRuntime:
     def solve(
         self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float
     ) -> ControlResult:
-        with self.solve_lock:
-            return self.controller.solve(map_window, infusion_window, previous_rate_ml_min)
+        return self.controller.solve(map_window, infusion_window, previous_rate_ml_min)
 
     def record_disturbance(self, seq: int, result: Any) -> None:
         """Keep the disturbance estimate a solve at reading ``seq`` used (for the fine-tune gate)."""
@@ -147,15 +124,11 @@ class PatientRuntime:
 
     def swap_model(self, model: UVAESSM, version: str, version_id: str) -> None:
         """Install a validated fine-tuned model (caller holds ``lock``)."""
-        with self.solve_lock:
-            self.controller.update_model(model)
-            self.model = model
-            self.model_version = version
-            self.model_version_id = version_id
+        self.controller.update_model(model)  # waits for a solve still running on the old weights
+        self.model = model
+        self.model_version = version
+        self.model_version_id = version_id
 
     def rebuild_controller(self) -> None:
         """New targets/limits: a fresh controller on the same model (caller holds ``lock``)."""
-        with self.solve_lock:
-            self.controller = make_controller(
-                self.settings.controller, self.model, self.settings.controller_config()
-            )
+        self.controller = make_controller(self.settings.controller, self.model, self.settings.controller_config())

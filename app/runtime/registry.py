@@ -73,12 +73,12 @@ class Registry:
         last_recommended_rate_ml_min: float | None = None,
     ) -> PatientRuntime:
         """A runtime for a session row; ``recent`` readings (oldest first) rebuild the safety monitor."""
-        settings = PatientSettings.from_row(row)
+        settings = PatientSettings.model_validate(row)
         safety_cfg = settings.safety_config(self.absolute_u_max_ml_min, self.future_tolerance_s)
         safety = SessionSafety.restore(
             safety_cfg,
             to_safety_readings(recent, server_clock=not settings.readings_clock),
-            mode=Mode(row.mode),
+            mode=Mode(settings.mode),
             last_enacted_rate_ml_min=last_enacted_rate_ml_min,
         )
         # Below the floor a fallback holds at least the last recommendation, across a restart too.

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import Field
 
 from app.schemas import examples as ex
 from app.schemas.base import AwareDatetime, Label, Out, Strict, with_examples
-
-Role = Literal["admin", "clinician", "device"]
+from app.schemas.enums import Role
 
 
 class AlarmOut(Out):
@@ -27,6 +26,11 @@ class AlarmOut(Out):
     active: bool
 
     model_config = with_examples(ex.ALARM, ex.ALARM_ACKNOWLEDGED)
+
+    @classmethod
+    def from_row(cls, row: Any) -> AlarmOut:
+        """Active until acknowledged."""
+        return cls.of(row, active=row.acknowledged_at is None)
 
 
 class AlarmPage(Out):
@@ -112,6 +116,15 @@ class GrantIn(Strict):
     token_id: str = Field(min_length=1, max_length=40)
 
     model_config = with_examples({"token_id": "tok_066280e04b8a31f0d27c15"})
+
+
+class DashboardMe(Out):
+    """What the dashboard may offer this token (GET /dashboard/api/me, not in the OpenAPI document)."""
+
+    role: Role
+    session_id: str | None
+    may_acknowledge: bool
+    may_read_history: bool
 
 
 class Health(Out):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 from datetime import UTC, datetime
-from typing import Annotated, Any
+from typing import Annotated, Any, Self
 
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
@@ -20,6 +20,28 @@ class Out(BaseModel):
     """Response bodies (also forbid extras so the OpenAPI schema is closed)."""
 
     model_config = ConfigDict(extra="forbid", from_attributes=True)
+
+    @classmethod
+    def of(cls, row: object, **computed: Any) -> Self:
+        """``cls.model_validate(row)`` (a table row: its attributes are the fields), with ``computed``
+        supplying the fields the row does not hold (a session's model version, a recommendation's
+        staleness)."""
+        return cls.model_validate(_Computed(row, computed) if computed else row)
+
+
+class _Computed:
+    """A row seen with extra attributes (what ``from_attributes`` validation reads)."""
+
+    __slots__ = ("_row", "_values")
+
+    def __init__(self, row: object, values: dict[str, Any]) -> None:
+        self._row = row
+        self._values = values
+
+    def __getattr__(self, name: str) -> Any:
+        if name in self._values:
+            return self._values[name]
+        return getattr(self._row, name)
 
 
 _RFC3339_START = re.compile(r"^\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}")

@@ -9,8 +9,7 @@ from pydantic import Field
 
 from app.schemas import examples as ex
 from app.schemas.base import JSON_INTEGER, AwareDatetime, Label, Out, Strict, with_examples
-
-JobStatus = Literal["PENDING", "RUNNING", "SUCCEEDED", "FAILED", "CANCELLED"]
+from app.schemas.enums import JobStatus, JobTrigger, ModelSource
 
 
 class FineTuneRequest(Strict):
@@ -29,7 +28,7 @@ class JobOut(Out):
     id: str
     session_id: str
     kind: Literal["fine_tune"]
-    trigger: Literal["scheduled", "on_demand"]
+    trigger: JobTrigger
     slot_min: float | None
     status: JobStatus
     created_at: datetime
@@ -54,7 +53,7 @@ class ModelVersionOut(Out):
     id: str
     version: str
     parent_id: str | None
-    source: Literal["shipped", "fine_tune"]
+    source: ModelSource
     job_id: str | None
     created_at: datetime
     sha256: str

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Literal
 
 from pydantic import Field
 
 from app.schemas import examples as ex
 from app.schemas.base import AwareDatetime, JsonInt, Out, Strict, with_examples
+from app.schemas.enums import IngestStatus
 from app.schemas.recommendations import RecommendationOut
 
 MAX_SEQ = 2**53  # JSON-safe integer range
@@ -52,7 +52,7 @@ class IngestOut(Out):
     accepted: int = Field(description="New readings stored by this request.")
     duplicates: int = Field(description="Readings already stored with the same payload (not stored again).")
     last_seq: int
-    status: Literal["ok", "warming_up"]
+    status: IngestStatus
     readings_needed: int = Field(
         description="Usable readings still needed before the encoder window is full."
     )

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Literal
+from typing import Any
 
 from pydantic import Field
 
 from app.schemas import examples as ex
 from app.schemas.base import Out, with_examples
+from app.schemas.enums import Mode
 
 
 class HorizonStep(Out):
@@ -57,7 +58,7 @@ class RecommendationOut(Out):
     rate_ml_min: float
     controller_rate_ml_min: float | None
     controller: str
-    mode: Literal["advisory", "closed_loop"]
+    mode: Mode
     model_version: str
     created_at: datetime
     reading_time: datetime
@@ -75,6 +76,11 @@ class RecommendationOut(Out):
     quality_flags: list[str]
 
     model_config = with_examples(ex.RECOMMENDATION)
+
+    @classmethod
+    def from_row(cls, row: Any, now: datetime) -> RecommendationOut:
+        """Stale from ``now`` on (the session's clock) when the row's validity has run out."""
+        return cls.of(row, stale=now >= row.valid_until)
 
 
 class RecommendationPage(Out):

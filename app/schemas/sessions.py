@@ -3,16 +3,13 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Literal, Self
+from typing import Self
 
 from pydantic import Field, model_validator
 
 from app.schemas import examples as ex
 from app.schemas.base import JsonInt, Label, Out, Strict, with_examples
-
-ControllerKind = Literal["srbf", "sq", "q", "pi"]  # "pi": PI titration, the bedside reference
-CostMode = Literal["tracking", "paper"]
-ModeName = Literal["advisory", "closed_loop"]
+from app.schemas.enums import ClockSource, ControllerKind, CostMode, FallbackPolicy, Mode, SessionStatus
 
 
 class FineTuneSchedule(Strict):
@@ -59,7 +56,7 @@ class SafetySettings(Strict):
     volume_period_min: float = Field(
         default=60.0, gt=0, le=1440, description="Trailing period of the volume cap."
     )
-    fallback: Literal["hold_last", "safe_rate"] = Field(
+    fallback: FallbackPolicy = Field(
         default="hold_last", description="On a fallback hold the last enacted rate, or give safe_rate_ml_min."
     )
     safe_rate_ml_min: float = Field(
@@ -77,7 +74,7 @@ class SafetySettings(Strict):
         le=60,
         description="An unacknowledged urgent alarm is notified again (escalated) after each this many minutes.",
     )
-    clock: Literal["server", "readings"] = Field(
+    clock: ClockSource = Field(
         default="server",
         description=(
             "server: reading times are checked against the server clock (bedside). readings: the "
@@ -88,7 +85,10 @@ class SafetySettings(Strict):
     model_config = with_examples(ex.SAFETY_DEFAULTS)
 
 
-class SessionCreate(Strict):
+class SessionSettings(Strict):
+    """A session's settings: declared once here, taken by create, stored in the session row, run by the
+    runtime (``app.runtime.patient.PatientSettings``) and recorded in the audit log."""
+
     patient_label: Label
     weight_kg: float = Field(gt=0, le=300)
     controller: ControllerKind = "srbf"
@@ -104,10 +104,12 @@ class SessionCreate(Strict):
     confidence: float = Field(default=0.95, ge=0.5, le=0.999)
     u_max_ml_min: float = Field(default=100.0, gt=0, le=1000)
     sample_interval_s: float = Field(default=6.0, ge=1, le=60)
-    mode: ModeName = "advisory"
+    mode: Mode = "advisory"
     fine_tune: FineTuneSchedule = Field(default_factory=FineTuneSchedule)
     safety: SafetySettings = Field(default_factory=SafetySettings)
 
+
+class SessionCreate(SessionSettings):
     model_config = with_examples(ex.SESSION_CREATE_MINIMAL, ex.SESSION_CREATE_FULL)
 
     @model_validator(mode="after")
@@ -131,7 +133,7 @@ class SessionUpdate(Strict):
 
 
 class ModeChange(Strict):
-    mode: ModeName
+    mode: Mode
     by: Label = Field(description="Who switched (recorded in the audit log).")
     reason: str | None = Field(default=None, max_length=500)
 
@@ -149,8 +151,8 @@ class SessionOut(Out):
     confidence: float
     u_max_ml_min: float
     sample_interval_s: float
-    mode: ModeName
-    status: Literal["open", "closed"]
+    mode: Mode
+    status: SessionStatus
     fine_tune: FineTuneSchedule
     safety: SafetySettings
     model_version: str
@@ -162,6 +164,10 @@ class SessionOut(Out):
     closed_at: datetime | None
 
     model_config = with_examples(ex.SESSION, ex.SESSION_CLOSED)
+
+    @classmethod
+    def from_row(cls, row: object, model_version: str) -> SessionOut:
+        return cls.of(row, model_version=model_version)
 
 
 class SessionPage(Out):

@@ -11,10 +11,13 @@ from sqlalchemy.orm import Session
 from app.db import repositories as repo
 from app.db.tables import AlarmRow
 from app.errors import NotFound
+from app.ids import new_id
 from app.observability import metrics
-from app.services import audit, serialize
+from app.schemas.admin import AlarmAck, AlarmOut, AlarmPage
+from app.schemas.stream import Escalation, StaleFallback
+from app.services import audit, frames
 from app.services.auth import Principal, can_see, require_role, require_session_access
-from app.services.context import ServiceContext, new_id
+from app.services.context import ServiceContext
 from models.safety.codes import EPISODE_ALARM_TYPES
 
 if TYPE_CHECKING:
@@ -69,13 +72,12 @@ def store_specs(db: Session, session_id: str, specs: Any, now: datetime) -> list
 
 
 def publish(
-    ctx: ServiceContext, stored: list[tuple[AlarmRow, bool]], extra: dict[str, Any] | None = None
+    ctx: ServiceContext, stored: list[tuple[AlarmRow, bool]], fallback: StaleFallback | None = None
 ) -> None:
     metrics.observe_alarms([(row.type, row.level) for row, _ in stored])  # stored = committed by now
     for row, push in stored:
         if push:
-            frame = {"type": "alarm", "seq": row.after_seq, "alarm": serialize.jsonable(serialize.alarm(row))}
-            ctx.broker.publish(row.session_id, {**frame, **(extra or {})})
+            ctx.broker.publish(row.session_id, frames.alarm(row, fallback=fallback))
 
 
 def note_stored(runtime: PatientRuntime, stored: list[tuple[AlarmRow, bool]]) -> None:
@@ -93,7 +95,7 @@ def escalate_due(ctx: ServiceContext, runtime: PatientRuntime, now: datetime) ->
     """
     if not runtime.urgent_open:
         return
-    interval_s = 60.0 * float(runtime.settings.safety.get("escalate_after_min", 2.0))
+    interval_s = 60.0 * runtime.settings.safety.escalate_after_min
     with ctx.db.read() as db:
         rows = repo.unacknowledged_alarms(db, runtime.session_id, "urgent")
     if not rows:
@@ -128,36 +130,31 @@ def escalate_due(ctx: ServiceContext, runtime: PatientRuntime, now: datetime) ->
                 details=details,
             )
             push = repo.silenced_until(db, row.session_id, row.type, now) is None
-            pushes.append(
-                (row, push, {"escalation": {"count": count, "unacknowledged_s": details["unacknowledged_s"]}})
-            )
-    for row, push, extra in pushes:
+            pushes.append((row, push, Escalation(count=count, unacknowledged_s=details["unacknowledged_s"])))
+    for row, push, escalation in pushes:
         if push:
-            frame = {"type": "alarm", "seq": row.after_seq, "alarm": serialize.jsonable(serialize.alarm(row))}
-            ctx.broker.publish(row.session_id, {**frame, **extra})
+            ctx.broker.publish(row.session_id, frames.alarm(row, escalation=escalation))
 
 
 def list_page(
     ctx: ServiceContext, principal: Principal, session_id: str, *, active_only: bool, limit: int, offset: int
-) -> dict[str, Any]:
+) -> AlarmPage:
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
         rows, total = repo.alarms_page(db, session_id, active_only=active_only, limit=limit, offset=offset)
-        return {"items": [serialize.alarm(r) for r in rows], "total": total, "limit": limit, "offset": offset}
+        return AlarmPage(items=[AlarmOut.from_row(r) for r in rows], total=total, limit=limit, offset=offset)
 
 
-def acknowledge(
-    ctx: ServiceContext, principal: Principal, alarm_id: str, body: dict[str, Any]
-) -> dict[str, Any]:
+def acknowledge(ctx: ServiceContext, principal: Principal, alarm_id: str, body: AlarmAck) -> AlarmOut:
     now = ctx.clock.now()
     with ctx.db.write() as db:
         row = repo.get_alarm(db, alarm_id)
         if row is None or not can_see(db, principal, row.session_id):
             raise NotFound(f"alarm {alarm_id!r} not found", field="alarm_id")
         require_role(principal, "admin", "clinician")
-        row.acknowledged_by = body["by"]
+        row.acknowledged_by = body.by
         row.acknowledged_at = now
-        silence = float(body.get("silence_min", 0.0))
+        silence = float(body.silence_min)
         row.silenced_until = now + timedelta(minutes=silence) if silence > 0 else None
         runtime = ctx.registry.get(row.session_id)
         audit.record(
@@ -167,9 +164,9 @@ def acknowledge(
             at=now,
             session_id=row.session_id,
             model_version=runtime.model_version if runtime else None,
-            details={"alarm_id": row.id, "type": row.type, "by": body["by"], "silence_min": silence},
+            details={"alarm_id": row.id, "type": row.type, "by": body.by, "silence_min": silence},
         )
-        return serialize.alarm(row)
+        return AlarmOut.from_row(row)
 
 
 def utc_from_s(seconds: float) -> datetime:

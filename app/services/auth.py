@@ -1,10 +1,10 @@
-"""Bearer tokens: generated at random, stored as SHA-256, compared in constant time; object-level access."""
+"""Authentication (bearer tokens stored as SHA-256, compared in constant time, cached) and object-level
+access. Creating, listing and revoking tokens: ``app.services.tokens``."""
 
 from __future__ import annotations
 
 import hashlib
 import hmac
-import secrets
 import threading
 from dataclasses import dataclass
 from datetime import datetime
@@ -13,17 +13,14 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from app.db import repositories as repo
-from app.db.tables import TokenRow
-from app.errors import Forbidden, Invalid, NotFound, Unauthorized
-from app.services.context import new_id
-
-ROLES = ("admin", "clinician", "device")
+from app.errors import Forbidden, NotFound, Unauthorized
+from app.schemas.enums import Role
 
 
 @dataclass(frozen=True)
 class Principal:
     token_id: str
-    role: str
+    role: Role
     label: str
     session_id: str | None  # the device's bound session
     expires_at: datetime | None = None
@@ -64,13 +61,15 @@ class TokenCache:
     """Valid tokens already authenticated by this process: digest -> Principal.
 
     Saves a database read per request. Only this process revokes tokens (POST .../revoke), and it
-    clears the cache after the revocation commits; unknown or revoked tokens are never cached.
+    clears the cache after the revocation commits; unknown or revoked tokens are never cached. It also
+    remembers which tokens this process has seen in use (their first use is audited, not every one).
     """
 
     MAX_ENTRIES = 10_000
 
     def __init__(self) -> None:
         self._by_digest: dict[str, Principal] = {}
+        self._used: set[str] = set()
         self._lock = threading.Lock()
 
     def get(self, digest: str) -> Principal | None:
@@ -84,8 +83,17 @@ class TokenCache:
             self._by_digest[digest] = principal
 
     def clear(self) -> None:
+        """Forget the authenticated tokens (after a revocation); their first use stays recorded."""
         with self._lock:
             self._by_digest.clear()
+
+    def first_use(self, token_id: str) -> bool:
+        """True the first time this process sees ``token_id`` in use."""
+        with self._lock:
+            if token_id in self._used:
+                return False
+            self._used.add(token_id)
+            return True
 
 
 def authenticate_cached(
@@ -107,7 +115,7 @@ def authenticate_cached(
     return principal
 
 
-def require_role(principal: Principal, *roles: str) -> None:
+def require_role(principal: Principal, *roles: Role) -> None:
     if principal.role not in roles:
         raise Forbidden(f"role {principal.role!r} may not do this (needs {' or '.join(roles)})")
 
@@ -129,48 +137,9 @@ def visible_session_ids(db: Session, principal: Principal) -> set[str] | None:
     return repo.granted_session_ids(db, principal.token_id)
 
 
-def require_session_access(db: Session, principal: Principal, session_id: str, *roles: str) -> None:
+def require_session_access(db: Session, principal: Principal, session_id: str, *roles: Role) -> None:
     """404 for a session the token cannot see (existence is not leaked), then 403 for a role not allowed."""
     if repo.get_session(db, session_id) is None or not can_see(db, principal, session_id):
         raise NotFound(f"session {session_id!r} not found", field="session_id")
     if roles:
         require_role(principal, *roles)
-
-
-def create_token(
-    db: Session,
-    *,
-    role: str,
-    label: str,
-    session_id: str | None,
-    now: datetime,
-    expires_at: datetime | None = None,
-) -> tuple[TokenRow, str]:
-    if role not in ROLES:
-        raise Invalid(f"role must be one of {', '.join(ROLES)}", field="role")
-    if expires_at is not None and expires_at <= now:
-        raise Invalid("expires_at must be in the future", field="expires_at")
-    if role == "device":
-        if not session_id:
-            raise Invalid("a device token needs the session it is bound to", field="session_id")
-        if repo.get_session(db, session_id) is None:
-            raise NotFound(f"session {session_id!r} not found", field="session_id")
-    elif session_id is not None and role == "admin":
-        raise Invalid("admin tokens are not bound to a session", field="session_id")
-    raw = secrets.token_urlsafe(32)
-    row = TokenRow(
-        id=new_id("tok"),
-        token_hash=hash_token(raw),
-        role=role,
-        label=label,
-        session_id=session_id if role == "device" else None,
-        created_at=now,
-        expires_at=expires_at,
-    )
-    db.add(row)
-    db.flush()
-    if role == "clinician" and session_id is not None:
-        if repo.get_session(db, session_id) is None:
-            raise NotFound(f"session {session_id!r} not found", field="session_id")
-        repo.add_grant(db, row.id, session_id)
-    return row, raw

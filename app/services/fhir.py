@@ -37,6 +37,9 @@ from fhir.resources.R4B.observation import Observation
 from pydantic import ValidationError
 
 from app.errors import Invalid
+from app.schemas.history import HistoryExport
+from app.schemas.jobs import InfusionOut
+from app.schemas.readings import MAX_SEQ, IngestOut, ReadingIn, ReadingOut
 from app.services import ingest
 from app.services.auth import Principal
 from app.services.context import ServiceContext
@@ -132,8 +135,8 @@ def _check(path: str, obs: Observation) -> tuple[datetime, float, int | None, fl
                 seq = int(str(ident.value))
             except ValueError:
                 raise Invalid(f"identifier {SEQ_SYSTEM} must be an integer", field=at("identifier")) from None
-            if seq < 0:
-                raise Invalid(f"identifier {SEQ_SYSTEM} must be >= 0", field=at("identifier"))
+            if not 0 <= seq <= MAX_SEQ:
+                raise Invalid(f"identifier {SEQ_SYSTEM} must be in [0, {MAX_SEQ}]", field=at("identifier"))
     return when.astimezone(UTC), value, seq, _delivered_rate(obs, at)
 
 
@@ -155,12 +158,12 @@ def _delivered_rate(obs: Observation, at: Any) -> float | None:
     return None
 
 
-def to_readings(body: Any, anchor: datetime | None, sample_interval_s: float) -> list[ingest.ReadingInput]:
+def to_readings(body: Any, anchor: datetime | None, sample_interval_s: float) -> list[ReadingIn]:
     """The readings of an Observation/Bundle, in seq order (pure: no database)."""
     checked = [(path, *_check(path, obs)) for path, obs in _parse(body)]
     if anchor is None:
         anchor = min(when for _, when, _, _, _ in checked)
-    by_seq: dict[int, tuple[str, ingest.ReadingInput]] = {}
+    by_seq: dict[int, tuple[str, ReadingIn]] = {}
     for path, when, value, explicit, rate in checked:
         slot = explicit
         if slot is None:
@@ -176,13 +179,12 @@ def to_readings(body: Any, anchor: datetime | None, sample_interval_s: float) ->
                 f"two Observations map to reading seq {slot} (same sample slot or identifier)",
                 field=_field(path, ("effectiveDateTime",)),
             )
-        by_seq[slot] = (path, ingest.ReadingInput(slot, when, value, rate))
+        reading = ReadingIn(seq=slot, time=when, map_mmhg=value, delivered_rate_ml_min=rate)
+        by_seq[slot] = (path, reading)
     return [reading for _, (_, reading) in sorted(by_seq.items())]
 
 
-def ingest_observations(
-    ctx: ServiceContext, principal: Principal, session_id: str, body: Any
-) -> dict[str, Any]:
+def ingest_observations(ctx: ServiceContext, principal: Principal, session_id: str, body: Any) -> IngestOut:
     runtime = open_runtime_checked(ctx, principal, session_id, *ingest.INGEST_ROLES)
     readings = to_readings(body, runtime.first_reading_time, runtime.settings.sample_interval_s)
     if len(readings) > ctx.settings.max_batch_readings:
@@ -198,16 +200,15 @@ def _subject(session_id: str) -> dict[str, Any]:
     return {"identifier": {"system": SESSION_SYSTEM, "value": session_id}}
 
 
-def _time(value: Any) -> str:
-    moment = value if isinstance(value, datetime) else datetime.fromisoformat(str(value))
+def _time(moment: datetime) -> str:
     return moment.astimezone(UTC).isoformat().replace("+00:00", "Z")
 
 
-def reading_observation(session_id: str, reading: dict[str, Any]) -> dict[str, Any]:
+def reading_observation(session_id: str, reading: ReadingOut) -> dict[str, Any]:
     obs: dict[str, Any] = {
         "resourceType": "Observation",
-        "id": f"reading-{reading['seq']}",
-        "identifier": [{"system": SEQ_SYSTEM, "value": str(reading["seq"])}],
+        "id": f"reading-{reading.seq}",
+        "identifier": [{"system": SEQ_SYSTEM, "value": str(reading.seq)}],
         "status": "final",
         "category": [
             {
@@ -221,15 +222,15 @@ def reading_observation(session_id: str, reading: dict[str, Any]) -> dict[str, A
         ],
         "code": {"coding": [{"system": LOINC, "code": MAP_CODE, "display": "Mean blood pressure"}]},
         "subject": _subject(session_id),
-        "effectiveDateTime": _time(reading["time"]),
+        "effectiveDateTime": _time(reading.time),
         "valueQuantity": {
-            "value": Decimal(repr(float(reading["map_mmhg"]))),
+            "value": Decimal(repr(float(reading.map_mmhg))),
             "unit": "mmHg",
             "system": UCUM,
             "code": "mm[Hg]",
         },
     }
-    if reading.get("delivered_rate_ml_min") is not None:
+    if reading.delivered_rate_ml_min is not None:
         obs["component"] = [
             {
                 "code": {
@@ -242,26 +243,26 @@ def reading_observation(session_id: str, reading: dict[str, Any]) -> dict[str, A
                     ]
                 },
                 "valueQuantity": {
-                    "value": Decimal(repr(float(reading["delivered_rate_ml_min"]))),
+                    "value": Decimal(repr(float(reading.delivered_rate_ml_min))),
                     "unit": "mL/min",
                     "system": UCUM,
                     "code": "mL/min",
                 },
             }
         ]
-    if reading.get("quality_flags"):
-        obs["note"] = [{"text": "quality flags: " + ", ".join(reading["quality_flags"])}]
+    if reading.quality_flags:
+        obs["note"] = [{"text": "quality flags: " + ", ".join(reading.quality_flags)}]
     return obs
 
 
-def infusion_administration(session_id: str, infusion: dict[str, Any], until: Any | None) -> dict[str, Any]:
-    period: dict[str, Any] = {"start": _time(infusion["started_at"])}
+def infusion_administration(session_id: str, infusion: InfusionOut, until: datetime | None) -> dict[str, Any]:
+    period: dict[str, Any] = {"start": _time(infusion.started_at)}
     if until is not None:
         period["end"] = _time(until)
     admin: dict[str, Any] = {
         "resourceType": "MedicationAdministration",
-        "id": "infusion-" + str(infusion["id"]).replace("_", "-"),  # FHIR ids: [A-Za-z0-9.-]
-        "identifier": [{"system": "urn:rdss:infusion", "value": infusion["id"]}],
+        "id": "infusion-" + infusion.id.replace("_", "-"),  # FHIR ids: [A-Za-z0-9.-]
+        "identifier": [{"system": "urn:rdss:infusion", "value": infusion.id}],
         "status": "completed" if until is not None else "in-progress",
         "medicationCodeableConcept": {"text": "resuscitation fluid (crystalloid), continuous infusion"},
         "subject": _subject(session_id),
@@ -269,27 +270,27 @@ def infusion_administration(session_id: str, infusion: dict[str, Any], until: An
         "dosage": {
             "route": {"text": "intravenous"},
             "rateQuantity": {
-                "value": Decimal(repr(float(infusion["rate_ml_min"]))),
+                "value": Decimal(repr(float(infusion.rate_ml_min))),
                 "unit": "mL/min",
                 "system": UCUM,
                 "code": "mL/min",
             },
         },
     }
-    if infusion.get("by"):
-        admin["performer"] = [{"actor": {"display": infusion["by"]}}]
-    if infusion.get("recommendation_id"):
-        admin["note"] = [{"text": f"enacted recommendation {infusion['recommendation_id']}"}]
+    if infusion.by:
+        admin["performer"] = [{"actor": {"display": infusion.by}}]
+    if infusion.recommendation_id:
+        admin["note"] = [{"text": f"enacted recommendation {infusion.recommendation_id}"}]
     return admin
 
 
-def history_bundle(export: dict[str, Any], now: datetime) -> dict[str, Any]:
-    """The history export (records.history) as a FHIR R4 collection Bundle, validated by fhir.resources."""
-    session_id = export["session"]["id"]
-    entries = [reading_observation(session_id, r) for r in export["readings"]]
-    infusions = sorted(export["infusions"], key=lambda i: str(i["started_at"]))
+def history_bundle(export: HistoryExport, now: datetime) -> dict[str, Any]:
+    """The history export (app.services.history) as a FHIR R4 collection Bundle, validated by fhir.resources."""
+    session_id = export.session.id
+    entries = [reading_observation(session_id, r) for r in export.readings]
+    infusions = sorted(export.infusions, key=lambda i: i.started_at)
     for i, infusion in enumerate(infusions):
-        until = infusions[i + 1]["started_at"] if i + 1 < len(infusions) else None
+        until = infusions[i + 1].started_at if i + 1 < len(infusions) else None
         entries.append(infusion_administration(session_id, infusion, until))
     for resource in entries:  # fail here, not at the receiver, if a resource breaks R4
         kind = Observation if resource["resourceType"] == "Observation" else MedicationAdministration

@@ -7,6 +7,7 @@ import hashlib
 import itertools
 import logging
 import math
+from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -14,15 +15,18 @@ import numpy as np
 from app.db import repositories as repo
 from app.db.tables import JobRow, ModelVersionRow
 from app.errors import Conflict, NotFound, TooManyJobs
+from app.ids import new_id
 from app.jsonsafe import finite_or_none
 from app.runtime import weights
 from app.runtime.patient import PatientRuntime
-from app.services import alarms, audit, serialize
+from app.schemas.enums import TERMINAL_JOB_STATES, JobStatus, JobTrigger
+from app.schemas.jobs import FineTuneRequest, JobList, JobOut
+from app.schemas.sessions import FineTuneSchedule
+from app.services import alarms, audit, frames
 from app.services.auth import Principal, can_see, require_role, require_session_access
-from app.services.context import ServiceContext, new_id
+from app.services.context import ServiceContext
 
 log = logging.getLogger(__name__)
-TERMINAL = ("SUCCEEDED", "FAILED", "CANCELLED")
 # The held-back slice of fine_tune_transition (its default holdback_fraction) and the fewest valid
 # (unflagged) readings in it that make its RMSE gate mean anything.
 HOLDBACK_FRACTION = 0.2
@@ -42,14 +46,10 @@ def job_seed(session_id: str, trigger_seq: int, seed: int | None = None) -> int:
     return derive_seed(session_seed(session_id) if seed is None else int(seed), trigger_seq)
 
 
-def schedule_slots(fine_tune: dict[str, Any]) -> list[float]:
-    if not fine_tune.get("enabled", True):
+def schedule_slots(fine_tune: FineTuneSchedule) -> list[float]:
+    if not fine_tune.enabled:
         return []
-    start, every, stop = (
-        float(fine_tune["start_min"]),
-        float(fine_tune["every_min"]),
-        float(fine_tune["stop_min"]),
-    )
+    start, every, stop = fine_tune.start_min, fine_tune.every_min, fine_tune.stop_min
     slots = []
     t = start
     while t <= stop + 1e-9:
@@ -58,7 +58,7 @@ def schedule_slots(fine_tune: dict[str, Any]) -> list[float]:
     return slots
 
 
-def maybe_schedule(ctx: ServiceContext, runtime: PatientRuntime, reading_time: Any) -> None:
+def maybe_schedule(ctx: ServiceContext, runtime: PatientRuntime, reading_time: datetime) -> None:
     """Called after each ingest: start the latest due slot's fine-tune unless done or one is active."""
     if runtime.first_reading_time is None or runtime.last_seq is None:
         return
@@ -81,14 +81,12 @@ def maybe_schedule(ctx: ServiceContext, runtime: PatientRuntime, reading_time: A
         runtime,
         trigger="scheduled",
         slot=slot,
-        epochs=int(runtime.settings.fine_tune["epochs"]),
-        window_min=float(runtime.settings.fine_tune["window_min"]),
+        epochs=runtime.settings.fine_tune.epochs,
+        window_min=runtime.settings.fine_tune.window_min,
     )
 
 
-def request(
-    ctx: ServiceContext, principal: Principal, session_id: str, body: dict[str, Any]
-) -> dict[str, Any]:
+def request(ctx: ServiceContext, principal: Principal, session_id: str, body: FineTuneRequest) -> JobOut:
     from app.services.sessions import open_runtime_checked
 
     runtime = open_runtime_checked(ctx, principal, session_id, "admin", "clinician")
@@ -106,8 +104,8 @@ def request(
         runtime,
         trigger="on_demand",
         slot=None,
-        epochs=int(body.get("epochs") or ft["epochs"]),
-        window_min=float(body.get("window_min") or ft["window_min"]),
+        epochs=int(body.epochs or ft.epochs),
+        window_min=float(body.window_min or ft.window_min),
     )
 
 
@@ -116,11 +114,11 @@ def _create_and_submit(
     principal: Principal | None,
     runtime: PatientRuntime,
     *,
-    trigger: str,
+    trigger: JobTrigger,
     slot: float | None,
     epochs: int,
     window_min: float,
-) -> dict[str, Any]:
+) -> JobOut:
     if ctx.settings.fine_tune_epochs_cap is not None:
         epochs = min(epochs, ctx.settings.fine_tune_epochs_cap)
     now = ctx.clock.now()
@@ -129,7 +127,7 @@ def _create_and_submit(
         "epochs": epochs,
         "window_min": window_min,
         "trigger_seq": trigger_seq,
-        "seed": job_seed(runtime.session_id, trigger_seq, runtime.settings.fine_tune.get("seed")),
+        "seed": job_seed(runtime.session_id, trigger_seq, runtime.settings.fine_tune.seed),
     }
     row = JobRow(
         id=new_id("job"),
@@ -156,17 +154,17 @@ def _create_and_submit(
     _publish(ctx, row)
     if not ctx.jobs.submit(row.id, lambda should_stop: _run(ctx, row.id, should_stop)):
         _finish(ctx, row.id, "FAILED", error="the job queue was full")
-    return serialize.job(row)
+    return JobOut.model_validate(row)
 
 
 def _publish(ctx: ServiceContext, row: JobRow) -> None:
-    ctx.broker.publish(row.session_id, {"type": "job", "job": serialize.jsonable(serialize.job(row))})
+    ctx.broker.publish(row.session_id, frames.job(row))
 
 
 def _finish(
     ctx: ServiceContext,
     job_id: str,
-    status: str,
+    status: JobStatus,
     *,
     error: str | None = None,
     result: dict[str, Any] | None = None,
@@ -279,9 +277,9 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
             "epochs_run": int(result.epochs_run),
             "reason": str(result.reason),
             "n_readings": int(y.size),
-            "gain_before_mmhg": _finite_or_none(result.gain_before_mmhg),
-            "gain_after_mmhg": _finite_or_none(result.gain_after_mmhg),
-            "gain_reference_mmhg": _finite_or_none(result.gain_reference_mmhg),
+            "gain_before_mmhg": finite_or_none(result.gain_before_mmhg),
+            "gain_after_mmhg": finite_or_none(result.gain_after_mmhg),
+            "gain_reference_mmhg": finite_or_none(result.gain_reference_mmhg),
             "checks": result.checks,
         }
         if result.cancelled or should_stop():
@@ -294,10 +292,6 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
     except Exception as exc:
         log.exception("fine-tune job %s failed", job_id)
         _finish(ctx, job_id, "FAILED", error=f"{type(exc).__name__}: {exc}")
-
-
-def _finite_or_none(value: float) -> float | None:
-    return float(value) if np.isfinite(value) else None
 
 
 def held_back_refusal(y: np.ndarray, mask: np.ndarray | None) -> str | None:
@@ -413,28 +407,28 @@ def _swap(
     _publish(ctx, row)
 
 
-def get(ctx: ServiceContext, principal: Principal, job_id: str) -> dict[str, Any]:
+def get(ctx: ServiceContext, principal: Principal, job_id: str) -> JobOut:
     with ctx.db.read() as db:
         row = repo.get_job(db, job_id)
         if row is None or not can_see(db, principal, row.session_id):
             raise NotFound(f"job {job_id!r} not found", field="job_id")
-        return serialize.job(row)
+        return JobOut.model_validate(row)
 
 
-def list_for_session(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
+def list_for_session(ctx: ServiceContext, principal: Principal, session_id: str) -> JobList:
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
-        return {"items": [serialize.job(r) for r in repo.session_jobs(db, session_id)]}
+        return JobList(items=[JobOut.model_validate(r) for r in repo.session_jobs(db, session_id)])
 
 
-def cancel(ctx: ServiceContext, principal: Principal, job_id: str) -> dict[str, Any]:
+def cancel(ctx: ServiceContext, principal: Principal, job_id: str) -> JobOut:
     now = ctx.clock.now()
     with ctx.db.write() as db:
         row = repo.get_job(db, job_id)
         if row is None or not can_see(db, principal, row.session_id):
             raise NotFound(f"job {job_id!r} not found", field="job_id")
         require_role(principal, "admin", "clinician")
-        if row.status in TERMINAL:
+        if row.status in TERMINAL_JOB_STATES:
             raise Conflict(f"job is already {row.status}", code="job_not_cancellable")
         if row.status == "PENDING":
             row.status, row.finished_at, row.error = "CANCELLED", now, "cancelled before it started"
@@ -450,7 +444,7 @@ def cancel(ctx: ServiceContext, principal: Principal, job_id: str) -> dict[str, 
     ctx.jobs.request_stop(job_id)  # a RUNNING job stops at its next epoch and records CANCELLED
     if row.status == "CANCELLED":
         _publish(ctx, row)
-    return serialize.job(row)
+    return JobOut.model_validate(row)
 
 
 def fail_interrupted(ctx: ServiceContext) -> list[str]:

@@ -11,46 +11,44 @@ from __future__ import annotations
 import math
 import pickle
 import time
-from dataclasses import dataclass
+from collections.abc import Sequence
 from datetime import datetime
 from typing import Any
 
 from app.db import repositories as repo
 from app.db.tables import ReadingRow, RecommendationRow
 from app.errors import Conflict, Invalid
+from app.ids import new_id
 from app.observability import metrics
 from app.runtime.patient import PatientRuntime
-from app.services import alarms, finetune, serialize
+from app.schemas.enums import Role
+from app.schemas.readings import IngestOut, ReadingIn, ReadingResult
+from app.schemas.recommendations import CapOut, HorizonStep, ReasonOut, RecommendationOut, SolverInfo
+from app.schemas.stream import StaleFallback
+from app.services import alarms, finetune, frames
 from app.services.alarms import utc_from_s
 from app.services.auth import Principal
-from app.services.context import ServiceContext, new_id
+from app.services.context import ServiceContext
 from app.services.session_clock import session_now
 from app.services.sessions import open_runtime_checked
 from app.services.timecheck import check_seq, check_time
 from models.safety import Reading, ReasonCode, SafetyDecision
 
-INGEST_ROLES = ("admin", "clinician", "device")
+INGEST_ROLES: tuple[Role, ...] = ("admin", "clinician", "device")
 RESCUE_CONTROLLER = "safety-rescue"  # what produced a profound-hypotension rescue: not the model
 
 
-@dataclass(frozen=True)
-class ReadingInput:
-    seq: int
-    time: datetime
-    map_mmhg: float
-    delivered_rate_ml_min: float | None
-
-    def same_as(self, row: ReadingRow) -> bool:
-        return (
-            row.time == self.time
-            and row.map_mmhg == self.map_mmhg
-            and row.delivered_rate_ml_min == self.delivered_rate_ml_min
-        )
+def _same(reading: ReadingIn, row: ReadingRow) -> bool:
+    return (
+        row.time == reading.time
+        and row.map_mmhg == reading.map_mmhg
+        and row.delivered_rate_ml_min == reading.delivered_rate_ml_min
+    )
 
 
 def ingest(
-    ctx: ServiceContext, principal: Principal, session_id: str, batch: list[ReadingInput]
-) -> dict[str, Any]:
+    ctx: ServiceContext, principal: Principal, session_id: str, batch: Sequence[ReadingIn]
+) -> IngestOut:
     if len(batch) > ctx.settings.max_batch_readings:
         raise Invalid(f"at most {ctx.settings.max_batch_readings} readings per batch", field="readings")
     runtime = open_runtime_checked(ctx, principal, session_id, *INGEST_ROLES)
@@ -75,8 +73,8 @@ def ingest(
 
 
 def _classify(
-    ctx: ServiceContext, runtime: PatientRuntime, batch: list[ReadingInput]
-) -> tuple[list[ReadingInput], list[ReadingInput]]:
+    ctx: ServiceContext, runtime: PatientRuntime, batch: Sequence[ReadingIn]
+) -> tuple[list[ReadingIn], list[ReadingIn]]:
     for i in range(1, len(batch)):
         if batch[i].seq <= batch[i - 1].seq:
             raise Conflict(
@@ -90,8 +88,8 @@ def _classify(
     if runtime.last_seq is None or batch[0].seq <= runtime.last_seq:
         with ctx.db.read() as db:
             stored = repo.readings_by_seq(db, runtime.session_id, [r.seq for r in batch])
-    new: list[ReadingInput] = []
-    duplicates: list[ReadingInput] = []
+    new: list[ReadingIn] = []
+    duplicates: list[ReadingIn] = []
     # The session clock is the newest *placed* reading: a flagged future time never moves it.
     placed = runtime.safety.monitor.last_time_s
     previous_seq = runtime.last_seq
@@ -101,7 +99,7 @@ def _classify(
     for i, reading in enumerate(batch):
         row = stored.get(reading.seq)
         if row is not None:
-            if not reading.same_as(row):
+            if not _same(reading, row):
                 raise Conflict(
                     f"seq {reading.seq} is already stored with a different payload",
                     field=f"readings.{i}.seq",
@@ -135,43 +133,43 @@ def _classify(
 
 
 def _original_result(
-    ctx: ServiceContext, runtime: PatientRuntime, batch: list[ReadingInput], duplicates: list[ReadingInput]
-) -> dict[str, Any]:
+    ctx: ServiceContext, runtime: PatientRuntime, batch: Sequence[ReadingIn], duplicates: list[ReadingIn]
+) -> IngestOut:
     """A batch of repeats: the result computed after its latest seq, nothing stored."""
     last = batch[-1].seq
     now = session_now(ctx, runtime)
     with ctx.db.read() as db:
         rec = repo.recommendation_after_seq(db, runtime.session_id, last)
         rows = repo.readings_by_seq(db, runtime.session_id, [r.seq for r in duplicates])
-    window = runtime.safety.encoder_window()
-    return {
-        "accepted": 0,
-        "duplicates": len(duplicates),
-        "last_seq": runtime.last_seq if runtime.last_seq is not None else last,
-        "status": "ok" if rec is not None else "warming_up",
-        "readings_needed": 0 if rec is not None else window.readings_needed,
-        "readings": [
-            {"seq": r.seq, "duplicate": True, "quality_flags": list(rows[r.seq].quality_flags)}
-            for r in duplicates
-        ],
-        "recommendation": serialize.recommendation(rec, now) if rec is not None else None,
-    }
+        window = runtime.safety.encoder_window()
+        return IngestOut(
+            accepted=0,
+            duplicates=len(duplicates),
+            last_seq=runtime.last_seq if runtime.last_seq is not None else last,
+            status="ok" if rec is not None else "warming_up",
+            readings_needed=0 if rec is not None else window.readings_needed,
+            readings=[
+                ReadingResult(seq=r.seq, duplicate=True, quality_flags=list(rows[r.seq].quality_flags))
+                for r in duplicates
+            ],
+            recommendation=RecommendationOut.from_row(rec, now) if rec is not None else None,
+        )
 
 
 def _process(
     ctx: ServiceContext,
     principal: Principal,
     runtime: PatientRuntime,
-    new: list[ReadingInput],
-    duplicates: list[ReadingInput],
-) -> dict[str, Any]:
+    new: list[ReadingIn],
+    duplicates: list[ReadingIn],
+) -> IngestOut:
     started = time.perf_counter()
     now = ctx.clock.now()
     server_now_s = now.timestamp()
     readings_clock = runtime.settings.readings_clock
     safety = runtime.safety
     rows: list[ReadingRow] = []
-    placed: list[ReadingInput] = []  # readings placed in time (a flagged future/repeated time is not)
+    placed: list[ReadingIn] = []  # readings placed in time (a flagged future/repeated time is not)
     verdict = None
     for reading in new:
         delivered = reading.delivered_rate_ml_min
@@ -247,31 +245,25 @@ def _process(
     alarms.note_stored(runtime, stored_alarms)
 
     # 3. Push frames, then maybe schedule a fine-tune (after the solve: a swap never races this step).
-    if rec_row is not None:
-        ctx.broker.publish(
-            runtime.session_id,
-            {
-                "type": "recommendation",
-                "seq": rec_row.after_seq,
-                "recommendation": serialize.jsonable(serialize.recommendation(rec_row, clock_now)),
-            },
-        )
+    served = frames.recommendation(rec_row, clock_now) if rec_row is not None else None
+    if served is not None:
+        ctx.broker.publish(runtime.session_id, served)
     alarms.publish(ctx, stored_alarms)
     if placed:  # the schedule runs on reading time (session minutes since the first placed reading)
         finetune.maybe_schedule(ctx, runtime, placed[-1].time)
     metrics.observe_ingest(rec_row, len(new), len(duplicates), started)
 
     flags_by_seq = {r.seq: list(r.quality_flags) for r in rows}
-    return {
-        "accepted": len(new),
-        "duplicates": len(duplicates),
-        "last_seq": new[-1].seq,
-        "status": "ok" if rec_row is not None else "warming_up",
-        "readings_needed": window.readings_needed,
-        "readings": [{"seq": r.seq, "duplicate": True, "quality_flags": []} for r in duplicates]
-        + [{"seq": r.seq, "duplicate": False, "quality_flags": flags_by_seq[r.seq]} for r in new],
-        "recommendation": serialize.recommendation(rec_row, clock_now) if rec_row is not None else None,
-    }
+    return IngestOut(
+        accepted=len(new),
+        duplicates=len(duplicates),
+        last_seq=new[-1].seq,
+        status="ok" if served is not None else "warming_up",
+        readings_needed=window.readings_needed,
+        readings=[ReadingResult(seq=r.seq, duplicate=True, quality_flags=[]) for r in duplicates]
+        + [ReadingResult(seq=r.seq, duplicate=False, quality_flags=flags_by_seq[r.seq]) for r in new],
+        recommendation=served.recommendation if served is not None else None,
+    )
 
 
 def _finite(value: Any) -> float | None:
@@ -282,54 +274,53 @@ def _recommendation_row(
     runtime: PatientRuntime,
     decision: SafetyDecision,
     outcome: Any,
-    reading: ReadingInput,
+    reading: ReadingIn,
     now: datetime,
     flags: list[str],
 ) -> RecommendationRow:
     result = None if decision.fallback or isinstance(outcome, BaseException) or outcome is None else outcome
-    horizon: list[dict[str, Any]] = []
-    solver: dict[str, Any] = {"status": None, "message": None, "iterations": None, "solve_ms": None}
+    horizon: list[HorizonStep] = []
+    solver = SolverInfo(status=None, message=None, iterations=None, solve_ms=None)
     if outcome is not None and not isinstance(outcome, BaseException):
-        solver = {
-            "status": str(outcome.solver_status),
-            "message": str(outcome.solver_message),
-            "iterations": int(outcome.iterations),
-            "solve_ms": float(outcome.solve_ms) if math.isfinite(outcome.solve_ms) else None,
-            "cost_mode": getattr(outcome, "cost_mode", None),
-            "disturbance_ml_min": _finite(getattr(outcome, "disturbance_ml_min", None)),
-            "disturbance_fitted": getattr(outcome, "disturbance_fitted", None),
-            "steady_state_rate_ml_min": _finite(getattr(outcome, "steady_state_rate_ml_min", None)),
-        }
+        solver = SolverInfo(
+            status=str(outcome.solver_status),
+            message=str(outcome.solver_message),
+            iterations=int(outcome.iterations),
+            solve_ms=float(outcome.solve_ms) if math.isfinite(outcome.solve_ms) else None,
+            cost_mode=getattr(outcome, "cost_mode", None),
+            disturbance_ml_min=_finite(getattr(outcome, "disturbance_ml_min", None)),
+            disturbance_fitted=getattr(outcome, "disturbance_fitted", None),
+            steady_state_rate_ml_min=_finite(getattr(outcome, "steady_state_rate_ml_min", None)),
+        )
     elif isinstance(outcome, BaseException):
-        solver["message"] = f"{type(outcome).__name__}: {outcome}"
-    reasons = [{"code": r.code.value, "level": r.level.value, "message": r.detail} for r in decision.reasons]
+        solver.message = f"{type(outcome).__name__}: {outcome}"
+    reasons = [ReasonOut(code=r.code.value, level=r.level.value, message=r.detail) for r in decision.reasons]
     if result is not None:
         dt_min = runtime.settings.sample_interval_s / 60.0
         for i in range(len(result.mean_mmhg)):
             horizon.append(
-                {
-                    "step": i + 1,
-                    "time_offset_min": round((i + 1) * dt_min, 9),
-                    "planned_rate_ml_min": float(result.planned_ml_min[i]),
-                    "predicted_map_mean_mmhg": float(result.mean_mmhg[i]),
-                    "predicted_map_sigma_mmhg": float(result.sigma_mmhg[i]),
-                    "lower_bound_mmhg": float(result.lower_mmhg[i]),
-                    "margin_mmhg": float(result.margin_mmhg[i]),
-                }
+                HorizonStep(
+                    step=i + 1,
+                    time_offset_min=round((i + 1) * dt_min, 9),
+                    planned_rate_ml_min=float(result.planned_ml_min[i]),
+                    predicted_map_mean_mmhg=float(result.mean_mmhg[i]),
+                    predicted_map_sigma_mmhg=float(result.sigma_mmhg[i]),
+                    lower_bound_mmhg=float(result.lower_mmhg[i]),
+                    margin_mmhg=float(result.margin_mmhg[i]),
+                )
             )
         # The controller's own binding limits come first; the caps after it follow in decision.reasons.
         reasons = [
-            {"code": b, "level": "info", "message": f"controller first move bound by {b}"}
-            for b in result.bound
+            ReasonOut(code=b, level="info", message=f"controller first move bound by {b}") for b in result.bound
         ] + reasons
     caps = [
-        {
-            "code": b.code.value,
-            "limit_ml_min": b.limit_ml_min,
-            "before_ml_min": b.before_ml_min,
-            "after_ml_min": b.after_ml_min,
-            "message": b.detail,
-        }
+        CapOut(
+            code=b.code.value,
+            limit_ml_min=b.limit_ml_min,
+            before_ml_min=b.before_ml_min,
+            after_ml_min=b.after_ml_min,
+            message=b.detail,
+        )
         for b in decision.caps_bound
     ]
     return RecommendationRow(
@@ -357,10 +348,11 @@ def _recommendation_row(
         min_margin_mmhg=float(result.min_margin_mmhg) if result is not None else None,
         constraint_enforced=bool(result.constraint_enforced) if result is not None else False,
         constraint_satisfied=bool(result.constraint_satisfied) if result is not None else None,
-        solver=solver,
-        horizon=horizon,
-        reasons=reasons,
-        caps_bound=caps,
+        # the JSON columns hold the wire shapes of app/schemas/recommendations.py
+        solver=solver.model_dump(),
+        horizon=[h.model_dump() for h in horizon],
+        reasons=[r.model_dump() for r in reasons],
+        caps_bound=[c.model_dump() for c in caps],
         quality_flags=list(flags),
     )
 
@@ -380,12 +372,12 @@ def stale_check(ctx: ServiceContext, runtime: PatientRuntime) -> None:
             stored = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
         alarms.note_stored(runtime, stored)
         # The stale decision is not a new recommendation (no new reading); its fallback rides on the frame.
-        fallback = {
-            "rate_ml_min": decision.rate_ml_min,
-            "fallback_reason": decision.fallback_reason.value if decision.fallback_reason else None,
-            "mode": decision.mode.value,
-            "fresh": decision.fresh,
-        }
-        alarms.publish(ctx, stored, {"fallback": fallback})
+        fallback = StaleFallback(
+            rate_ml_min=decision.rate_ml_min,
+            fallback_reason=decision.fallback_reason.value if decision.fallback_reason else None,
+            mode=decision.mode.value,
+            fresh=decision.fresh,
+        )
+        alarms.publish(ctx, stored, fallback)
     finally:
         runtime.lock.release()

@@ -4,17 +4,22 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from typing import Any
+
+from sqlalchemy.orm import Session
 
 from app.db import repositories as repo
 from app.db.tables import ModelVersionRow, SessionRow
 from app.errors import Conflict, Invalid, NotFound, NotReady, RateLimited
+from app.ids import new_id
 from app.runtime import weights
-from app.runtime.patient import PatientSettings
+from app.runtime.patient import PatientRuntime, PatientSettings
 from app.runtime.registry import RESTORE_READINGS
-from app.services import audit, serialize
+from app.schemas.enums import Role, SessionStatus
+from app.schemas.jobs import ModelVersionList, ModelVersionOut
+from app.schemas.sessions import ModeChange, SessionCreate, SessionOut, SessionPage, SessionUpdate
+from app.services import audit
 from app.services.auth import Principal, require_role, require_session_access, visible_session_ids
-from app.services.context import ServiceContext, new_id
+from app.services.context import ServiceContext
 
 log = logging.getLogger(__name__)
 
@@ -42,19 +47,20 @@ def ensure_base_version(ctx: ServiceContext) -> str:
         return row.id
 
 
-def _out(ctx: ServiceContext, db: Any, row: SessionRow) -> dict[str, Any]:
+def session_out(ctx: ServiceContext, db: Session, row: SessionRow) -> SessionOut:
+    """The session as served, with the model version it runs (the live one if it is open)."""
     runtime = ctx.registry.get(row.id)
     if runtime is not None:
         version = runtime.model_version
     else:
         mv = repo.get_model_version(db, row.model_version_id)
         version = mv.version if mv else "unknown"
-    return serialize.session(row, version)
+    return SessionOut.from_row(row, version)
 
 
-def create(ctx: ServiceContext, principal: Principal, body: dict[str, Any]) -> dict[str, Any]:
+def create(ctx: ServiceContext, principal: Principal, body: SessionCreate) -> SessionOut:
     require_role(principal, "admin", "clinician")
-    if body["u_max_ml_min"] > ctx.settings.absolute_max_rate_ml_min:
+    if body.u_max_ml_min > ctx.settings.absolute_max_rate_ml_min:
         raise Invalid(
             f"u_max_ml_min exceeds the system cap RDSS_ABSOLUTE_MAX_RATE_ML_MIN={ctx.settings.absolute_max_rate_ml_min:g}",
             field="u_max_ml_min",
@@ -73,19 +79,8 @@ def create(ctx: ServiceContext, principal: Principal, body: dict[str, Any]) -> d
             )
         row = SessionRow(
             id=new_id("ses"),
-            patient_label=body["patient_label"],
-            weight_kg=body["weight_kg"],
-            controller=body["controller"],
-            cost_mode=body["cost_mode"],
-            target_map_mmhg=body["target_map_mmhg"],
-            floor_map_mmhg=body["floor_map_mmhg"],
-            confidence=body["confidence"],
-            u_max_ml_min=body["u_max_ml_min"],
-            sample_interval_s=body["sample_interval_s"],
-            mode=body["mode"],
+            **body.model_dump(),
             status="open",
-            fine_tune=body["fine_tune"],
-            safety=body["safety"],
             model_version_id=base_id,
             last_seq=None,
             readings_count=0,
@@ -104,53 +99,36 @@ def create(ctx: ServiceContext, principal: Principal, body: dict[str, Any]) -> d
             at=now,
             session_id=row.id,
             model_version=ctx.registry.base_version,
-            details={"settings": _settings_of(row)},
+            details={"settings": body.model_dump()},
         )
     # The runtime exists only once the row is committed.
     model = weights.private_copy(ctx.registry.base_model)
     ctx.registry.build(row, model=model, model_version=ctx.registry.base_version)
-    return serialize.session(row, ctx.registry.base_version)
+    return SessionOut.from_row(row, ctx.registry.base_version)
 
 
-def _settings_of(row: SessionRow) -> dict[str, Any]:
-    keys = (
-        "patient_label",
-        "weight_kg",
-        "controller",
-        "cost_mode",
-        "target_map_mmhg",
-        "floor_map_mmhg",
-        "confidence",
-        "u_max_ml_min",
-        "sample_interval_s",
-        "mode",
-        "fine_tune",
-        "safety",
-    )
-    return {k: getattr(row, k) for k in keys}
-
-
-def get(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
+def get(ctx: ServiceContext, principal: Principal, session_id: str) -> SessionOut:
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
         row = repo.get_session(db, session_id)
         assert row is not None
-        return _out(ctx, db, row)
+        return session_out(ctx, db, row)
 
 
 def list_page(
-    ctx: ServiceContext, principal: Principal, *, status: str | None, limit: int, offset: int
-) -> dict[str, Any]:
+    ctx: ServiceContext, principal: Principal, *, status: SessionStatus | None, limit: int, offset: int
+) -> SessionPage:
     with ctx.db.read() as db:
         rows, total = repo.list_sessions(
             db, status=status, visible_ids=visible_session_ids(db, principal), limit=limit, offset=offset
         )
-        return {"items": [_out(ctx, db, r) for r in rows], "total": total, "limit": limit, "offset": offset}
+        return SessionPage(
+            items=[session_out(ctx, db, r) for r in rows], total=total, limit=limit, offset=offset
+        )
 
 
-def update(
-    ctx: ServiceContext, principal: Principal, session_id: str, changes: dict[str, Any]
-) -> dict[str, Any]:
+def update(ctx: ServiceContext, principal: Principal, session_id: str, body: SessionUpdate) -> SessionOut:
+    changes = body.model_dump(exclude_unset=True, exclude_none=True)
     now = ctx.clock.now()
     runtime = ctx.registry.get(session_id)
     lock = runtime.lock if runtime is not None else None
@@ -170,13 +148,13 @@ def update(
             u_max = changes.get("u_max_ml_min", row.u_max_ml_min)
             if u_max > ctx.settings.absolute_max_rate_ml_min:
                 raise Invalid("u_max_ml_min exceeds RDSS_ABSOLUTE_MAX_RATE_ML_MIN", field="u_max_ml_min")
-            new_clock = (changes.get("safety") or {}).get("clock", dict(row.safety).get("clock", "server"))
-            if new_clock != dict(row.safety).get("clock", "server"):
+            current = PatientSettings.model_validate(row)
+            if body.safety is not None and body.safety.clock != current.safety.clock:
                 raise Invalid(
                     "safety.clock is set when the session is created and cannot change",
                     field="safety.clock",
                 )
-            before = _settings_of(row)
+            before = current.model_dump()
             for key, value in changes.items():
                 setattr(row, key, value)
             row.updated_at = now
@@ -192,16 +170,16 @@ def update(
                 model_version=runtime.model_version if runtime else None,
                 details={"before": {k: before[k] for k in changes}, "after": changes},
             )
-            return _out(ctx, db, row)
+            return session_out(ctx, db, row)
     finally:
         if lock is not None:
             lock.release()
 
 
-def _apply_settings(ctx: ServiceContext, runtime: Any, row: SessionRow) -> None:
+def _apply_settings(ctx: ServiceContext, runtime: PatientRuntime, row: SessionRow) -> None:
     from models.safety import SessionSafety
 
-    runtime.settings = PatientSettings.from_row(row)
+    runtime.settings = PatientSettings.model_validate(row)
     cfg = runtime.settings.safety_config(
         ctx.settings.absolute_max_rate_ml_min, ctx.settings.future_tolerance_s
     )
@@ -214,9 +192,7 @@ def _apply_settings(ctx: ServiceContext, runtime: Any, row: SessionRow) -> None:
     runtime.rebuild_controller()
 
 
-def set_mode(
-    ctx: ServiceContext, principal: Principal, session_id: str, body: dict[str, Any]
-) -> dict[str, Any]:
+def set_mode(ctx: ServiceContext, principal: Principal, session_id: str, body: ModeChange) -> SessionOut:
     from models.safety import Mode
 
     now = ctx.clock.now()
@@ -229,9 +205,10 @@ def set_mode(
         if row.status != "open":
             raise Conflict("the session is closed", code="session_closed")
         before = row.mode
-        row.mode = body["mode"]
+        row.mode = body.mode
         row.updated_at = now
-        runtime.safety.set_mode(Mode(body["mode"]))
+        runtime.settings = runtime.settings.model_copy(update={"mode": body.mode})
+        runtime.safety.set_mode(Mode(body.mode))
         audit.record(
             db,
             principal,
@@ -239,12 +216,12 @@ def set_mode(
             at=now,
             session_id=session_id,
             model_version=runtime.model_version,
-            details={"from": before, "to": body["mode"], "by": body["by"], "reason": body.get("reason")},
+            details={"from": before, "to": body.mode, "by": body.by, "reason": body.reason},
         )
-        return _out(ctx, db, row)
+        return session_out(ctx, db, row)
 
 
-def close(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
+def close(ctx: ServiceContext, principal: Principal, session_id: str) -> SessionOut:
     now = ctx.clock.now()
     runtime = ctx.registry.get(session_id)
     # Lock order everywhere: the session lock first, then the database write transaction.
@@ -265,14 +242,14 @@ def close(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[st
                     session_id=session_id,
                     model_version=runtime.model_version if runtime else None,
                 )
-            out = _out(ctx, db, row)
-        if runtime is not None and out["status"] == "closed":
+            out = session_out(ctx, db, row)
+        if runtime is not None and out.status == "closed":
             runtime.open = False  # committed, still under the lock: no ingest can follow on it
             ctx.registry.remove(session_id)
     return out
 
 
-def _open_runtime(ctx: ServiceContext, session_id: str) -> Any:
+def _open_runtime(ctx: ServiceContext, session_id: str) -> PatientRuntime:
     runtime = ctx.registry.get(session_id)
     if runtime is None:
         # Closed, or unknown: let the access check decide between 404 and 409.
@@ -293,7 +270,9 @@ def _closed_or_missing(ctx: ServiceContext, session_id: str) -> Exception:
     return Conflict("the session is closed", code="session_closed")
 
 
-def open_runtime_checked(ctx: ServiceContext, principal: Principal, session_id: str, *roles: str) -> Any:
+def open_runtime_checked(
+    ctx: ServiceContext, principal: Principal, session_id: str, *roles: Role
+) -> PatientRuntime:
     """Access check first (404/403 before revealing that a session is closed), then the live runtime."""
     runtime = ctx.registry.get(session_id)
     if runtime is not None and (
@@ -326,7 +305,7 @@ def restore_all(ctx: ServiceContext) -> int:
                 RESTORE_READINGS,
                 readings_to_restore(
                     sample_interval_s=row.sample_interval_s,
-                    volume_period_min=float(dict(row.safety).get("volume_period_min", 60.0)),
+                    volume_period_min=PatientSettings.model_validate(row).safety.volume_period_min,
                 ),
             )
             recent = repo.recent_readings(db, row.id, count)
@@ -372,14 +351,10 @@ def restore_all(ctx: ServiceContext) -> int:
     return restored
 
 
-def model_versions(ctx: ServiceContext, principal: Principal, session_id: str) -> dict[str, Any]:
+def model_versions(ctx: ServiceContext, principal: Principal, session_id: str) -> ModelVersionList:
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
         row = repo.get_session(db, session_id)
         assert row is not None
-        return {
-            "items": [
-                serialize.model_version(r)
-                for r in repo.session_model_versions(db, session_id, row.model_version_id)
-            ]
-        }
+        versions = repo.session_model_versions(db, session_id, row.model_version_id)
+        return ModelVersionList(items=[ModelVersionOut.model_validate(r) for r in versions])
