@@ -104,7 +104,7 @@ def tokens_create(
     try:
         with db.write() as s:
             row, raw = create_token(
-                s, role=cast(Role, role), label=label, session_id=session, now=now, expires_at=expires
+                s, role=cast("Role", role), label=label, session_id=session, now=now, expires_at=expires
             )
             record(
                 s,

@@ -22,6 +22,9 @@ from starlette.websockets import WebSocketDisconnect
 from app.db import repositories
 from app.main import create_app
 from app.runtime.clock import ManualClock
+from app.schemas import examples as ex
+from app.schemas.recommendations import RecommendationOut
+from app.schemas.stream import RecommendationFrame
 from app.settings import Settings
 from tests.conftest import T0, bearer, new_session, new_token, post, reading
 from tests.test_durability import free_port
@@ -243,10 +246,11 @@ def test_a_client_that_stops_reading_is_closed_1013_too_slow(live_server: tuple[
     ws.send_text(json.dumps({"type": "auth", "token": token_of(admin), "since_seq": None}))
     time.sleep(0.5)
     # The client reads nothing more; the server keeps publishing ~60 KB frames (distinct ids).
+    pad = "p" * 60_000
     for i in range(400):
+        padded = {**ex.RECOMMENDATION, "id": f"rec_{i}", "reasons": [{"code": "pad", "level": "info", "message": pad}]}
         ctx.broker.publish(
-            session["id"],
-            {"type": "recommendation", "seq": i, "recommendation": {"id": f"rec_{i}", "pad": "p" * 60_000}},
+            session["id"], RecommendationFrame(seq=i, recommendation=RecommendationOut.model_validate(padded))
         )
         time.sleep(0.005)
     assert httpx.get(f"http://{address}/healthz", timeout=5).status_code == 200  # the loop is not stuck
