@@ -3,16 +3,13 @@
 from __future__ import annotations
 
 from datetime import timedelta
-from typing import TYPE_CHECKING, Annotated, cast
+from typing import Annotated
 
 import typer
 from pydantic import ValidationError
 
 from app.settings import Settings
 from models.cli.common import fail
-
-if TYPE_CHECKING:
-    from app.schemas.enums import Role
 
 cli = typer.Typer(
     name="app",
@@ -104,7 +101,7 @@ def tokens_create(
     try:
         with db.write() as s:
             row, raw = create_token(
-                s, role=cast("Role", role), label=label, session_id=session, now=now, expires_at=expires
+                s, role=role, label=label, session_id=session, now=now, expires_at=expires
             )
             record(
                 s,

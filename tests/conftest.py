@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import pytest
 from fastapi.testclient import TestClient
@@ -15,6 +16,10 @@ from app.runtime.clock import ManualClock
 from app.settings import Settings
 
 T0 = datetime(2026, 12, 13, 9, 0, 0, tzinfo=UTC)
+T = TypeVar("T")
+# The watchdog's real-time period in tests: its checks run on the manual clock, so a short period only
+# means a test waits milliseconds, not a second, for a pass (app.main.watch_once runs one directly).
+TEST_WATCHDOG_PERIOD_S = 0.05
 
 
 def iso(moment: datetime) -> str:
@@ -44,6 +49,7 @@ def settings(tmp_path: Path) -> Settings:
         job_workers=1,
         fine_tune_epochs_cap=1,
         solve_timeout_s=120.0,
+        watchdog_period_s=TEST_WATCHDOG_PERIOD_S,
     )
 
 
@@ -83,3 +89,16 @@ def new_token(
 
 def post(client: TestClient, session_id: str, headers: dict[str, str], readings: list[dict[str, Any]]) -> Any:
     return client.post(f"/v1/sessions/{session_id}/readings", json={"readings": readings}, headers=headers)
+
+
+def wait_until(predicate: Callable[[], T], timeout_s: float = 10.0, interval_s: float = 0.02) -> T:
+    """Poll ``predicate`` until it returns something truthy or ``timeout_s`` passes; its last value.
+
+    For what happens on another thread (the watchdog, a fine-tune job, a server starting): the manual
+    clock does not move by itself, so nothing here waits for time to pass, only for work to finish."""
+    deadline = time.monotonic() + timeout_s
+    value = predicate()
+    while not value and time.monotonic() < deadline:
+        time.sleep(interval_s)
+        value = predicate()
+    return value

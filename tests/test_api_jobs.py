@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 from datetime import timedelta
 from typing import Any
 
@@ -13,7 +12,7 @@ from fastapi.testclient import TestClient
 
 import models.fine_tune
 from app.runtime.clock import ManualClock
-from tests.conftest import T0, new_session, new_token, post, reading
+from tests.conftest import T0, new_session, new_token, post, reading, wait_until
 
 N_READINGS = 81
 REAL_FINE_TUNE = models.fine_tune.fine_tune_transition
@@ -100,9 +99,7 @@ def test_cancel_a_running_job_and_refuse_to_cancel_a_finished_one(
 ) -> None:
     def slow(model: Any, y: Any, u: Any, **kwargs: Any) -> Any:
         stop = kwargs["should_stop"]
-        deadline = time.monotonic() + 30
-        while not stop() and time.monotonic() < deadline:
-            time.sleep(0.02)
+        wait_until(stop, timeout_s=30)
         return dataclasses.replace(REAL_FINE_TUNE(model, y, u, epochs=0, seed=0), cancelled=stop())
 
     monkeypatch.setattr(models.fine_tune, "fine_tune_transition", slow)

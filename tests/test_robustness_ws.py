@@ -26,7 +26,7 @@ from app.schemas import examples as ex
 from app.schemas.recommendations import RecommendationOut
 from app.schemas.stream import RecommendationFrame
 from app.settings import Settings
-from tests.conftest import T0, bearer, new_session, new_token, post, reading
+from tests.conftest import T0, bearer, new_session, new_token, post, reading, wait_until
 from tests.test_durability import free_port
 
 
@@ -173,10 +173,7 @@ def live_server(tmp_path: Path) -> Iterator[tuple[str, Any]]:
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
-    deadline = time.monotonic() + 60
-    while not server.started and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert server.started
+    assert wait_until(lambda: server.started, timeout_s=60)
     try:
         yield f"127.0.0.1:{port}", app
     finally:

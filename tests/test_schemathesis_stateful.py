@@ -14,7 +14,6 @@ import re
 import subprocess
 import sys
 import threading
-import time
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from pathlib import Path
@@ -26,6 +25,7 @@ import uvicorn
 
 from app.main import create_app
 from app.settings import Settings
+from tests.conftest import wait_until
 from tests.test_durability import free_port
 
 BUDGET_S = int(os.environ.get("RDSS_SCHEMATHESIS_BUDGET_S", "45"))
@@ -61,10 +61,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, str,
     uv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error"))
     thread = threading.Thread(target=uv.run, daemon=True)
     thread.start()
-    deadline = time.monotonic() + 60
-    while not uv.started and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert uv.started
+    assert wait_until(lambda: uv.started, timeout_s=60)
     try:
         yield f"http://127.0.0.1:{port}", settings.admin_token_file.read_text().strip(), tmp
     finally:

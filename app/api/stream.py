@@ -95,9 +95,9 @@ async def stream(ws: WebSocket, session_id: str) -> None:
         }
         done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         for task in done:
-            exc = task.exception()
-            if exc is not None:
-                raise exc
+            failure = task.exception()
+            if failure is not None:
+                raise failure
     except WebSocketDisconnect:
         pass
     except TooSlow:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
@@ -30,7 +30,8 @@ from prometheus_client.registry import Collector
 if TYPE_CHECKING:
     from app.services.context import ServiceContext
 
-disable_created_metrics()  # the *_created series double the output and no dashboard reads them
+_disable_created: Callable[[], None] = disable_created_metrics  # untyped upstream
+_disable_created()  # the *_created series double the output and no dashboard reads them
 REGISTRY = CollectorRegistry(auto_describe=True)
 ProcessCollector(registry=REGISTRY)
 PlatformCollector(registry=REGISTRY)

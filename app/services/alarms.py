@@ -114,11 +114,12 @@ def escalate_due(ctx: ServiceContext, runtime: PatientRuntime, now: datetime) ->
     with ctx.db.write() as db:
         for row, count, waited_s in due:
             runtime.escalations[row.id] = count
+            escalation = Escalation(count=count, unacknowledged_s=round(waited_s, 1))
             details = {
                 "alarm_id": row.id,
                 "type": row.type,
                 "escalation": count,
-                "unacknowledged_s": round(waited_s, 1),
+                "unacknowledged_s": escalation.unacknowledged_s,
             }
             audit.record(
                 db,
@@ -130,7 +131,7 @@ def escalate_due(ctx: ServiceContext, runtime: PatientRuntime, now: datetime) ->
                 details=details,
             )
             push = repo.silenced_until(db, row.session_id, row.type, now) is None
-            pushes.append((row, push, Escalation(count=count, unacknowledged_s=details["unacknowledged_s"])))
+            pushes.append((row, push, escalation))
     for row, push, escalation in pushes:
         if push:
             ctx.broker.publish(row.session_id, frames.alarm(row, escalation=escalation))

@@ -8,7 +8,7 @@ import hmac
 import threading
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any
+from typing import Any, cast
 
 from sqlalchemy.orm import Session
 
@@ -50,7 +50,11 @@ def authenticate(db: Session, raw: str | None, now: datetime | None = None) -> P
     if row is None or not hmac.compare_digest(row.token_hash, digest) or row.revoked_at is not None:
         raise Unauthorized("invalid or revoked token")
     principal = Principal(
-        token_id=row.id, role=row.role, label=row.label, session_id=row.session_id, expires_at=row.expires_at
+        token_id=row.id,
+        role=cast(Role, row.role),  # create_token stores only ROLES
+        label=row.label,
+        session_id=row.session_id,
+        expires_at=row.expires_at,
     )
     if now is not None and principal.expired(now):
         raise Unauthorized("token expired")

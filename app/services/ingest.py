@@ -280,7 +280,16 @@ def _recommendation_row(
 ) -> RecommendationRow:
     result = None if decision.fallback or isinstance(outcome, BaseException) or outcome is None else outcome
     horizon: list[HorizonStep] = []
-    solver = SolverInfo(status=None, message=None, iterations=None, solve_ms=None)
+    solver = SolverInfo(
+        status=None,
+        message=None,
+        iterations=None,
+        solve_ms=None,
+        cost_mode=None,
+        disturbance_ml_min=None,
+        disturbance_fitted=None,
+        steady_state_rate_ml_min=None,
+    )
     if outcome is not None and not isinstance(outcome, BaseException):
         solver = SolverInfo(
             status=str(outcome.solver_status),
