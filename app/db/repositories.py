@@ -46,13 +46,6 @@ def admin_token_ever_existed(db: Session) -> bool:
     return (db.scalar(query) or 0) > 0
 
 
-def has_active_admin(db: Session) -> bool:
-    query = (
-        select(func.count())
-        .select_from(TokenRow)
-        .where(TokenRow.role == "admin", TokenRow.revoked_at.is_(None))
-    )
-    return (db.scalar(query) or 0) > 0
 
 
 def granted_session_ids(db: Session, token_id: str) -> set[str]:
@@ -150,11 +143,6 @@ def readings_by_seq(db: Session, session_id: str, seqs: Sequence[int]) -> dict[i
     return {r.seq: r for r in rows}
 
 
-def last_reading(db: Session, session_id: str) -> ReadingRow | None:
-    query = (
-        select(ReadingRow).where(ReadingRow.session_id == session_id).order_by(ReadingRow.seq.desc()).limit(1)
-    )
-    return db.scalar(query)
 
 
 def recent_readings(db: Session, session_id: str, count: int) -> list[ReadingRow]:
@@ -167,13 +155,6 @@ def recent_readings(db: Session, session_id: str, count: int) -> list[ReadingRow
     return list(reversed(db.scalars(query).all()))
 
 
-def readings_since_time(db: Session, session_id: str, since: datetime) -> Sequence[ReadingRow]:
-    query = (
-        select(ReadingRow)
-        .where(ReadingRow.session_id == session_id, ReadingRow.time >= since)
-        .order_by(ReadingRow.seq)
-    )
-    return db.scalars(query).all()
 
 
 def readings_page(db: Session, session_id: str, since_seq: int, limit: int) -> Sequence[ReadingRow]:
@@ -267,8 +248,6 @@ def scheduled_slots(db: Session, session_id: str) -> set[float]:
     return {float(v) for v in db.scalars(query).all() if v is not None}
 
 
-def count_pending_jobs(db: Session) -> int:
-    return db.scalar(select(func.count()).select_from(JobRow).where(JobRow.status == "PENDING")) or 0
 
 
 def fail_interrupted_jobs(db: Session, now: datetime, reason: str) -> list[str]:
