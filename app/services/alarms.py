@@ -10,13 +10,12 @@ from sqlalchemy.orm import Session
 
 from app.db import repositories as repo
 from app.db.tables import AlarmRow
-from app.errors import NotFound
 from app.ids import new_id
 from app.observability import metrics
 from app.schemas.admin import AlarmAck, AlarmOut, AlarmPage
 from app.schemas.stream import Escalation, StaleFallback
 from app.services import audit, frames
-from app.services.auth import Principal, can_see, require_role, require_session_access
+from app.services.auth import Principal, require_role, require_session_access, visible
 from app.services.context import ServiceContext
 from models.safety.codes import EPISODE_ALARM_TYPES
 
@@ -149,9 +148,7 @@ def list_page(
 def acknowledge(ctx: ServiceContext, principal: Principal, alarm_id: str, body: AlarmAck) -> AlarmOut:
     now = ctx.clock.now()
     with ctx.db.write() as db:
-        row = repo.get_alarm(db, alarm_id)
-        if row is None or not can_see(db, principal, row.session_id):
-            raise NotFound(f"alarm {alarm_id!r} not found", field="alarm_id")
+        row = visible(db, principal, repo.get_alarm(db, alarm_id), "alarm", alarm_id)
         require_role(principal, "admin", "clinician")
         row.acknowledged_by = body.by
         row.acknowledged_at = now

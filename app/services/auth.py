@@ -8,7 +8,7 @@ import hmac
 import threading
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any, cast
+from typing import Any, Protocol, TypeVar, cast
 
 from sqlalchemy.orm import Session
 
@@ -130,6 +130,21 @@ def can_see(db: Session, principal: Principal, session_id: str) -> bool:
     if principal.role == "device":
         return principal.session_id == session_id
     return repo.is_granted(db, principal.token_id, session_id)
+
+
+class _OfSession(Protocol):
+    @property
+    def session_id(self) -> str: ...
+
+
+Row = TypeVar("Row", bound=_OfSession)
+
+
+def visible(db: Session, principal: Principal, row: Row | None, kind: str, object_id: str) -> Row:
+    """``row`` (a job, an alarm) if the token may see its session; else 404, as for a missing one."""
+    if row is None or not can_see(db, principal, row.session_id):
+        raise NotFound(f"{kind} {object_id!r} not found", field=f"{kind}_id")
+    return row
 
 
 def visible_session_ids(db: Session, principal: Principal) -> set[str] | None:

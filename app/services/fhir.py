@@ -204,6 +204,11 @@ def _time(moment: datetime) -> str:
     return moment.astimezone(UTC).isoformat().replace("+00:00", "Z")
 
 
+def _quantity(value: float, unit: str, code: str) -> dict[str, Any]:
+    """A UCUM quantity; the value a Decimal of the float's repr (exact in the JSON, no binary noise)."""
+    return {"value": Decimal(repr(float(value))), "unit": unit, "system": UCUM, "code": code}
+
+
 def reading_observation(session_id: str, reading: ReadingOut) -> dict[str, Any]:
     obs: dict[str, Any] = {
         "resourceType": "Observation",
@@ -223,12 +228,7 @@ def reading_observation(session_id: str, reading: ReadingOut) -> dict[str, Any]:
         "code": {"coding": [{"system": LOINC, "code": MAP_CODE, "display": "Mean blood pressure"}]},
         "subject": _subject(session_id),
         "effectiveDateTime": _time(reading.time),
-        "valueQuantity": {
-            "value": Decimal(repr(float(reading.map_mmhg))),
-            "unit": "mmHg",
-            "system": UCUM,
-            "code": "mm[Hg]",
-        },
+        "valueQuantity": _quantity(reading.map_mmhg, "mmHg", "mm[Hg]"),
     }
     if reading.delivered_rate_ml_min is not None:
         obs["component"] = [
@@ -242,12 +242,7 @@ def reading_observation(session_id: str, reading: ReadingOut) -> dict[str, Any]:
                         }
                     ]
                 },
-                "valueQuantity": {
-                    "value": Decimal(repr(float(reading.delivered_rate_ml_min))),
-                    "unit": "mL/min",
-                    "system": UCUM,
-                    "code": "mL/min",
-                },
+                "valueQuantity": _quantity(reading.delivered_rate_ml_min, "mL/min", "mL/min"),
             }
         ]
     if reading.quality_flags:
@@ -269,12 +264,7 @@ def infusion_administration(session_id: str, infusion: InfusionOut, until: datet
         "effectivePeriod": period,
         "dosage": {
             "route": {"text": "intravenous"},
-            "rateQuantity": {
-                "value": Decimal(repr(float(infusion.rate_ml_min))),
-                "unit": "mL/min",
-                "system": UCUM,
-                "code": "mL/min",
-            },
+            "rateQuantity": _quantity(infusion.rate_ml_min, "mL/min", "mL/min"),
         },
     }
     if infusion.by:

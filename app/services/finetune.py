@@ -14,7 +14,7 @@ import numpy as np
 
 from app.db import repositories as repo
 from app.db.tables import JobRow, ModelVersionRow
-from app.errors import Conflict, NotFound, TooManyJobs
+from app.errors import Conflict, TooManyJobs
 from app.ids import new_id
 from app.jsonsafe import finite_or_none
 from app.runtime import weights
@@ -23,7 +23,7 @@ from app.schemas.enums import TERMINAL_JOB_STATES, JobStatus, JobTrigger
 from app.schemas.jobs import FineTuneRequest, JobList, JobOut
 from app.schemas.sessions import FineTuneSchedule
 from app.services import alarms, audit, frames
-from app.services.auth import Principal, can_see, require_role, require_session_access
+from app.services.auth import Principal, require_role, require_session_access, visible
 from app.services.context import ServiceContext
 
 log = logging.getLogger(__name__)
@@ -409,9 +409,7 @@ def _swap(
 
 def get(ctx: ServiceContext, principal: Principal, job_id: str) -> JobOut:
     with ctx.db.read() as db:
-        row = repo.get_job(db, job_id)
-        if row is None or not can_see(db, principal, row.session_id):
-            raise NotFound(f"job {job_id!r} not found", field="job_id")
+        row = visible(db, principal, repo.get_job(db, job_id), "job", job_id)
         return JobOut.model_validate(row)
 
 
@@ -424,9 +422,7 @@ def list_for_session(ctx: ServiceContext, principal: Principal, session_id: str)
 def cancel(ctx: ServiceContext, principal: Principal, job_id: str) -> JobOut:
     now = ctx.clock.now()
     with ctx.db.write() as db:
-        row = repo.get_job(db, job_id)
-        if row is None or not can_see(db, principal, row.session_id):
-            raise NotFound(f"job {job_id!r} not found", field="job_id")
+        row = visible(db, principal, repo.get_job(db, job_id), "job", job_id)
         require_role(principal, "admin", "clinician")
         if row.status in TERMINAL_JOB_STATES:
             raise Conflict(f"job is already {row.status}", code="job_not_cancellable")
