@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from datetime import UTC, datetime, timedelta
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from sqlalchemy.orm import Session
 
@@ -12,15 +12,13 @@ from app.db import repositories as repo
 from app.db.tables import AlarmRow
 from app.ids import new_id
 from app.observability import metrics
+from app.runtime.patient import PatientRuntime
 from app.schemas.admin import AlarmAck, AlarmOut, AlarmPage
 from app.schemas.stream import Escalation, StaleFallback
 from app.services import audit, frames
 from app.services.auth import Principal, require_role, require_session_access, visible
 from app.services.context import ServiceContext
 from models.safety.codes import EPISODE_ALARM_TYPES
-
-if TYPE_CHECKING:
-    from app.runtime.patient import PatientRuntime
 
 # Events are stored every time; signal conditions (stale data, artefacts, ...) are stored once until a
 # clinician acknowledges them, so a flickering signal does not bury the bedside in copies. Patient

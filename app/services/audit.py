@@ -4,16 +4,14 @@ together), record a read of patient data, and page through the trail."""
 from __future__ import annotations
 
 from datetime import datetime
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from sqlalchemy.orm import Session
 
 from app.db import repositories as repo
 from app.schemas.admin import AuditOut, AuditPage
 from app.services.auth import Principal, require_role, require_session_access, visible_session_ids
-
-if TYPE_CHECKING:
-    from app.services.context import ServiceContext
+from app.services.context import ServiceContext
 
 
 def record(

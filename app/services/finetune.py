@@ -25,6 +25,7 @@ from app.schemas.sessions import FineTuneSchedule
 from app.services import alarms, audit, frames
 from app.services.auth import Principal, require_role, require_session_access, visible
 from app.services.context import ServiceContext
+from app.services.sessions import open_runtime_checked
 
 log = logging.getLogger(__name__)
 # The held-back slice of fine_tune_transition (its default holdback_fraction) and the fewest valid
@@ -87,8 +88,6 @@ def maybe_schedule(ctx: ServiceContext, runtime: PatientRuntime, reading_time: d
 
 
 def request(ctx: ServiceContext, principal: Principal, session_id: str, body: FineTuneRequest) -> JobOut:
-    from app.services.sessions import open_runtime_checked
-
     runtime = open_runtime_checked(ctx, principal, session_id, "admin", "clinician")
     if runtime.last_seq is None:
         raise Conflict("no readings yet: nothing to fine-tune on", code="no_data")

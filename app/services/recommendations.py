@@ -8,12 +8,11 @@ from app.schemas.recommendations import RecommendationOut, RecommendationPage
 from app.services import audit
 from app.services.auth import Principal, require_session_access
 from app.services.context import ServiceContext
+from app.services.ingest import stale_check
 from app.services.session_clock import session_now
 
 
 def latest(ctx: ServiceContext, principal: Principal, session_id: str) -> RecommendationOut:
-    from app.services.ingest import stale_check
-
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
     runtime = ctx.registry.get(session_id)

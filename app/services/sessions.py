@@ -141,15 +141,13 @@ def update(ctx: ServiceContext, principal: Principal, session_id: str, body: Ses
             assert row is not None
             if row.status != "open":
                 raise Conflict("the session is closed", code="session_closed")
-            target = changes.get("target_map_mmhg", row.target_map_mmhg)
-            floor = changes.get("floor_map_mmhg", row.floor_map_mmhg)
-            if floor >= target:
-                raise Invalid("floor_map_mmhg must be below target_map_mmhg", field="floor_map_mmhg")
-            u_max = changes.get("u_max_ml_min", row.u_max_ml_min)
-            if u_max > ctx.settings.absolute_max_rate_ml_min:
-                raise Invalid("u_max_ml_min exceeds RDSS_ABSOLUTE_MAX_RATE_ML_MIN", field="u_max_ml_min")
             current = PatientSettings.model_validate(row)
-            if body.safety is not None and body.safety.clock != current.safety.clock:
+            updated = PatientSettings.model_validate({**current.model_dump(), **changes})
+            if updated.floor_map_mmhg >= updated.target_map_mmhg:
+                raise Invalid("floor_map_mmhg must be below target_map_mmhg", field="floor_map_mmhg")
+            if updated.u_max_ml_min > ctx.settings.absolute_max_rate_ml_min:
+                raise Invalid("u_max_ml_min exceeds RDSS_ABSOLUTE_MAX_RATE_ML_MIN", field="u_max_ml_min")
+            if updated.safety.clock != current.safety.clock:
                 raise Invalid(
                     "safety.clock is set when the session is created and cannot change",
                     field="safety.clock",
@@ -160,7 +158,7 @@ def update(ctx: ServiceContext, principal: Principal, session_id: str, body: Ses
             row.updated_at = now
             db.flush()
             if runtime is not None:
-                _apply_settings(ctx, runtime, row)
+                _apply_settings(ctx, runtime, updated)
             audit.record(
                 db,
                 principal,
@@ -176,10 +174,10 @@ def update(ctx: ServiceContext, principal: Principal, session_id: str, body: Ses
             lock.release()
 
 
-def _apply_settings(ctx: ServiceContext, runtime: PatientRuntime, row: SessionRow) -> None:
+def _apply_settings(ctx: ServiceContext, runtime: PatientRuntime, settings: PatientSettings) -> None:
     from models.safety import SessionSafety
 
-    runtime.settings = PatientSettings.model_validate(row)
+    runtime.settings = settings
     cfg = runtime.settings.safety_config(
         ctx.settings.absolute_max_rate_ml_min, ctx.settings.future_tolerance_s
     )
