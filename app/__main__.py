@@ -62,7 +62,7 @@ def serve(
     _migrate(settings)
     configure_json_logs(settings.log_level)
     uvicorn.run(
-        create_app(settings),
+        create_app(settings, migrate=False),  # migrated just above: once per start
         host=host or settings.host,
         port=port or settings.port,
         log_level=settings.log_level.lower(),
@@ -87,8 +87,9 @@ def tokens_create(
     from app.db.engine import Database, make_engine
     from app.errors import ServiceError
     from app.runtime.clock import SystemClock
+    from app.schemas.enums import ROLES
     from app.services.audit import record
-    from app.services.auth import ROLES, create_token
+    from app.services.tokens import create_token
 
     if role not in ROLES:
         fail(f"--role must be one of {', '.join(ROLES)}, got {role!r}")

@@ -1,29 +1,26 @@
-"""Bearer tokens: generated at random, stored as SHA-256, compared in constant time; object-level access."""
+"""Authentication (bearer tokens stored as SHA-256, compared in constant time, cached) and object-level
+access. Creating, listing and revoking tokens: ``app.services.tokens``."""
 
 from __future__ import annotations
 
 import hashlib
 import hmac
-import secrets
 import threading
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any
+from typing import Any, Protocol, TypeVar, cast
 
 from sqlalchemy.orm import Session
 
 from app.db import repositories as repo
-from app.db.tables import TokenRow
-from app.errors import Forbidden, Invalid, NotFound, Unauthorized
-from app.services.context import new_id
-
-ROLES = ("admin", "clinician", "device")
+from app.errors import Forbidden, NotFound, Unauthorized
+from app.schemas.enums import Role
 
 
 @dataclass(frozen=True)
 class Principal:
     token_id: str
-    role: str
+    role: Role
     label: str
     session_id: str | None  # the device's bound session
     expires_at: datetime | None = None
@@ -53,7 +50,11 @@ def authenticate(db: Session, raw: str | None, now: datetime | None = None) -> P
     if row is None or not hmac.compare_digest(row.token_hash, digest) or row.revoked_at is not None:
         raise Unauthorized("invalid or revoked token")
     principal = Principal(
-        token_id=row.id, role=row.role, label=row.label, session_id=row.session_id, expires_at=row.expires_at
+        token_id=row.id,
+        role=cast(Role, row.role),  # create_token stores only ROLES
+        label=row.label,
+        session_id=row.session_id,
+        expires_at=row.expires_at,
     )
     if now is not None and principal.expired(now):
         raise Unauthorized("token expired")
@@ -64,13 +65,15 @@ class TokenCache:
     """Valid tokens already authenticated by this process: digest -> Principal.
 
     Saves a database read per request. Only this process revokes tokens (POST .../revoke), and it
-    clears the cache after the revocation commits; unknown or revoked tokens are never cached.
+    clears the cache after the revocation commits; unknown or revoked tokens are never cached. It also
+    remembers which tokens this process has seen in use (their first use is audited, not every one).
     """
 
     MAX_ENTRIES = 10_000
 
     def __init__(self) -> None:
         self._by_digest: dict[str, Principal] = {}
+        self._used: set[str] = set()
         self._lock = threading.Lock()
 
     def get(self, digest: str) -> Principal | None:
@@ -84,8 +87,17 @@ class TokenCache:
             self._by_digest[digest] = principal
 
     def clear(self) -> None:
+        """Forget the authenticated tokens (after a revocation); their first use stays recorded."""
         with self._lock:
             self._by_digest.clear()
+
+    def first_use(self, token_id: str) -> bool:
+        """True the first time this process sees ``token_id`` in use."""
+        with self._lock:
+            if token_id in self._used:
+                return False
+            self._used.add(token_id)
+            return True
 
 
 def authenticate_cached(
@@ -107,7 +119,7 @@ def authenticate_cached(
     return principal
 
 
-def require_role(principal: Principal, *roles: str) -> None:
+def require_role(principal: Principal, *roles: Role) -> None:
     if principal.role not in roles:
         raise Forbidden(f"role {principal.role!r} may not do this (needs {' or '.join(roles)})")
 
@@ -120,6 +132,21 @@ def can_see(db: Session, principal: Principal, session_id: str) -> bool:
     return repo.is_granted(db, principal.token_id, session_id)
 
 
+class _OfSession(Protocol):
+    @property
+    def session_id(self) -> str: ...
+
+
+Row = TypeVar("Row", bound=_OfSession)
+
+
+def visible(db: Session, principal: Principal, row: Row | None, kind: str, object_id: str) -> Row:
+    """``row`` (a job, an alarm) if the token may see its session; else 404, as for a missing one."""
+    if row is None or not can_see(db, principal, row.session_id):
+        raise NotFound(f"{kind} {object_id!r} not found", field=f"{kind}_id")
+    return row
+
+
 def visible_session_ids(db: Session, principal: Principal) -> set[str] | None:
     """None = all sessions (admin)."""
     if principal.role == "admin":
@@ -129,48 +156,9 @@ def visible_session_ids(db: Session, principal: Principal) -> set[str] | None:
     return repo.granted_session_ids(db, principal.token_id)
 
 
-def require_session_access(db: Session, principal: Principal, session_id: str, *roles: str) -> None:
+def require_session_access(db: Session, principal: Principal, session_id: str, *roles: Role) -> None:
     """404 for a session the token cannot see (existence is not leaked), then 403 for a role not allowed."""
     if repo.get_session(db, session_id) is None or not can_see(db, principal, session_id):
         raise NotFound(f"session {session_id!r} not found", field="session_id")
     if roles:
         require_role(principal, *roles)
-
-
-def create_token(
-    db: Session,
-    *,
-    role: str,
-    label: str,
-    session_id: str | None,
-    now: datetime,
-    expires_at: datetime | None = None,
-) -> tuple[TokenRow, str]:
-    if role not in ROLES:
-        raise Invalid(f"role must be one of {', '.join(ROLES)}", field="role")
-    if expires_at is not None and expires_at <= now:
-        raise Invalid("expires_at must be in the future", field="expires_at")
-    if role == "device":
-        if not session_id:
-            raise Invalid("a device token needs the session it is bound to", field="session_id")
-        if repo.get_session(db, session_id) is None:
-            raise NotFound(f"session {session_id!r} not found", field="session_id")
-    elif session_id is not None and role == "admin":
-        raise Invalid("admin tokens are not bound to a session", field="session_id")
-    raw = secrets.token_urlsafe(32)
-    row = TokenRow(
-        id=new_id("tok"),
-        token_hash=hash_token(raw),
-        role=role,
-        label=label,
-        session_id=session_id if role == "device" else None,
-        created_at=now,
-        expires_at=expires_at,
-    )
-    db.add(row)
-    db.flush()
-    if role == "clinician" and session_id is not None:
-        if repo.get_session(db, session_id) is None:
-            raise NotFound(f"session {session_id!r} not found", field="session_id")
-        repo.add_grant(db, row.id, session_id)
-    return row, raw
