@@ -20,6 +20,7 @@ from app.observability.logs import RequestLog
 from app.runtime.broker import EventBroker
 from app.runtime.clock import Clock, SystemClock
 from app.runtime.jobs import JobRunner
+from app.runtime.leases import keep_job_leases
 from app.runtime.limits import Admission
 from app.runtime.offload import ComputePool
 from app.runtime.registry import Registry
@@ -45,7 +46,14 @@ def build_context(settings: Settings, clock: Clock) -> ServiceContext:
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     url = settings.resolved_database_url()
     upgrade(url)  # idempotent; `serve` has already run it, tests and embedded use rely on this
-    db = Database(make_engine(url, busy_timeout_ms=settings.sqlite_busy_timeout_ms))
+    db = Database(
+        make_engine(
+            url,
+            busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+            pool_size=settings.db_pool_size,
+            max_overflow=settings.db_max_overflow,
+        )
+    )
     model, card = load_uvae_ssm(settings.checkpoint_path)
     registry = Registry(
         model,
@@ -101,12 +109,14 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         app.state.ctx = ctx
         metrics.LIVE.track(ctx)
         watchdog = asyncio.create_task(_watchdog(ctx))
+        leases = asyncio.create_task(keep_job_leases(ctx))
         try:
             yield
         finally:
-            watchdog.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await watchdog
+            for task in (watchdog, leases):
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
             metrics.LIVE.untrack(ctx)
             await to_thread.run_sync(_stop, ctx)
 

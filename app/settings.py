@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import os
+import socket
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+from sqlalchemy.engine import make_url
 
 
 def _cores() -> int:
@@ -23,7 +25,10 @@ class Settings(BaseSettings):
     )
     database_url: str | None = Field(
         default=None,
-        description="SQLAlchemy URL; default sqlite:///<data_dir>/rdss.db (the embedded default).",
+        description=(
+            "SQLAlchemy URL; default sqlite:///<data_dir>/rdss.db (the embedded default); "
+            "PostgreSQL: postgresql+psycopg://user:password@host:5432/dbname."
+        ),
     )
     host: str = Field(default="127.0.0.1", description="Interface `python -m app serve` binds to.")
     port: int = Field(default=8000, ge=1, le=65535, description="TCP port `python -m app serve` listens on.")
@@ -152,6 +157,40 @@ class Settings(BaseSettings):
     sqlite_busy_timeout_ms: int = Field(
         default=5000, ge=0, le=600000, description="SQLite busy_timeout for every connection."
     )
+    db_pool_size: int = Field(
+        default=10, ge=1, le=500, description="PostgreSQL only: connections kept open per instance."
+    )
+    db_max_overflow: int = Field(
+        default=40,
+        ge=0,
+        le=1000,
+        description="PostgreSQL only: connections opened above the pool at a peak (closed when idle).",
+    )
+    instance_id: str = Field(
+        default_factory=socket.gethostname,
+        min_length=1,
+        max_length=120,
+        description="Name of this service instance in job leases (default: host name); unique per instance.",
+    )
+    job_lease_s: float = Field(
+        default=60.0,
+        ge=5,
+        le=3600,
+        description="A job's lease, renewed every third of it; an expired one is another instance's to claim.",
+    )
+
+    @field_validator("database_url")
+    @classmethod
+    def _supported_database(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        try:
+            name = make_url(value).get_backend_name()
+        except Exception as exc:
+            raise ValueError(f"not a database URL: {exc}") from None
+        if name not in ("sqlite", "postgresql", "postgres"):
+            raise ValueError("the service runs on sqlite:///... or postgresql+psycopg://...")
+        return value
 
     def resolved_database_url(self) -> str:
         if self.database_url:
@@ -167,7 +206,9 @@ def settings_table_markdown() -> str:
     """The configuration table of docs/API.md, generated from the fields above."""
     lines = ["| variable | default | description |", "|---|---|---|"]
     for name, field in Settings.model_fields.items():
-        if field.default_factory is not None:
+        if field.default_factory is socket.gethostname:
+            default = "host name"
+        elif field.default_factory is not None:
             default = "CPU cores"
         else:
             default = "null" if field.default is None else str(field.default)

@@ -103,15 +103,15 @@ def test_a_batch_failing_at_commit_leaves_the_in_memory_state_unchanged(
     clock.set(T0 + timedelta(seconds=6 * 19))
     s = new_session(client, admin, fine_tune={"enabled": False})
     good = [reading(i, 70.0 + i % 5) for i in range(20)]
-    real = repositories.advance_session
+    real = repositories.append_readings
 
     def boom(*args: Any, **kwargs: Any) -> None:
         raise OSError("disk full")
 
-    monkeypatch.setattr(repositories, "advance_session", boom)
+    monkeypatch.setattr(repositories, "append_readings", boom)
     with pytest.raises(OSError):  # the TestClient re-raises the server's exception (a 500 on the wire)
         post(client, s["id"], admin, good)
-    monkeypatch.setattr(repositories, "advance_session", real)
+    monkeypatch.setattr(repositories, "append_readings", real)
     r = post(client, s["id"], admin, good)
     assert r.status_code == 200 and r.json()["status"] == "ok"
     assert all(x["quality_flags"] == [] for x in r.json()["readings"])

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from datetime import datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import bindparam, func, select, update
+from sqlalchemy import bindparam, func, or_, select, update
 from sqlalchemy.orm import Session
 
 from app.db.tables import (
@@ -93,6 +93,46 @@ def advance_session(
         ),
         execution_options={"synchronize_session": False},
     )
+
+
+def append_readings(
+    db: Session,
+    session_id: str,
+    expected_last_seq: int | None,
+    rows: Sequence[ReadingRow],
+    first_time: datetime | None,
+    now: datetime,
+) -> bool:
+    """Store ``rows`` (ascending seq, all after ``expected_last_seq``) and advance the session, only if the
+    session's stored ``last_seq`` is still ``expected_last_seq``; False (nothing written) if not.
+
+    The conditional UPDATE comes first: it takes the session row's lock, so a second writer of the same
+    session (another thread or another service instance, on PostgreSQL) waits for the first to commit,
+    then finds last_seq moved and writes nothing instead of failing on the readings' unique key. Readings
+    of a session are thereby stored strictly in order and exactly once. (On SQLite writers are already
+    serialised by BEGIN IMMEDIATE; the check is the same.)
+    """
+    if not rows:
+        return True
+    first_reading_time = SessionRow.__table__.c.first_reading_time
+    result = db.execute(
+        update(SessionRow)
+        .where(SessionRow.id == session_id, SessionRow.last_seq.is_not_distinct_from(expected_last_seq))
+        .values(
+            last_seq=rows[-1].seq,
+            readings_count=SessionRow.readings_count + len(rows),
+            first_reading_time=func.coalesce(
+                first_reading_time, bindparam("first_time", first_time, type_=first_reading_time.type)
+            ),
+            updated_at=now,
+        ),
+        execution_options={"synchronize_session": False},
+    )
+    if getattr(result, "rowcount", 0) != 1:
+        return False
+    db.add_all(rows)
+    db.flush()
+    return True
 
 
 def list_sessions(
@@ -247,8 +287,10 @@ def last_infusion(db: Session, session_id: str) -> InfusionRow | None:
 # --- jobs ------------------------------------------------------------------------------------------
 
 
-def get_job(db: Session, job_id: str) -> JobRow | None:
-    return db.get(JobRow, job_id)
+def get_job(db: Session, job_id: str, *, for_update: bool = False) -> JobRow | None:
+    """``for_update``: lock the row until the transaction ends (writers that read, then change a job,
+    so a cancel and a claim on another thread or instance never overwrite each other)."""
+    return db.get(JobRow, job_id, with_for_update=for_update or None, populate_existing=for_update)
 
 
 def session_jobs(db: Session, session_id: str) -> Sequence[JobRow]:
@@ -271,14 +313,108 @@ def count_pending_jobs(db: Session) -> int:
     return db.scalar(select(func.count()).select_from(JobRow).where(JobRow.status == "PENDING")) or 0
 
 
-def fail_interrupted_jobs(db: Session, now: datetime, reason: str) -> list[str]:
-    """Jobs PENDING or RUNNING when the process died: mark FAILED (their thread is gone)."""
-    ids = list(db.scalars(select(JobRow.id).where(JobRow.status.in_(ACTIVE_JOB_STATES))).all())
+def fail_interrupted_jobs(
+    db: Session, now: datetime, reason: str, *, owner: str | None = None, lease_now: datetime | None = None
+) -> list[str]:
+    """Jobs PENDING or RUNNING when their process died: mark FAILED (their thread is gone).
+
+    Without ``owner``: every active job (one instance). With ``owner``: the active jobs this instance held
+    before its restart, those nobody holds, and those whose lease ran out before ``lease_now``; a job
+    another live instance holds is left alone. Locked rows (being claimed right now) are skipped."""
+    query = select(JobRow.id).where(JobRow.status.in_(ACTIVE_JOB_STATES))
+    if owner is not None:
+        query = query.where(
+            or_(
+                JobRow.claimed_by.is_(None),
+                JobRow.claimed_by == owner,
+                JobRow.lease_until.is_(None),
+                JobRow.lease_until < (lease_now or now),
+            )
+        )
+    ids = list(db.scalars(query.with_for_update(skip_locked=True)).all())
     if ids:
         db.execute(
             update(JobRow).where(JobRow.id.in_(ids)).values(status="FAILED", finished_at=now, error=reason)
         )
     return ids
+
+
+def lease_now() -> datetime:
+    """The lease clock: wall time (UTC), never a session's or a test's manual clock. Instances sharing a
+    database need clocks in step (NTP) to well within a lease."""
+    return datetime.now(UTC)
+
+
+def lease_deadline(lease_s: float, now: datetime | None = None) -> datetime:
+    return (now or lease_now()) + timedelta(seconds=lease_s)
+
+
+def _claimable(owner: str, now: datetime) -> Any:
+    """PENDING and reserved for ``owner`` or for nobody, or any active job whose lease ran out."""
+    return or_(
+        (JobRow.status == "PENDING") & (JobRow.claimed_by.is_(None) | (JobRow.claimed_by == owner)),
+        JobRow.status.in_(ACTIVE_JOB_STATES) & JobRow.lease_until.is_not(None) & (JobRow.lease_until < now),
+    )
+
+
+def _take(row: JobRow, owner: str, now: datetime, lease_s: float, started_at: datetime | None) -> JobRow:
+    row.status = "RUNNING"
+    row.started_at = started_at or now
+    row.claimed_by = owner
+    row.lease_until = now + timedelta(seconds=lease_s)
+    return row
+
+
+def claim_job(
+    db: Session,
+    job_id: str,
+    owner: str,
+    now: datetime,
+    lease_s: float,
+    *,
+    started_at: datetime | None = None,
+) -> JobRow | None:
+    """Claim one job for ``owner`` (PENDING -> RUNNING with a lease): the job row, or None if it is not
+    claimable (cancelled, finished, or held by a live lease) or another transaction is claiming it now
+    (``FOR UPDATE SKIP LOCKED``). ``now`` is the lease clock (wall time); ``started_at`` the job's."""
+    query = select(JobRow).where(JobRow.id == job_id, _claimable(owner, now))
+    row = db.scalar(query.with_for_update(skip_locked=True))
+    return None if row is None else _take(row, owner, now, lease_s, started_at)
+
+
+def claim_next_job(
+    db: Session, owner: str, now: datetime, lease_s: float, *, kind: str | None = None
+) -> JobRow | None:
+    """The oldest claimable job, claimed for ``owner``; rows other instances are claiming are skipped,
+    so concurrent claimers never wait for each other and never get the same job."""
+    query = select(JobRow).where(_claimable(owner, now))
+    if kind is not None:
+        query = query.where(JobRow.kind == kind)
+    query = query.order_by(JobRow.created_at, JobRow.id).limit(1).with_for_update(skip_locked=True)
+    row = db.scalar(query)
+    return None if row is None else _take(row, owner, now, lease_s, None)
+
+
+def renew_leases(db: Session, owner: str, now: datetime, lease_s: float) -> int:
+    """Extend the lease of every active job ``owner`` holds; the number renewed."""
+    result = db.execute(
+        update(JobRow)
+        .where(JobRow.claimed_by == owner, JobRow.status.in_(ACTIVE_JOB_STATES))
+        .values(lease_until=now + timedelta(seconds=lease_s)),
+        execution_options={"synchronize_session": False},
+    )
+    return int(getattr(result, "rowcount", 0))
+
+
+def renew_lease(db: Session, job_id: str, owner: str, now: datetime, lease_s: float) -> bool:
+    """Extend one job's lease; False if ``owner`` no longer holds it (it ran out and was re-claimed)."""
+    result = db.execute(
+        update(JobRow)
+        .where(JobRow.id == job_id, JobRow.claimed_by == owner, JobRow.status.in_(ACTIVE_JOB_STATES))
+        .values(lease_until=now + timedelta(seconds=lease_s)),
+        execution_options={"synchronize_session": False},
+    )
+    return int(getattr(result, "rowcount", 0)) == 1
 
 
 # --- alarms ----------------------------------------------------------------------------------------

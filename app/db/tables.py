@@ -161,6 +161,10 @@ class JobRow(Base):
     model_version_after: Mapped[str | None] = mapped_column(String(200))
     result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     error: Mapped[str | None] = mapped_column(Text)
+    # Which service instance holds the job (RDSS_INSTANCE_ID) and until when; a lease that ran out
+    # means the holder died and another instance may claim the job (app.db.repositories.claim_job).
+    claimed_by: Mapped[str | None] = mapped_column(String(120))
+    lease_until: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
 
 class TokenRow(Base):
@@ -217,3 +221,12 @@ AUDIT_TRIGGERS = (
 )
 for _sql in AUDIT_TRIGGERS:
     event.listen(AuditRow.__table__, "after_create", DDL(_sql).execute_if(dialect="sqlite"))
+# PostgreSQL has no RAISE in a trigger body: one plpgsql function, one statement-level trigger (migration 0004).
+PG_AUDIT_TRIGGERS = (
+    "CREATE FUNCTION audit_log_append_only() RETURNS trigger LANGUAGE plpgsql AS "
+    "$$ BEGIN RAISE EXCEPTION 'audit_log is append-only'; END $$",
+    "CREATE TRIGGER audit_log_append_only BEFORE UPDATE OR DELETE OR TRUNCATE ON audit_log "
+    "FOR EACH STATEMENT EXECUTE FUNCTION audit_log_append_only()",
+)
+for _sql in PG_AUDIT_TRIGGERS:
+    event.listen(AuditRow.__table__, "after_create", DDL(_sql).execute_if(dialect="postgresql"))

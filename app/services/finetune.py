@@ -141,6 +141,8 @@ def _create_and_submit(
         created_at=now,
         params=params,
         model_version_before=runtime.model_version,
+        claimed_by=ctx.settings.instance_id,  # reserved for this instance's runner until it claims it
+        lease_until=repo.lease_deadline(ctx.settings.job_lease_s),
     )
     with ctx.db.write() as db:
         db.add(row)
@@ -172,7 +174,7 @@ def _finish(
     result: dict[str, Any] | None = None,
 ) -> None:
     with ctx.db.write() as db:
-        row = repo.get_job(db, job_id)
+        row = repo.get_job(db, job_id, for_update=True)
         assert row is not None
         row.status = status
         row.finished_at = ctx.clock.now()
@@ -226,11 +228,16 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
 
     try:
         with ctx.db.write() as db:
-            row = repo.get_job(db, job_id)
-            if row is None or row.status != "PENDING":
-                return  # cancelled while queued
-            row.status = "RUNNING"
-            row.started_at = ctx.clock.now()
+            row = repo.claim_job(
+                db,
+                job_id,
+                ctx.settings.instance_id,
+                repo.lease_now(),
+                ctx.settings.job_lease_s,
+                started_at=ctx.clock.now(),
+            )
+            if row is None:
+                return  # cancelled while queued (or another instance holds it)
         _publish(ctx, row)
         runtime = ctx.registry.get(row.session_id)
         if runtime is None:
@@ -337,7 +344,7 @@ def _reject(
     )
     spec = make_alarm(summary["reason"], before, after, now_s=now.timestamp())
     with ctx.db.write() as db:
-        row = repo.get_job(db, job_id)
+        row = repo.get_job(db, job_id, for_update=True)
         assert row is not None
         row.status, row.finished_at, row.result = "SUCCEEDED", now, summary
         stored = alarms.store_specs(db, runtime.session_id, [spec], now)
@@ -391,7 +398,7 @@ def _swap(
             assert session_row is not None
             session_row.model_version_id = mv.id
             session_row.updated_at = now
-            row = repo.get_job(db, job_id)
+            row = repo.get_job(db, job_id, for_update=True)
             assert row is not None
             row.status, row.finished_at, row.result, row.model_version_after = (
                 "SUCCEEDED",
@@ -430,7 +437,7 @@ def list_for_session(ctx: ServiceContext, principal: Principal, session_id: str)
 def cancel(ctx: ServiceContext, principal: Principal, job_id: str) -> dict[str, Any]:
     now = ctx.clock.now()
     with ctx.db.write() as db:
-        row = repo.get_job(db, job_id)
+        row = repo.get_job(db, job_id, for_update=True)
         if row is None or not can_see(db, principal, row.session_id):
             raise NotFound(f"job {job_id!r} not found", field="job_id")
         require_role(principal, "admin", "clinician")
@@ -455,7 +462,14 @@ def cancel(ctx: ServiceContext, principal: Principal, job_id: str) -> dict[str, 
 
 def fail_interrupted(ctx: ServiceContext) -> list[str]:
     with ctx.db.write() as db:
-        ids = repo.fail_interrupted_jobs(db, ctx.clock.now(), RESTART_REASON)
+        ids = repo.fail_interrupted_jobs(
+            db,
+            ctx.clock.now(),
+            RESTART_REASON,
+            # several instances may share a PostgreSQL database: leave jobs a live instance holds alone
+            owner=None if ctx.db.backend == "sqlite" else ctx.settings.instance_id,
+            lease_now=repo.lease_now(),
+        )
         for job_id in ids:
             audit.record(db, None, "fine_tune.interrupted", at=ctx.clock.now(), details={"job_id": job_id})
     return ids

@@ -232,8 +232,11 @@ def _process(
         rec_row = _recommendation_row(runtime, decision, outcome, new[-1], now, verdict.codes())
     first_time = runtime.first_reading_time or (placed[0].time if placed else None)
     with ctx.db.write() as db:
-        db.add_all(rows)
-        repo.advance_session(db, runtime.session_id, new[-1].seq, len(new), first_time, now)
+        if not repo.append_readings(db, runtime.session_id, runtime.last_seq, rows, first_time, now):
+            raise Conflict(
+                f"the session's stored readings moved past seq {runtime.last_seq} (another writer)",
+                code="seq_out_of_order",
+            )
         if rec_row is not None:
             db.add(rec_row)
         stored_alarms = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
