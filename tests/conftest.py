@@ -1,4 +1,9 @@
-"""Shared fixtures for the service tests: an app on a fresh SQLite file with a manual clock."""
+"""Shared fixtures for the service tests: an app on a fresh database with a manual clock.
+
+The database is a fresh SQLite file; in modules marked ``both_backends`` every test that uses the
+``settings`` (or ``database_url``) fixture runs twice, on SQLite and on PostgreSQL (tests/pg.py: a
+database of its own per test, copied from a migrated template, dropped after).
+"""
 
 from __future__ import annotations
 
@@ -13,6 +18,9 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from app.runtime.clock import ManualClock
 from app.settings import Settings
+from tests import pg
+
+BACKENDS = ("sqlite", "postgresql")
 
 T0 = datetime(2026, 12, 13, 9, 0, 0, tzinfo=UTC)
 
@@ -36,10 +44,40 @@ def bearer(token: str) -> dict[str, str]:
     return {"Authorization": f"Bearer {token}"}
 
 
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    if "backend" in metafunc.fixturenames and metafunc.definition.get_closest_marker("both_backends"):
+        metafunc.parametrize("backend", BACKENDS, indirect=True)
+
+
 @pytest.fixture
-def settings(tmp_path: Path) -> Settings:
+def backend(request: pytest.FixtureRequest) -> str:
+    """The database backend of this test: "sqlite" unless the module is marked both_backends."""
+    return str(getattr(request, "param", "sqlite"))
+
+
+@pytest.fixture(scope="session")
+def pg_template() -> Iterator[pg.Template]:
+    template = pg.Template.create()  # skips (or fails under RDSS_REQUIRE_POSTGRES=1) if PG does not answer
+    yield template
+    template.drop()
+
+
+@pytest.fixture
+def database_url(backend: str, request: pytest.FixtureRequest) -> Iterator[str | None]:
+    """None for SQLite (the settings' default file in data_dir); a fresh PostgreSQL database's URL."""
+    if backend == "sqlite":
+        yield None
+        return
+    template: pg.Template = request.getfixturevalue("pg_template")
+    with template.database() as url:
+        yield url
+
+
+@pytest.fixture
+def settings(tmp_path: Path, database_url: str | None) -> Settings:
     return Settings(
         data_dir=tmp_path / "var",
+        database_url=database_url,
         compute_workers=1,
         job_workers=1,
         fine_tune_epochs_cap=1,
@@ -53,8 +91,9 @@ def clock() -> ManualClock:
 
 
 @pytest.fixture
-def client(settings: Settings, clock: ManualClock) -> Iterator[TestClient]:
+def client(settings: Settings, clock: ManualClock, backend: str) -> Iterator[TestClient]:
     with TestClient(create_app(settings, clock=clock)) as test_client:
+        assert test_client.app.state.ctx.db.backend == backend  # type: ignore[attr-defined]
         yield test_client
 
 

@@ -15,6 +15,8 @@ import models.fine_tune
 from app.runtime.clock import ManualClock
 from tests.conftest import T0, new_session, new_token, post, reading
 
+pytestmark = pytest.mark.both_backends  # SQLite and PostgreSQL (tests/conftest.py)
+
 N_READINGS = 81
 REAL_FINE_TUNE = models.fine_tune.fine_tune_transition
 

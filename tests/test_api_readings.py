@@ -7,10 +7,13 @@ import io
 import json
 from datetime import timedelta
 
+import pytest
 from fastapi.testclient import TestClient
 
 from app.runtime.clock import ManualClock
 from tests.conftest import T0, new_session, new_token, post, reading
+
+pytestmark = pytest.mark.both_backends  # SQLite and PostgreSQL (tests/conftest.py)
 
 WINDOW = 20
 

@@ -15,6 +15,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import httpx
+import pytest
+
+pytestmark = pytest.mark.both_backends  # SQLite and PostgreSQL (tests/conftest.py)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -25,9 +28,12 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def start_server(data_dir: Path, port: int, log: Path) -> subprocess.Popen[bytes]:
+def start_server(
+    data_dir: Path, port: int, log: Path, database_url: str | None = None
+) -> subprocess.Popen[bytes]:
     env = {
         **os.environ,
+        **({"RDSS_DATABASE_URL": database_url} if database_url else {}),
         "RDSS_DATA_DIR": str(data_dir),
         "RDSS_PORT": str(port),
         "RDSS_COMPUTE_WORKERS": "1",
@@ -52,10 +58,10 @@ def start_server(data_dir: Path, port: int, log: Path) -> subprocess.Popen[bytes
     raise AssertionError(f"server did not become ready:\n{log.read_text()}")
 
 
-def test_sigkill_mid_stream_loses_no_acknowledged_reading(tmp_path: Path) -> None:
+def test_sigkill_mid_stream_loses_no_acknowledged_reading(tmp_path: Path, database_url: str | None) -> None:
     data_dir, port, log = tmp_path / "var", free_port(), tmp_path / "server.log"
     base = f"http://127.0.0.1:{port}"
-    proc = start_server(data_dir, port, log)
+    proc = start_server(data_dir, port, log, database_url)
     try:
         admin = {"Authorization": f"Bearer {(data_dir / 'admin-token').read_text().strip()}"}
         session = httpx.post(
@@ -104,7 +110,7 @@ def test_sigkill_mid_stream_loses_no_acknowledged_reading(tmp_path: Path) -> Non
         if proc.poll() is None:
             proc.kill()
 
-    proc = start_server(data_dir, port, log)
+    proc = start_server(data_dir, port, log, database_url)
     try:
         stored = httpx.get(f"{url}?limit=500", headers=admin, timeout=30).json()["items"]
         stored_seqs = [r["seq"] for r in stored]

@@ -15,6 +15,8 @@ from app.settings import Settings
 from tests.conftest import bearer, new_session, post, reading
 from tests.test_api_jobs import N_READINGS, fill, forced, wait_job
 
+pytestmark = pytest.mark.both_backends  # SQLite and PostgreSQL (tests/conftest.py)
+
 
 def test_a_fine_tuned_session_comes_back_with_its_version(
     settings: Settings, clock: ManualClock, monkeypatch: pytest.MonkeyPatch
