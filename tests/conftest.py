@@ -93,7 +93,7 @@ def clock() -> ManualClock:
 @pytest.fixture
 def client(settings: Settings, clock: ManualClock, backend: str) -> Iterator[TestClient]:
     with TestClient(create_app(settings, clock=clock)) as test_client:
-        assert test_client.app.state.ctx.db.backend == backend  # type: ignore[attr-defined]
+        assert test_client.app.state.ctx.db.backend == backend
         yield test_client
 
 

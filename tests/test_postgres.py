@@ -1,0 +1,138 @@
+"""The PostgreSQL backend itself: migrations up and down on an empty database, the migrated schema equal
+to the tables, the audit log append-only, column types round-tripping (UTC datetimes, booleans, JSON
+without NaN), the engine's pool and settings. Skipped with the reason when PostgreSQL does not answer
+(a failure under RDSS_REQUIRE_POSTGRES=1, as in CI)."""
+
+from __future__ import annotations
+
+import math
+from datetime import UTC, datetime
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from pydantic import ValidationError
+from sqlalchemy import inspect, select, text
+from sqlalchemy.exc import DatabaseError
+from sqlalchemy.pool import QueuePool
+
+from app.db.engine import Database, backend, make_engine, normalize_url
+from app.db.migrate import downgrade, upgrade
+from app.db.tables import AuditRow, Base, ModelVersionRow
+from app.settings import Settings
+from tests import pg
+
+
+def test_migrations_upgrade_match_the_tables_and_downgrade_empties() -> None:
+    with pg.empty_database() as url:
+        upgrade(url)
+        engine = make_engine(url)
+        with engine.connect() as conn:
+            diff = compare_metadata(
+                MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata
+            )
+            assert diff == [], diff
+            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0004"
+            assert conn.execute(text("SHOW TimeZone")).scalar() == "UTC"
+        tables = set(inspect(engine).get_table_names())
+        assert tables == set(Base.metadata.tables) | {"alembic_version"}
+        columns = {c["name"]: c for c in inspect(engine).get_columns("readings")}
+        assert str(columns["used_by_model"]["type"]) == "BOOLEAN"
+        assert columns["id"]["autoincrement"] and "nextval" in str(columns["id"]["default"])
+        sessions = {c["name"]: c for c in inspect(engine).get_columns("sessions")}
+        assert "tracking" in str(sessions["cost_mode"]["default"])  # 0003's server default
+        for revision in ("0003", "0002", "0001"):  # one step at a time, each one clean
+            downgrade(url, revision)
+        downgrade(url)
+        assert set(inspect(engine).get_table_names()) == {"alembic_version"}
+        with engine.connect() as conn:
+            assert (
+                conn.execute(text("SELECT count(*) FROM pg_proc WHERE proname LIKE 'audit_log%'")).scalar()
+                == 0
+            )
+        upgrade(url)  # and back up again
+        assert set(inspect(engine).get_table_names()) >= set(Base.metadata.tables)
+        engine.dispose()
+
+
+def test_the_audit_log_is_append_only() -> None:
+    with pg.empty_database() as url:
+        upgrade(url)
+        engine = make_engine(url)
+        with engine.begin() as conn:
+            conn.execute(
+                text("INSERT INTO audit_log (at, actor, action, details) VALUES (now(), 'x', 'y', '{}')")
+            )
+        for statement in ("UPDATE audit_log SET actor = 'z'", "DELETE FROM audit_log", "TRUNCATE audit_log"):
+            with pytest.raises(DatabaseError, match="append-only"), engine.begin() as conn:
+                conn.execute(text(statement))
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT actor FROM audit_log")).scalars().all() == ["x"]
+        engine.dispose()
+
+
+def test_types_round_trip() -> None:
+    with pg.empty_database() as url:
+        upgrade(url)
+        db = Database(make_engine(url))
+        moment = datetime(2026, 12, 13, 9, 0, 0, 123456, tzinfo=UTC)
+        with db.write() as s:
+            s.add(
+                ModelVersionRow(
+                    id="mv",
+                    session_id=None,
+                    version="v",
+                    parent_id=None,
+                    source="shipped",
+                    job_id=None,
+                    created_at=moment,
+                    metrics={"rmse": math.nan, "ok": True, "nested": [1.5, math.inf]},
+                    sha256="0" * 64,
+                    weights=b"\x00\x01binary\xff",
+                )
+            )
+            s.add(
+                AuditRow(
+                    at=moment,
+                    actor="a",
+                    token_id=None,
+                    action="x",
+                    session_id=None,
+                    model_version=None,
+                    details={},
+                )
+            )
+        with db.read() as s:
+            row = s.get(ModelVersionRow, "mv")
+            assert row is not None
+            assert row.created_at == moment and row.created_at.tzinfo is not None
+            assert row.metrics == {"rmse": None, "ok": True, "nested": [1.5, None]}  # never NaN/inf
+            assert row.weights == b"\x00\x01binary\xff"
+            audit_id = s.scalar(select(AuditRow.id))
+            assert isinstance(audit_id, int) and audit_id >= 1  # a sequence, as on SQLite
+        db.dispose()
+
+
+def test_the_engine_uses_a_bounded_pool_and_no_sqlite_pieces() -> None:
+    pg.require_server()
+    engine = make_engine(pg.server_url(), pool_size=3, max_overflow=2)
+    assert isinstance(engine.pool, QueuePool)
+    assert engine.pool.size() == 3 and engine.pool._max_overflow == 2  # type: ignore[attr-defined]
+    assert Database(engine).backend == "postgresql"
+    with engine.connect() as conn:
+        assert conn.execute(text("SELECT current_setting('application_name')")).scalar() == "rdss"
+    engine.dispose()
+
+
+def test_urls_and_settings() -> None:
+    assert normalize_url("postgresql://u@h/db") == "postgresql+psycopg://u@h/db"
+    assert normalize_url("postgres://u@h/db") == "postgresql+psycopg://u@h/db"
+    assert normalize_url("sqlite:///x.db") == "sqlite:///x.db"
+    assert backend("postgresql+psycopg://u@h/db") == "postgresql"
+    with pytest.raises(ValueError, match="unsupported database"):
+        backend("mysql+pymysql://u@h/db")
+    assert (
+        Settings(database_url="postgresql+psycopg://u@h/db").resolved_database_url().startswith("postgresql")
+    )
+    with pytest.raises(ValidationError, match="sqlite"):
+        Settings(database_url="mysql://u@h/db")
