@@ -136,3 +136,48 @@ def test_urls_and_settings() -> None:
     )
     with pytest.raises(ValidationError, match="sqlite"):
         Settings(database_url="mysql://u@h/db")
+
+
+def test_instances_starting_together_migrate_once_and_store_the_shipped_version_once() -> None:
+    import threading
+
+    from app.db import repositories as repo
+
+    with pg.empty_database() as url:
+        errors: list[BaseException] = []
+        start = threading.Barrier(3)
+
+        def instance() -> None:
+            start.wait()
+            try:
+                upgrade(url)
+                db = Database(make_engine(url))
+                with db.write() as s:
+                    row = ModelVersionRow(
+                        id=f"mv_{threading.get_ident()}",
+                        session_id=None,
+                        version="shipped",
+                        parent_id=None,
+                        source="shipped",
+                        job_id=None,
+                        created_at=datetime.now(UTC),
+                        metrics={},
+                        sha256="0" * 64,
+                        weights=None,
+                    )
+                    repo.add_model_version_once(s, row)
+                db.dispose()
+            except BaseException as exc:
+                errors.append(exc)
+
+        threads = [threading.Thread(target=instance) for _ in range(3)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=120)
+        assert errors == []
+        engine = make_engine(url)
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalars().all() == ["0004"]
+            assert conn.execute(text("SELECT count(*) FROM model_versions")).scalar() == 1
+        engine.dispose()

@@ -20,9 +20,30 @@ def alembic_config(database_url: str) -> Config:
     return config
 
 
+# pg_advisory_xact_lock key: instances starting together on one PostgreSQL database migrate one at a
+# time (the second finds the schema at head and does nothing); any 64-bit constant unique to the app.
+MIGRATION_LOCK_KEY = 0x5244_5353_0001  # "RDSS" 1
+
+
 def upgrade(database_url: str, revision: str = "head") -> None:
     secure_sqlite_files(database_url)
-    command.upgrade(alembic_config(database_url), revision)
+    config = alembic_config(database_url)
+    if not make_url(database_url).get_backend_name().startswith("postgres"):
+        command.upgrade(config, revision)
+        return
+    from sqlalchemy import text
+
+    from app.db.engine import make_engine
+
+    engine = make_engine(database_url, pool_size=1, max_overflow=0)
+    try:
+        # One transaction: the lock, then every migration (PostgreSQL DDL is transactional), one commit.
+        with engine.begin() as conn:
+            conn.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": MIGRATION_LOCK_KEY})
+            config.attributes["connection"] = conn
+            command.upgrade(config, revision)
+    finally:
+        engine.dispose()
 
 
 def sqlite_path(database_url: str) -> Path | None:

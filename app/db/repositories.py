@@ -162,6 +162,23 @@ def model_version_by_name(db: Session, version: str) -> ModelVersionRow | None:
     return db.scalar(select(ModelVersionRow).where(ModelVersionRow.version == version))
 
 
+def add_model_version_once(db: Session, row: ModelVersionRow) -> ModelVersionRow:
+    """Store ``row`` unless a version of that name exists; the stored row either way. Instances starting
+    together on one database may both try to store the shipped version: the loser's INSERT does nothing
+    (ON CONFLICT DO NOTHING, on PostgreSQL and SQLite alike) instead of failing the start-up."""
+    dialect = db.get_bind().dialect.name
+    insert: Any
+    if dialect == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert
+    else:
+        from sqlalchemy.dialects.sqlite import insert
+    values = {c.key: getattr(row, c.key) for c in ModelVersionRow.__mapper__.column_attrs}
+    db.execute(insert(ModelVersionRow).values(**values).on_conflict_do_nothing(index_elements=["version"]))
+    stored = model_version_by_name(db, row.version)
+    assert stored is not None
+    return stored
+
+
 def session_model_versions(db: Session, session_id: str, current_id: str) -> list[ModelVersionRow]:
     """The session's lineage, oldest first: walk parent links from the current version."""
     chain: list[ModelVersionRow] = []

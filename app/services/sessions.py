@@ -38,7 +38,7 @@ def ensure_base_version(ctx: ServiceContext) -> str:
                 sha256=weights.sha256(blob),
                 weights=blob,
             )
-            db.add(row)
+            row = repo.add_model_version_once(db, row)  # another instance may be storing it right now
         return row.id
 
 
