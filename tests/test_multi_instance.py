@@ -390,3 +390,43 @@ def test_two_service_instances_on_one_session_never_store_a_reading_twice(
             assert post(a, s["id"], admin, [reading(5)]).status_code == 200
             items = a.get(f"/v1/sessions/{s['id']}/readings?limit=50", headers=admin).json()["items"]
     assert [r["seq"] for r in items] == [0, 1, 2, 3, 4, 5]
+
+
+def test_the_lease_keeper_renews_this_instances_active_jobs(settings: Settings) -> None:
+    from app.runtime.leases import renew_once
+
+    clock = ManualClock(T0)
+    with TestClient(create_app(settings.model_copy(update={"instance_id": "me"}), clock=clock)) as client:
+        ctx = client.app.state.ctx
+        admin = {"Authorization": f"Bearer {settings.admin_token_file.read_text().strip()}"}
+        sid = client.post("/v1/sessions", json={"patient_label": "x", "weight_kg": 40}, headers=admin).json()[
+            "id"
+        ]
+        soon = repo.lease_deadline(1.0)
+        with ctx.db.write() as s:
+            for job_id, owner, status in (
+                ("job_mine", "me", "RUNNING"),
+                ("job_queued", "me", "PENDING"),
+                ("job_done", "me", "SUCCEEDED"),
+                ("job_theirs", "other", "RUNNING"),
+            ):
+                s.add(
+                    JobRow(
+                        id=job_id,
+                        session_id=sid,
+                        kind="fine_tune",
+                        trigger="on_demand",
+                        status=status,
+                        created_at=T0,
+                        params={},
+                        model_version_before="base",
+                        claimed_by=owner,
+                        lease_until=soon,
+                    )
+                )
+        assert renew_once(ctx) == 2
+        with ctx.db.read() as s:
+            leases = {r.id: r.lease_until for r in s.scalars(select(JobRow)).all()}
+        floor = repo.lease_deadline(settings.job_lease_s - 5.0)
+        assert leases["job_mine"] > floor and leases["job_queued"] > floor
+        assert leases["job_done"] == soon and leases["job_theirs"] == soon
