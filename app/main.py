@@ -67,10 +67,20 @@ def build_context(settings: Settings, clock: Clock) -> ServiceContext:
         registry=registry,
         compute=ComputePool(settings.compute_workers, settings.torch_threads),
         jobs=JobRunner(settings.job_workers, settings.job_queue_max),
-        broker=EventBroker(),
+        broker=_broker(settings, url),
         clock=clock,
         admission=Admission(settings),
     )
+
+
+def _broker(settings: Settings, url: str) -> EventBroker:
+    if settings.ws_fanout == "local":
+        return EventBroker()
+    from app.runtime.pg_broker import PostgresBroker  # RDSS_WS_FANOUT=postgres: frames cross instances
+
+    broker = PostgresBroker(url)
+    broker.start()
+    return broker
 
 
 def start(ctx: ServiceContext) -> None:
@@ -148,6 +158,9 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
 
 
 def _stop(ctx: ServiceContext) -> None:
+    close_broker = getattr(ctx.broker, "close", None)
+    if close_broker is not None:
+        close_broker()
     ctx.jobs.shutdown()
     ctx.compute.shutdown()
     ctx.db.dispose()

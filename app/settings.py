@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import socket
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -177,6 +178,14 @@ class Settings(BaseSettings):
         ge=5,
         le=3600,
         description="A job's lease, renewed every third of it; an expired one is another instance's to claim.",
+    )
+
+    ws_fanout: Literal["local", "postgres"] = Field(
+        default="local",
+        description=(
+            "WebSocket frames to this instance's sockets only (local), or to every instance on the same "
+            "PostgreSQL database (postgres: LISTEN/NOTIFY)."
+        ),
     )
 
     @field_validator("database_url")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import secrets
+from pathlib import Path
 from typing import Any
 
 from anyio import to_thread
@@ -56,3 +57,44 @@ def test_a_frame_reaches_the_other_instances_subscribers_once() -> None:
     finally:
         a.close()
         b.close()
+
+
+def test_a_websocket_on_one_instance_sees_readings_ingested_on_another(
+    pg_template: pg.Template, tmp_path: Path
+) -> None:
+    """RDSS_WS_FANOUT=postgres: instance b's WebSocket gets the recommendation instance a computed."""
+    from datetime import timedelta
+
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from app.runtime.clock import ManualClock
+    from app.settings import Settings
+    from tests.conftest import T0, bearer, new_session, post, reading
+
+    clock = ManualClock(T0)
+    with pg_template.database() as url:
+
+        def instance(name: str) -> TestClient:
+            settings = Settings(
+                data_dir=tmp_path / name,
+                database_url=url,
+                instance_id=name,
+                ws_fanout="postgres",
+                compute_workers=1,
+                solve_timeout_s=120.0,
+            )
+            return TestClient(create_app(settings, clock=clock))
+
+        with instance("a") as a:
+            admin = bearer((tmp_path / "a" / "admin-token").read_text().strip())
+            s = new_session(a, admin, fine_tune={"enabled": False})
+            with instance("b") as b, b.websocket_connect(f"/v1/sessions/{s['id']}/stream") as ws:
+                ws.send_json({"type": "auth", "token": admin["Authorization"].split()[1]})
+                assert ws.receive_json()["type"] == "ready"
+                clock.set(T0 + timedelta(seconds=6 * 19))
+                body = post(a, s["id"], admin, [reading(i, 70.0 + i % 3) for i in range(20)]).json()
+                assert body["status"] == "ok"
+                frame = ws.receive_json()
+                assert frame["type"] == "recommendation" and frame["seq"] == 19
+                assert frame["recommendation"]["rate_ml_min"] == body["recommendation"]["rate_ml_min"]

@@ -7,8 +7,8 @@ compressed when its JSON is near NOTIFY's 8000-byte payload limit; one that is s
 delivered locally (logged and counted), as is everything while the database cannot be reached: frames are
 best-effort everywhere in this service, and a client that misses one replays with ``since_seq``.
 
-Not wired into the app yet (the next step of issue 14, with session ownership): the app builds a plain
-``EventBroker``; construct ``PostgresBroker(url)`` there instead and ``start()`` / ``close()`` it.
+Opt in with ``RDSS_WS_FANOUT=postgres`` (app/main.py builds it instead of ``EventBroker``). Every
+frame is one ``pg_notify`` round trip on a connection of its own, after the commit that produced it.
 """
 
 from __future__ import annotations
