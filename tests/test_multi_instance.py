@@ -158,7 +158,9 @@ def test_two_ingesters_store_every_seq_once_and_in_order(instances: tuple[Databa
     assert sorted(seqs) == list(range(target)) and len(seqs) == target  # once each, no hole
     assert row.last_seq == target - 1 and row.readings_count == target
     assert stored_by["a"] + stored_by["b"] == target
-    assert stored_by["a"] > 0 and stored_by["b"] > 0, (stored_by, conflicts)
+    # Both began at seq 0 with the same view (the barrier), so at least one append was refused: the
+    # writers did meet. (Which one wins how often is up to the scheduler; one may win every round.)
+    assert conflicts["a"] + conflicts["b"] >= 1, (stored_by, conflicts)
 
 
 def test_a_second_writer_waits_for_the_first_then_writes_nothing(
