@@ -20,6 +20,7 @@ from app.observability.logs import RequestLog
 from app.runtime.broker import EventBroker
 from app.runtime.clock import Clock, SystemClock
 from app.runtime.jobs import JobRunner
+from app.runtime.leases import keep_job_leases
 from app.runtime.limits import Admission
 from app.runtime.offload import ComputePool
 from app.runtime.registry import Registry
@@ -47,7 +48,14 @@ def build_context(settings: Settings, clock: Clock, *, migrate: bool = True) -> 
     url = settings.resolved_database_url()
     if migrate:
         upgrade(url)
-    db = Database(make_engine(url, busy_timeout_ms=settings.sqlite_busy_timeout_ms))
+    db = Database(
+        make_engine(
+            url,
+            busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+            pool_size=settings.db_pool_size,
+            max_overflow=settings.db_max_overflow,
+        )
+    )
     model, card = load_uvae_ssm(settings.checkpoint_path)
     registry = Registry(
         model,
@@ -61,10 +69,20 @@ def build_context(settings: Settings, clock: Clock, *, migrate: bool = True) -> 
         registry=registry,
         compute=ComputePool(settings.compute_workers, settings.torch_threads),
         jobs=JobRunner(settings.job_workers, settings.job_queue_max),
-        broker=EventBroker(),
+        broker=_broker(settings, url),
         clock=clock,
         admission=Admission(settings),
     )
+
+
+def _broker(settings: Settings, url: str) -> EventBroker:
+    if settings.ws_fanout == "local":
+        return EventBroker()
+    from app.runtime.pg_broker import PostgresBroker  # RDSS_WS_FANOUT=postgres: frames cross instances
+
+    broker = PostgresBroker(url)
+    broker.start()
+    return broker
 
 
 def start(ctx: ServiceContext) -> None:
@@ -109,12 +127,14 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None, 
         app.state.ctx = ctx  # read through app.api.deps.service_context (typed)
         metrics.LIVE.track(ctx)
         watchdog = asyncio.create_task(_watchdog(ctx))
+        leases = asyncio.create_task(keep_job_leases(ctx))
         try:
             yield
         finally:
-            watchdog.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await watchdog
+            for task in (watchdog, leases):
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
             metrics.LIVE.untrack(ctx)
             await to_thread.run_sync(_stop, ctx)
 
@@ -148,6 +168,9 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None, 
 
 
 def _stop(ctx: ServiceContext) -> None:
+    close_broker = getattr(ctx.broker, "close", None)
+    if close_broker is not None:
+        close_broker()
     ctx.jobs.shutdown()
     ctx.compute.shutdown()
     ctx.db.dispose()

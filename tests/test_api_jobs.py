@@ -14,6 +14,8 @@ import models.ssm.fine_tune
 from app.runtime.clock import ManualClock
 from tests.conftest import T0, new_session, new_token, post, reading, wait_until
 
+pytestmark = pytest.mark.both_backends  # SQLite and PostgreSQL (tests/conftest.py)
+
 N_READINGS = 81
 REAL_FINE_TUNE = models.ssm.fine_tune.fine_tune_transition
 
