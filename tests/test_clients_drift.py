@@ -13,8 +13,9 @@ and, for every call:
 
 WebSocket frames are not in the OpenAPI document. Each client frame is checked the same way against
 the service's frame model with the same ``type`` among what ``app/schemas/stream.py`` exports (a
-model, or a union of models joined by ``type``, read through their JSON schema); a frame the server
-module does not model yet is checked against its field list in docs/API.md. The frames the client sends
+model, or a union of models joined by ``type``, read through their JSON schema: the serialization
+schema, or the declared one where a custom serializer hides the fields); a frame the server module does
+not model (main before the typed frames) is checked against its field list in docs/API.md. The frames the client sends
 (auth, reading) must validate against the server's frame schemas.
 """
 
@@ -355,8 +356,14 @@ def _component(spec: Schema, documented_type: str) -> Schema:
     return {"$ref": f"#/components/schemas/{documented_type}Out"}
 
 
+def _served_out_frames() -> dict[str, tuple[Schema, Schema]]:
+    """What the server sends: a frame's serialization schema, or its declared (validation) schema where
+    a custom serializer hides the fields from the former."""
+    return {**_server_frames("validation"), **_server_frames("serialization")}
+
+
 def test_every_frame_the_client_reads_matches_the_server(spec: Schema) -> None:
-    served = _server_frames("serialization")
+    served = _served_out_frames()
     documented = _documented_frames()
     problems = []
     for tag, model in client_frames.FRAME_TYPES.items():
