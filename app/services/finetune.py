@@ -304,7 +304,7 @@ def held_back_refusal(y: np.ndarray, mask: np.ndarray | None) -> str | None:
     """Why the gate could not judge a fine-tune on this data, or None: when readings of the held-back
     slice (the last HOLDBACK_FRACTION) are flagged, at least MIN_VALID_HELD_BACK must remain unflagged,
     or a "0.000 -> 0.000" RMSE on carried-forward values would pass it (defence in depth beside the
-    gate in models/training.py, which owns the full rule)."""
+    gate in models/ssm/fine_tune.py, which owns the full rule)."""
     n_hold = round(HOLDBACK_FRACTION * y.size)
     flagged = 0 if mask is None else int(np.count_nonzero(np.asarray(mask, dtype=bool)[y.size - n_hold :]))
     valid = n_hold - flagged

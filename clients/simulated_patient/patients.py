@@ -3,9 +3,9 @@
 Both kinds come from ``models.simulation.patients.make_scenario_patient`` (the closed-loop area's
 factory), so the patients here bleed exactly as in the offline closed-loop reports:
 
-* ``vpg``: one BNSSM weight draw per patient (``models.bnssm.VirtualPatientGenerator``), the bleed
-  injected into its latent state; the shipped BNSSM checkpoint is loaded once for all patients.
-* ``cohort``: one cohort-generator subject (``models.cohort.PhysiologyPatient``) per patient, bled in
+* ``vpg``: one BNSSM weight draw per patient (``models.ssm.bnssm.VirtualPatientGenerator``), screened for plausibility
+  (``models.simulation.virtual_population``), the bleed given as its hemorrhage input; the shipped BNSSM checkpoint is loaded once for all patients.
+* ``cohort``: one cohort-generator subject (``models.physiology.patient.PhysiologyPatient``) per patient, bled in
   ml/min at rates calibrated to the scenario's MAP falls; dynamics the models never saw.
 * ``mixed``: even-numbered patients VPG, odd-numbered cohort.
 """

@@ -1,7 +1,7 @@
 """The UVAE-SSM as plain arrays: encoder, horizon roll-outs and their exact derivatives, without torch.
 
 The controller evaluates tiny networks thousands of times per second; torch's per-call overhead
-dominates at these sizes, so the weights are exported once (``models.nets.export_layers``) and the
+dominates at these sizes, so the weights are exported once (``models.ssm.nets.export_layers``) and the
 roll-out runs in a numba kernel that carries exact derivatives through the ``tanh`` layers:
 
 * per step, the transition Jacobian ``[dx_next/dx, dx_next/du]`` by forward mode (``L + 1`` directions;

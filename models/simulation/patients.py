@@ -3,7 +3,7 @@
 Two implementations, neither of which knows anything about controllers (the load-test client drives
 them step by step too):
 
-* ``VPGScenarioPatient``: one BNSSM weight draw (``models.bnssm.VirtualPatient``). By default
+* ``VPGScenarioPatient``: one BNSSM weight draw (``models.ssm.bnssm.VirtualPatient``). By default
   (``bleed="input"``) the bleed is the BNSSM's hemorrhage input in ml/min, calibrated per patient like
   the cohort patient's (below). With ``bleed="latent"`` it is injected the paper's way, as a
   perturbation of the latent state (paper section IV):
@@ -14,7 +14,7 @@ them step by step too):
   the model dynamics act on it afterwards (compensation, refill), as they would on a real loss.
   The injected fall per step is therefore the scenario's rate; the net fall also contains the
   model's own response to zero infusion.
-* ``CohortScenarioPatient``: a cohort-generator subject (``models.cohort.PhysiologyPatient``), which
+* ``CohortScenarioPatient``: a cohort-generator subject (``models.physiology.patient.PhysiologyPatient``), which
   the models never saw, for the model-separation check. Its bleed is in ml/min: for each event, the
   constant rate that, from the subject's untouched baseline with no infusion, lowers the noiseless
   MAP by ``rate_mmhg_per_min * duration`` over the event (Brent's method on the simulated fall).

@@ -44,29 +44,40 @@ class ScreenResult:
     fluid_rise_mmhg: float
 
 
-def _course(patient: VirtualPatient, baseline: float, rate: float, steps: int) -> np.ndarray:
+def _course(
+    patient: VirtualPatient, baseline: float, rate: float, steps: int, band: float | None = None
+) -> np.ndarray:
+    """MAP over ``steps`` readings from a steady baseline; with ``band``, stops at the first reading that
+    leaves baseline +- band (most raw draws do within the first hour: that keeps screening cheap)."""
     trial = copy.deepcopy(patient)
     trial.reset(np.full(trial.window, baseline), np.zeros(trial.window))
-    return np.array([trial.step(rate, 0.0) for _ in range(steps)])
+    out = np.empty(steps)
+    for i in range(steps):
+        out[i] = trial.step(rate, 0.0)
+        if band is not None and not abs(out[i] - baseline) <= band:
+            return out[: i + 1]
+    return out
 
 
 def screen_patient(
     patient: VirtualPatient, criteria: PlausibilityCriteria, baseline_mmhg: float = SCREEN_BASELINE_MMHG
 ) -> ScreenResult:
-    """Run the rest and fluid courses (the patient itself is not changed) and judge them."""
+    """Run the rest course, then (if it passed) the fluid course, and judge them; the patient is not changed."""
     dt_min = 0.1
-    rest = _course(patient, baseline_mmhg, 0.0, round(criteria.rest_minutes / dt_min))
-    fluid = _course(
-        patient, baseline_mmhg, criteria.responsive_rate_ml_min, round(criteria.rest_minutes / dt_min)
-    )
+    steps = round(criteria.rest_minutes / dt_min)
+    rest = _course(patient, baseline_mmhg, 0.0, steps, band=criteria.rest_band_mmhg)
     excursion = float(np.max(np.abs(rest - baseline_mmhg))) if np.all(np.isfinite(rest)) else float("inf")
+    if rest.size < steps or not excursion <= criteria.rest_band_mmhg:
+        return ScreenResult(
+            False,
+            f"rest excursion {excursion:.1f} mmHg > {criteria.rest_band_mmhg} after {rest.size * dt_min:.1f} min",
+            excursion,
+            float("nan"),
+        )
+    fluid = _course(patient, baseline_mmhg, criteria.responsive_rate_ml_min, steps)
     k = round(criteria.responsive_minutes / dt_min) - 1
     rise = float(fluid[k] - rest[k])
     low, high = criteria.map_bounds_mmhg
-    if not excursion <= criteria.rest_band_mmhg:
-        return ScreenResult(
-            False, f"rest excursion {excursion:.1f} mmHg > {criteria.rest_band_mmhg}", excursion, rise
-        )
     if not rise >= criteria.responsive_rise_mmhg:
         return ScreenResult(
             False,
