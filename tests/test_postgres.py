@@ -121,6 +121,7 @@ def test_the_engine_uses_a_bounded_pool_and_no_sqlite_pieces() -> None:
     assert Database(engine).backend == "postgresql"
     with engine.connect() as conn:
         assert conn.execute(text("SELECT current_setting('application_name')")).scalar() == "rdss"
+        assert conn.execute(text("SHOW lock_timeout")).scalar() == "15s"
     engine.dispose()
 
 

@@ -10,7 +10,8 @@ PostgreSQL (``postgresql+psycopg://...``; a bare ``postgresql://`` is taken to m
 the SQLite pieces apply. Writers run concurrently (READ COMMITTED); what must not race between writers
 or between service instances (a session's readings, claiming a job) takes row locks in
 ``app.db.repositories``. The pool is a bounded QueuePool with pre-ping and recycling; every connection
-runs with ``TimeZone=UTC`` (the tables store naive UTC, see ``app.db.tables.UTCDateTime``).
+runs with ``TimeZone=UTC`` (the tables store naive UTC, see ``app.db.tables.UTCDateTime``) and a
+``lock_timeout`` (PG_LOCK_TIMEOUT_MS).
 """
 
 from __future__ import annotations
@@ -38,6 +39,9 @@ PG_POOL_SIZE = 10
 PG_POOL_OVERFLOW = 40
 PG_POOL_TIMEOUT_S = 30.0
 PG_POOL_RECYCLE_S = 1800
+# A writer waits at most this long for a row (or the migration lock) another transaction holds, then
+# fails, instead of hanging a request thread behind a stuck instance; every transaction here is short.
+PG_LOCK_TIMEOUT_MS = 15000
 
 
 def backend(url: str) -> str:
@@ -88,7 +92,10 @@ def make_engine(
 def _make_postgres_engine(url: str, *, pool_size: int, max_overflow: int) -> Engine:
     return create_engine(
         url,
-        connect_args={"options": "-c TimeZone=UTC", "application_name": "rdss"},
+        connect_args={
+            "options": f"-c TimeZone=UTC -c lock_timeout={PG_LOCK_TIMEOUT_MS}",
+            "application_name": "rdss",
+        },
         pool_size=pool_size,
         max_overflow=max_overflow,
         pool_timeout=PG_POOL_TIMEOUT_S,
