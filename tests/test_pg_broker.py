@@ -7,21 +7,29 @@ from __future__ import annotations
 import asyncio
 import secrets
 from pathlib import Path
-from typing import Any
 
 from anyio import to_thread
 
 from app.runtime.pg_broker import PostgresBroker, decode, encode
+from app.schemas.stream import AckFrame, ErrorFrame, ServerFrame
 from tests import pg
 
 
+def _ack(seq: int) -> AckFrame:
+    return AckFrame(seq=seq, duplicate=False, status="ok", readings_needed=0, quality_flags=[])
+
+
+def _error(detail: str, seq: int | None = None) -> ErrorFrame:
+    return ErrorFrame(error="test", detail=detail, seq=seq)
+
+
 def test_payloads_round_trip_and_compress() -> None:
-    small = {"type": "ack", "seq": 3}
+    small = _ack(3)
     assert decode(encode("o", "s", small) or "") == ("o", "s", small)
-    big = {"type": "recommendation", "horizon": [{"step": i, "margin_mmhg": i * 0.25} for i in range(400)]}
+    big = _error(" ".join(f"step {i} margin {i * 0.25} mmHg" for i in range(400)))
     payload = encode("o", "s", big)
     assert payload is not None and payload[0] == "z" and decode(payload) == ("o", "s", big)
-    assert encode("o", "s", {"noise": secrets.token_hex(8000)}) is None
+    assert encode("o", "s", _error(secrets.token_hex(8000))) is None
 
 
 def test_a_frame_reaches_the_other_instances_subscribers_once() -> None:
@@ -31,10 +39,10 @@ def test_a_frame_reaches_the_other_instances_subscribers_once() -> None:
     b = PostgresBroker(pg.server_url(), channel=channel)
     a.start()
     b.start()
-    frames: list[dict[str, Any]] = [
-        {"type": "recommendation", "seq": 1, "recommendation": {"rate_ml_min": 12.5}},
-        {"type": "recommendation", "seq": 2, "horizon": [{"step": i, "x": i / 7} for i in range(300)]},
-        {"type": "alarm", "noise": secrets.token_hex(8000)},  # too large: instance a's subscribers only
+    frames: list[ServerFrame] = [
+        _ack(1),
+        _error(" ".join(f"step {i} x {i / 7:.4f}" for i in range(300)), seq=2),  # compressed
+        _error(secrets.token_hex(8000)),  # too large: instance a's subscribers only
     ]
 
     async def scenario() -> None:
@@ -48,8 +56,8 @@ def test_a_frame_reaches_the_other_instances_subscribers_once() -> None:
         await asyncio.sleep(0.5)  # nothing else arrives: no echo of a's own frames, no third on b
         assert on_a.queue.empty() and on_b.queue.empty() and other_session.queue.empty()
         # and the other direction
-        await to_thread.run_sync(b.publish, "ses_2", {"type": "ack", "seq": 9})
-        assert await asyncio.wait_for(other_session.queue.get(), 10) == {"type": "ack", "seq": 9}
+        await to_thread.run_sync(b.publish, "ses_2", _ack(9))
+        assert await asyncio.wait_for(other_session.queue.get(), 10) == _ack(9)
 
     try:
         asyncio.run(scenario())

@@ -22,6 +22,7 @@ import zlib
 from typing import Any
 
 from app.runtime.broker import EventBroker
+from app.schemas.stream import SERVER_FRAME, ServerFrame
 
 log = logging.getLogger(__name__)
 
@@ -39,19 +40,23 @@ def libpq_url(url: str) -> str:
     return parsed.set(drivername="postgresql").render_as_string(hide_password=False)
 
 
-def encode(origin: str, session_id: str, frame: dict[str, Any]) -> str | None:
-    """The NOTIFY payload, or None when even compressed it exceeds the limit."""
-    text = json.dumps({"o": origin, "s": session_id, "f": frame}, separators=(",", ":"), allow_nan=False)
+def encode(origin: str, session_id: str, frame: ServerFrame) -> str | None:
+    """The NOTIFY payload, or None when even compressed it exceeds the limit.
+
+    The frame travels as the JSON the WebSocket sends (``SERVER_FRAME``), so the receiving instance
+    validates it back into the same typed frame."""
+    body: Any = json.loads(SERVER_FRAME.dump_json(frame))
+    text = json.dumps({"o": origin, "s": session_id, "f": body}, separators=(",", ":"), allow_nan=False)
     if len(text.encode()) <= PAYLOAD_LIMIT:
         return "j" + text
     packed = "z" + base64.b64encode(zlib.compress(text.encode(), 6)).decode("ascii")
     return packed if len(packed) <= PAYLOAD_LIMIT else None
 
 
-def decode(payload: str) -> tuple[str, str, dict[str, Any]]:
+def decode(payload: str) -> tuple[str, str, ServerFrame]:
     text = payload[1:] if payload[0] == "j" else zlib.decompress(base64.b64decode(payload[1:])).decode()
     message = json.loads(text)
-    return str(message["o"]), str(message["s"]), dict(message["f"])
+    return str(message["o"]), str(message["s"]), SERVER_FRAME.validate_python(message["f"])
 
 
 class PostgresBroker(EventBroker):
@@ -85,7 +90,7 @@ class PostgresBroker(EventBroker):
                 self._send_conn.close()
                 self._send_conn = None
 
-    def publish(self, session_id: str, frame: dict[str, Any]) -> None:
+    def publish(self, session_id: str, frame: ServerFrame) -> None:
         super().publish(session_id, frame)
         try:
             payload = encode(self.origin, session_id, frame)
