@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Any
 
@@ -219,8 +220,10 @@ AUDIT_TRIGGERS = (
     "CREATE TRIGGER audit_log_no_delete BEFORE DELETE ON audit_log "
     "BEGIN SELECT RAISE(ABORT, 'audit_log is append-only'); END",
 )
+# SQLAlchemy's DDL constructor carries no annotations; one typed alias keeps `mypy --strict app/` clean.
+_ddl: Callable[[str], DDL] = DDL
 for _sql in AUDIT_TRIGGERS:
-    event.listen(AuditRow.__table__, "after_create", DDL(_sql).execute_if(dialect="sqlite"))
+    event.listen(AuditRow.__table__, "after_create", _ddl(_sql).execute_if(dialect="sqlite"))
 # PostgreSQL has no RAISE in a trigger body: one plpgsql function, one statement-level trigger (migration 0004).
 PG_AUDIT_TRIGGERS = (
     "CREATE FUNCTION audit_log_append_only() RETURNS trigger LANGUAGE plpgsql AS "
@@ -229,4 +232,4 @@ PG_AUDIT_TRIGGERS = (
     "FOR EACH STATEMENT EXECUTE FUNCTION audit_log_append_only()",
 )
 for _sql in PG_AUDIT_TRIGGERS:
-    event.listen(AuditRow.__table__, "after_create", DDL(_sql).execute_if(dialect="postgresql"))
+    event.listen(AuditRow.__table__, "after_create", _ddl(_sql).execute_if(dialect="postgresql"))
