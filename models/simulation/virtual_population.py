@@ -40,6 +40,7 @@ class PlausibilityCriteria:
 class ScreenResult:
     accepted: bool
     reason: str  # "accepted" or the first criterion that failed, with its number
+    criterion: str  # "accepted", or which check failed: "rest excursion" | "fluid rise" | "MAP left"
     rest_excursion_mmhg: float
     fluid_rise_mmhg: float
 
@@ -71,6 +72,7 @@ def screen_patient(
         return ScreenResult(
             False,
             f"rest excursion {excursion:.1f} mmHg > {criteria.rest_band_mmhg} after {rest.size * dt_min:.1f} min",
+            "rest excursion",
             excursion,
             float("nan"),
         )
@@ -83,12 +85,15 @@ def screen_patient(
             False,
             f"fluid rise {rise:.1f} mmHg < {criteria.responsive_rise_mmhg} after "
             f"{criteria.responsive_minutes:g} min at {criteria.responsive_rate_ml_min:g} ml/min",
+            "fluid rise",
             excursion,
             rise,
         )
     if not (np.all(np.isfinite(fluid)) and fluid.min() >= low and fluid.max() <= high):
-        return ScreenResult(False, f"MAP left [{low:g}, {high:g}] mmHg under fluid", excursion, rise)
-    return ScreenResult(True, "accepted", excursion, rise)
+        return ScreenResult(
+            False, f"MAP left [{low:g}, {high:g}] mmHg under fluid", "MAP left", excursion, rise
+        )
+    return ScreenResult(True, "accepted", "accepted", excursion, rise)
 
 
 @dataclass(frozen=True)
@@ -127,8 +132,7 @@ class VirtualPopulationScreen:
         reasons: dict[str, int] = {}
         for r in results:
             if not r.accepted:
-                key = r.reason.split(" ")[0] + " " + r.reason.split(" ")[1]
-                reasons[key] = reasons.get(key, 0) + 1
+                reasons[r.criterion] = reasons.get(r.criterion, 0) + 1
         return {
             "candidates": n_candidates,
             "accepted": sum(r.accepted for r in results),
