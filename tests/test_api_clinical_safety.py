@@ -3,6 +3,7 @@ episodes and escalation, time handling, and sessions on the readings' own clock.
 
 from __future__ import annotations
 
+import time
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -11,7 +12,7 @@ from fastapi.testclient import TestClient
 
 from app.runtime.clock import ManualClock
 from app.services import ingest
-from tests.conftest import T0, iso, new_session, post, reading
+from tests.conftest import T0, TEST_WATCHDOG_PERIOD_S, iso, new_session, post, reading, wait_until
 from tests.test_api_jobs import wait_job
 from tests.test_api_safety import ScriptedController, script
 
@@ -163,18 +164,26 @@ def test_an_unacknowledged_urgent_alarm_escalates_on_the_stream_and_in_the_audit
     frames: list[dict[str, Any]] = []
     real_publish = ctx.broker.publish
     monkeypatch.setattr(
-        ctx.broker, "publish", lambda sid, frame: (frames.append(frame.model_dump(mode="json")), real_publish(sid, frame))
+        ctx.broker,
+        "publish",
+        lambda sid, frame: (frames.append(frame.model_dump(mode="json")), real_publish(sid, frame)),
     )
     send(client, clock, s["id"], admin, [55.0 + 0.3 * (k % 3) for k in range(WINDOW)], start=0)
     urgent = [a for a in alarms_of(client, s["id"], admin) if a["level"] == "urgent"]
     assert [a["type"] for a in urgent] == ["measured_below_floor"]
     runtime = ctx.registry.get(s["id"])
     clock.set(datetime.fromisoformat(urgent[0]["created_at"].replace("Z", "+00:00")) + timedelta(seconds=61))
+
+    def escalations() -> list[dict[str, Any]]:
+        return [f for f in frames if f["type"] == "alarm" and "escalation" in f]
+
+    # This call or the watchdog's own tick (it may hold the session's lock just now) escalates.
     ingest.stale_check(ctx, runtime)
+    assert wait_until(escalations)
+    time.sleep(5 * TEST_WATCHDOG_PERIOD_S)  # several watchdog ticks
     ingest.stale_check(ctx, runtime)  # once per interval, not once per watchdog tick
-    escalations = [f for f in frames if f["type"] == "alarm" and "escalation" in f]
-    assert len(escalations) == 1 and escalations[0]["escalation"]["count"] == 1
-    assert escalations[0]["alarm"]["id"] == urgent[0]["id"]
+    assert len(escalations()) == 1 and escalations()[0]["escalation"]["count"] == 1
+    assert escalations()[0]["alarm"]["id"] == urgent[0]["id"]
     audit = client.get("/v1/audit", params={"session_id": s["id"]}, headers=admin).json()["items"]
     assert [e["details"]["escalation"] for e in audit if e["action"] == "alarm.escalate"] == [1]
     # acknowledged: no further escalation
@@ -182,7 +191,7 @@ def test_an_unacknowledged_urgent_alarm_escalates_on_the_stream_and_in_the_audit
     assert ack.status_code == 200, ack.text
     clock.advance(300)
     ingest.stale_check(ctx, runtime)
-    assert len([f for f in frames if f["type"] == "alarm" and "escalation" in f]) == 1
+    assert len(escalations()) == 1
 
 
 # -- 5. time handling -------------------------------------------------------------------------------

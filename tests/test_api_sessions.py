@@ -51,15 +51,16 @@ def test_bad_bodies_are_rejected_with_the_field_and_nothing_is_created(
             "fine_tune.bogus",
         ),
         ({"patient_label": "x", "weight_kg": 40, "u_max_ml_min": 150}, "u_max_ml_min"),
+        ({"patient_label": "x", "weight_kg": 40, "floor_map_mmhg": 90}, "floor_map_mmhg"),
     ]
     for body, field in cases:
         r = client.post("/v1/sessions", json=body, headers=admin)
         assert r.status_code == 422, (body, r.text)
         assert r.json()["error"] == "validation_error" and r.json()["field"] == field, r.json()
-    r = client.post(
+    floor = client.post(
         "/v1/sessions", json={"patient_label": "x", "weight_kg": 40, "floor_map_mmhg": 90}, headers=admin
-    )
-    assert r.status_code == 422 and set(r.json()) == {"error", "detail", "field"}
+    ).json()
+    assert set(floor) == {"error", "detail", "field"} and "floor_map_mmhg must be below" in floor["detail"]
     assert client.get("/v1/sessions", headers=admin).json()["total"] == 0
 
 

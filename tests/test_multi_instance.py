@@ -229,6 +229,9 @@ def test_two_claimers_take_every_job_exactly_once(instances: tuple[Database, Dat
                         return
                     claimed[name].append(row.id)
                     time.sleep(0.002)  # the claim stays uncommitted a while: the other skips this row
+                # Running the job, outside the transaction: on SQLite (one writer at a time) this is
+                # when the other claimer gets the lock, so both take part as real workers would.
+                time.sleep(0.01)
         except BaseException as exc:
             errors.append(exc)
 

@@ -45,7 +45,6 @@ CROSS_FIELD_RULES = [
 ]
 
 
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, str, Path]]:
     tmp = tmp_path_factory.mktemp("schemathesis")
@@ -149,8 +148,10 @@ def test_schemathesis_all_checks_all_phases(server: tuple[str, str, Path]) -> No
     print(summary)
     assert junit.exists(), run.stdout[-3000:] + run.stderr[-3000:]
     found = failures(junit)
-    unexpected = [(op, code) for op, code, text in found if not is_documented(code, text)]
-    assert not unexpected, f"{unexpected}\n{summary}"
+    unexpected = [(op, code, text) for op, code, text in found if not is_documented(code, text)]
+    # Each unexpected failure with its own text (the run's tail alone may show only documented ones).
+    shown = "\n".join(f"--- {op} {code}\n{text[:2500]}" for op, code, text in unexpected)
+    assert not unexpected, f"{[(op, code) for op, code, _ in unexpected]}\n{shown}\n{summary}"
     links = re.search(r"API Links:\s+(\d+) covered", run.stdout)
     assert links is not None and int(links.group(1)) > 0, summary  # the stateful phase followed links
     # The run used its admin token to the end (a stateful DELETE /v1/tokens/{id} could revoke it).

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Self
 
-from pydantic import Field, model_validator
+from pydantic import Field, ValidationInfo, field_validator
+from pydantic_core import PydanticCustomError
 
 from app.schemas import examples as ex
 from app.schemas.base import JsonInt, Label, Out, Strict, with_examples
@@ -112,11 +112,16 @@ class SessionSettings(Strict):
 class SessionCreate(SessionSettings):
     model_config = with_examples(ex.SESSION_CREATE_MINIMAL, ex.SESSION_CREATE_FULL)
 
-    @model_validator(mode="after")
-    def _floor_below_target(self) -> Self:
-        if self.floor_map_mmhg >= self.target_map_mmhg:
-            raise ValueError("floor_map_mmhg must be below target_map_mmhg")
-        return self
+    # A field validator (target is declared before floor), so the 422 names floor_map_mmhg as its field.
+    @field_validator("floor_map_mmhg")
+    @classmethod
+    def _floor_below_target(cls, floor: float, info: ValidationInfo) -> float:
+        target = info.data.get("target_map_mmhg")
+        if target is not None and floor >= target:
+            raise PydanticCustomError(
+                "floor_not_below_target", "floor_map_mmhg must be below target_map_mmhg"
+            )
+        return floor
 
 
 class SessionUpdate(Strict):
