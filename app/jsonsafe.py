@@ -2,6 +2,9 @@
 
 ``json.dumps(allow_nan=False)`` raises on them, which used to turn one bad value (a fine-tune's RMSE on
 too little data) into a 500 on every later read and a WebSocket dropped without a close frame.
+
+orjson writes non-finite floats as null itself, in one C call: on the ingest path (a recommendation's JSON
+columns, its frame) the recursive ``finite`` walk plus ``json.dumps`` cost more than the commit's SQL.
 """
 
 from __future__ import annotations
@@ -10,6 +13,10 @@ import json
 import math
 from datetime import datetime
 from typing import Any
+
+import orjson
+
+_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
 
 
 def finite(value: Any) -> Any:
@@ -27,13 +34,16 @@ def finite_or_none(value: float | None) -> float | None:
     return None if value is None or not math.isfinite(value) else float(value)
 
 
-def dumps(value: Any, **kwargs: Any) -> str:
-    return json.dumps(finite(value), allow_nan=False, **kwargs)
+def dumps(value: Any) -> str:
+    return orjson.dumps(value, option=_OPTIONS).decode()
 
 
 def loads(text: str | bytes) -> Any:
-    # Rows written before this module existed may hold NaN literals; they come back as null.
-    return finite(json.loads(text))
+    try:
+        return orjson.loads(text)  # strict JSON: never yields NaN
+    except orjson.JSONDecodeError:
+        # Rows written before this module existed may hold NaN literals; they come back as null.
+        return finite(json.loads(text))
 
 
 def rfc3339(moment: datetime | None) -> str | None:

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import bindparam, func, or_, select, update
+from sqlalchemy import Integer, bindparam, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 
 from app.db.tables import (
@@ -44,8 +44,6 @@ def admin_token_ever_existed(db: Session) -> bool:
     """Any admin token row, revoked or not: the database is not fresh (the bootstrap happened)."""
     query = select(func.count()).select_from(TokenRow).where(TokenRow.role == "admin")
     return (db.scalar(query) or 0) > 0
-
-
 
 
 def granted_session_ids(db: Session, token_id: str) -> set[str]:
@@ -88,6 +86,43 @@ def advance_session(
     )
 
 
+# The session's conditional advance, built once (the hot path pays for binding values, not for building
+# the expression): see append_readings.
+# A Core UPDATE on the table (not the ORM's bulk-update path, which costs more than the statement).
+_SESSIONS = SessionRow.metadata.tables[SessionRow.__tablename__]
+_ADVANCE_SESSION = (
+    _SESSIONS.update()
+    .where(
+        _SESSIONS.c.id == bindparam("session_id_"),
+        _SESSIONS.c.last_seq.is_not_distinct_from(bindparam("expected_last_seq_", type_=Integer)),
+    )
+    .values(
+        last_seq=bindparam("last_seq_"),
+        readings_count=_SESSIONS.c.readings_count + bindparam("added_", type_=Integer),
+        first_reading_time=func.coalesce(
+            _SESSIONS.c.first_reading_time,
+            bindparam("first_time_", type_=_SESSIONS.c.first_reading_time.type),
+        ),
+        updated_at=bindparam("now_", type_=_SESSIONS.c.updated_at.type),
+    )
+)
+
+
+def insert_rows(db: Session, rows: Sequence[Any]) -> None:
+    """Insert ORM rows of one table in one Core executemany, without the unit of work's flush.
+
+    For the ingest path's rows (readings, a recommendation), written once and never changed in the same
+    transaction: the ORM's identity map and flush bookkeeping cost more than the INSERT itself. The rows
+    stay transient objects (their attributes readable, e.g. for the frame); autoincrement ids stay unset.
+    """
+    if not rows:
+        return
+    table = type(rows[0]).__table__
+    # An unset autoincrement key is left to the database; every other column is written as it is.
+    keys = [c.key for c in table.columns if not (c.primary_key and getattr(rows[0], c.key) is None)]
+    db.execute(insert(table), [{k: getattr(row, k) for k in keys} for row in rows])
+
+
 def append_readings(
     db: Session,
     session_id: str,
@@ -107,24 +142,20 @@ def append_readings(
     """
     if not rows:
         return True
-    first_reading_time = SessionRow.__table__.c.first_reading_time
     result = db.execute(
-        update(SessionRow)
-        .where(SessionRow.id == session_id, SessionRow.last_seq.is_not_distinct_from(expected_last_seq))
-        .values(
-            last_seq=rows[-1].seq,
-            readings_count=SessionRow.readings_count + len(rows),
-            first_reading_time=func.coalesce(
-                first_reading_time, bindparam("first_time", first_time, type_=first_reading_time.type)
-            ),
-            updated_at=now,
-        ),
-        execution_options={"synchronize_session": False},
+        _ADVANCE_SESSION,
+        {
+            "session_id_": session_id,
+            "expected_last_seq_": expected_last_seq,
+            "last_seq_": rows[-1].seq,
+            "added_": len(rows),
+            "first_time_": first_time,
+            "now_": now,
+        },
     )
     if getattr(result, "rowcount", 0) != 1:
         return False
-    db.add_all(rows)
-    db.flush()
+    insert_rows(db, rows)
     return True
 
 
@@ -200,8 +231,6 @@ def readings_by_seq(db: Session, session_id: str, seqs: Sequence[int]) -> dict[i
     return {r.seq: r for r in rows}
 
 
-
-
 def recent_readings(db: Session, session_id: str, count: int) -> list[ReadingRow]:
     query = (
         select(ReadingRow)
@@ -210,8 +239,6 @@ def recent_readings(db: Session, session_id: str, count: int) -> list[ReadingRow
         .limit(count)
     )
     return list(reversed(db.scalars(query).all()))
-
-
 
 
 def readings_page(db: Session, session_id: str, since_seq: int, limit: int) -> Sequence[ReadingRow]:
@@ -305,8 +332,6 @@ def active_job(db: Session, session_id: str) -> JobRow | None:
 def scheduled_slots(db: Session, session_id: str) -> set[float]:
     query = select(JobRow.slot_min).where(JobRow.session_id == session_id, JobRow.slot_min.is_not(None))
     return {float(v) for v in db.scalars(query).all() if v is not None}
-
-
 
 
 def fail_interrupted_jobs(

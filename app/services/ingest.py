@@ -236,7 +236,7 @@ def _process(
                 code="seq_out_of_order",
             )
         if rec_row is not None:
-            db.add(rec_row)
+            repo.insert_rows(db, [rec_row])
         stored_alarms = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
     runtime.last_seq = new[-1].seq
     if placed:
