@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.ssm.fine_tune import FineTuneGate, fine_tune_transition
+from models.ssm.fine_tune import FineTuneGate, fine_tune_transition, moving_average
 from models.ssm.uvae_ssm import UVAESSM
 from tests.modeling_toy import toy_series
 
@@ -102,6 +102,28 @@ def test_a_flat_infusion_or_a_moving_disturbance_is_refused(model: UVAESSM, data
     assert result.checks["disturbance"]["passed"] is False
 
 
+def test_the_disturbance_check_reads_the_smoothed_estimate_not_its_noise(model: UVAESSM, data) -> None:
+    """Issue 11: a steady but noisy estimate (raw range ~40 ml/min) passes; a bleed starting mid-window
+    (a 25 ml/min step in the estimate, under the same noise) is still refused."""
+    rng = np.random.default_rng(3)
+    noise = rng.normal(0.0, 7.0, data[0].size)
+    steady = 30.0 + noise
+    result = fine_tune_transition(model, *data, epochs=1, seed=1, gate=OPEN_GAIN, disturbance_ml_min=steady)
+    check = result.checks["disturbance"]
+    assert check["raw_range_ml_min"] > 30.0 and check["range_ml_min"] < 10.0 and check["passed"] is True
+    step = steady + np.where(np.arange(data[0].size) >= 150, 25.0, 0.0)
+    result = fine_tune_transition(model, *data, epochs=1, seed=1, gate=OPEN_GAIN, disturbance_ml_min=step)
+    assert not result.accepted and result.checks["disturbance"]["passed"] is False
+    assert result.checks["disturbance"]["range_ml_min"] > 20.0
+
+
+def test_moving_average_is_the_mean_of_each_run_of_values() -> None:
+    values = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert np.allclose(moving_average(values, 2), [1.5, 2.5, 3.5, 4.5])
+    assert np.allclose(moving_average(values, 50), [3.0])  # longer than the data: the overall mean
+    assert np.array_equal(moving_average(values, 1), values)
+
+
 def test_the_gain_check_refuses_an_update_that_collapses_the_infusion_gain(data) -> None:
     """Issue 11 item 4: a fine-tune may not shrink the model's response to fluid beyond a factor."""
     torch.manual_seed(0)
@@ -112,7 +134,9 @@ def test_the_gain_check_refuses_an_update_that_collapses_the_infusion_gain(data)
     reference_gain = fine_tune_transition(model, *data, epochs=0, seed=1, gate=OPEN_GAIN).gain_reference_mmhg
     assert abs(reference_gain) > 0.05
     # a destructive update changes the gain far beyond x2: refused, with the gains recorded
-    result = fine_tune_transition(model, *data, epochs=3, lr=0.5, seed=1, gate=FineTuneGate(anchor_weight=0.0))
+    result = fine_tune_transition(
+        model, *data, epochs=3, lr=0.5, seed=1, gate=FineTuneGate(anchor_weight=0.0)
+    )
     assert not result.accepted and "gain" in result.reason, result.reason
     assert result.gain_before_mmhg == pytest.approx(result.gain_reference_mmhg)
     assert not (0.5 <= result.gain_after_mmhg / result.gain_reference_mmhg <= 2.0)
@@ -121,7 +145,12 @@ def test_the_gain_check_refuses_an_update_that_collapses_the_infusion_gain(data)
 def test_the_anchor_keeps_the_update_close_to_the_reference(model: UVAESSM, data) -> None:
     free = fine_tune_transition(model, *data, epochs=8, lr=3e-3, seed=1, gate=OPEN_GAIN)
     anchored = fine_tune_transition(
-        model, *data, epochs=8, lr=3e-3, seed=1, gate=FineTuneGate(max_gain_ratio=float("inf"), anchor_weight=1e3)
+        model,
+        *data,
+        epochs=8,
+        lr=3e-3,
+        seed=1,
+        gate=FineTuneGate(max_gain_ratio=float("inf"), anchor_weight=1e3),
     )
 
     def distance(tuned: UVAESSM) -> float:

@@ -9,7 +9,11 @@ So the gate here is control-relevant (docs/models.md):
 
 1. enough valid held-back readings to judge the update at all;
 2. enough input excitation in the window (a flat infusion identifies no gain);
-3. no disturbance change inside the window (the controller's disturbance estimates, when given);
+3. no disturbance change inside the window: the range of the controller's disturbance estimates (when
+   given) after a 5-min moving average. The per-reading estimate carries the measurement noise (its
+   raw range over a steady 30-min window was 22-63 ml/min in closed loop, so the raw test refused every
+   update); a bleed that starts or stops inside the window moves the smoothed estimate as much as the
+   raw one;
 4. the training loss is anchored to the reference (shipped) weights by an L2 term;
 5. the model's step-response gain (10-min MAP response to +20 ml/min) stays within a factor of the
    reference model's gain at the same state;
@@ -47,7 +51,8 @@ class FineTuneGate:
 
     min_valid_holdback: int = 30  # valid held-back readings needed to judge an update (or half the slice)
     min_infusion_range_ml_min: float = 10.0  # max - min of the infusion over the window
-    max_disturbance_range_ml_min: float = 20.0  # spread of the disturbance estimates over the window
+    max_disturbance_range_ml_min: float = 20.0  # spread of the smoothed disturbance estimate over the window
+    disturbance_smoothing_readings: int = 50  # moving-average length (5 min at 6 s) before the spread
     max_gain_ratio: float = 2.0  # tuned / reference step-response gain within [1/r, r]
     anchor_weight: float = 1.0  # L2 pull towards the reference weights, per parameter (mean), in loss units
 
@@ -112,6 +117,15 @@ def _refused(original: UVAESSM, reason: str, **kwargs: Any) -> FineTuneResult:
     }
     values.update(kwargs)
     return FineTuneResult(accepted=False, model=original, reason=reason, **values)
+
+
+def moving_average(values: np.ndarray, length: int) -> np.ndarray:
+    """Means of every ``length`` consecutive values (all of them if fewer); ``length`` < 2: unchanged."""
+    n = min(max(int(length), 1), values.size)
+    if n < 2:
+        return values
+    sums = np.cumsum(np.concatenate(([0.0], values)))
+    return (sums[n:] - sums[:-n]) / n
 
 
 def fine_tune_transition(
@@ -181,9 +195,12 @@ def fine_tune_transition(
         "passed": infusion_range >= gate.min_infusion_range_ml_min,
     }
     if disturbance_ml_min is not None:
-        spread = float(np.max(d) - np.min(d))
+        smoothed = moving_average(d, gate.disturbance_smoothing_readings)
+        spread = float(np.max(smoothed) - np.min(smoothed))
         checks["disturbance"] = {
             "range_ml_min": round(spread, 3),
+            "raw_range_ml_min": round(float(np.max(d) - np.min(d)), 3),
+            "smoothing_readings": min(gate.disturbance_smoothing_readings, d.size),
             "max": gate.max_disturbance_range_ml_min,
             "passed": spread <= gate.max_disturbance_range_ml_min,
         }
