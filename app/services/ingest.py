@@ -15,6 +15,8 @@ from collections.abc import Sequence
 from datetime import datetime
 from typing import Any
 
+import numpy as np
+
 from app.db import repositories as repo
 from app.db.tables import ReadingRow, RecommendationRow
 from app.errors import Conflict, Invalid
@@ -23,7 +25,7 @@ from app.observability import metrics
 from app.runtime.patient import PatientRuntime
 from app.schemas.enums import Role
 from app.schemas.readings import IngestOut, ReadingIn, ReadingResult
-from app.schemas.recommendations import CapOut, HorizonStep, ReasonOut, RecommendationOut, SolverInfo
+from app.schemas.recommendations import CapOut, ReasonOut, RecommendationOut, SolverInfo
 from app.schemas.stream import StaleFallback
 from app.services import alarms, finetune, frames
 from app.services.alarms import utc_from_s
@@ -282,7 +284,7 @@ def _recommendation_row(
     flags: list[str],
 ) -> RecommendationRow:
     result = None if decision.fallback or isinstance(outcome, BaseException) or outcome is None else outcome
-    horizon: list[HorizonStep] = []
+    horizon: list[dict[str, Any]] = []
     solver = SolverInfo(
         status=None,
         message=None,
@@ -308,19 +310,7 @@ def _recommendation_row(
         solver.message = f"{type(outcome).__name__}: {outcome}"
     reasons = [ReasonOut(code=r.code.value, level=r.level.value, message=r.detail) for r in decision.reasons]
     if result is not None:
-        dt_min = runtime.settings.sample_interval_s / 60.0
-        for i in range(len(result.mean_mmhg)):
-            horizon.append(
-                HorizonStep(
-                    step=i + 1,
-                    time_offset_min=round((i + 1) * dt_min, 9),
-                    planned_rate_ml_min=float(result.planned_ml_min[i]),
-                    predicted_map_mean_mmhg=float(result.mean_mmhg[i]),
-                    predicted_map_sigma_mmhg=float(result.sigma_mmhg[i]),
-                    lower_bound_mmhg=float(result.lower_mmhg[i]),
-                    margin_mmhg=float(result.margin_mmhg[i]),
-                )
-            )
+        horizon = _horizon(result, runtime.settings.sample_interval_s / 60.0)
         # The controller's own binding limits come first; the caps after it follow in decision.reasons.
         reasons = [
             ReasonOut(code=b, level="info", message=f"controller first move bound by {b}") for b in result.bound
@@ -362,11 +352,37 @@ def _recommendation_row(
         constraint_satisfied=bool(result.constraint_satisfied) if result is not None else None,
         # the JSON columns hold the wire shapes of app/schemas/recommendations.py
         solver=solver.model_dump(),
-        horizon=[h.model_dump() for h in horizon],
+        horizon=horizon,
         reasons=[r.model_dump() for r in reasons],
         caps_bound=[c.model_dump() for c in caps],
         quality_flags=list(flags),
     )
+
+
+def _horizon(result: Any, dt_min: float) -> list[dict[str, Any]]:
+    """The planned horizon in the wire shape of ``HorizonStep``, built as plain dicts: twenty models
+    validated and dumped per reading cost more than the commit's SQL, and the served record is
+    validated against ``HorizonStep`` when it is read (``RecommendationOut``)."""
+    columns = zip(
+        np.asarray(result.planned_ml_min, dtype=np.float64).tolist(),
+        np.asarray(result.mean_mmhg, dtype=np.float64).tolist(),
+        np.asarray(result.sigma_mmhg, dtype=np.float64).tolist(),
+        np.asarray(result.lower_mmhg, dtype=np.float64).tolist(),
+        np.asarray(result.margin_mmhg, dtype=np.float64).tolist(),
+        strict=True,
+    )
+    return [
+        {
+            "step": i + 1,
+            "time_offset_min": round((i + 1) * dt_min, 9),
+            "planned_rate_ml_min": planned,
+            "predicted_map_mean_mmhg": mean,
+            "predicted_map_sigma_mmhg": sigma,
+            "lower_bound_mmhg": lower,
+            "margin_mmhg": margin,
+        }
+        for i, (planned, mean, sigma, lower, margin) in enumerate(columns)
+    ]
 
 
 def stale_check(ctx: ServiceContext, runtime: PatientRuntime) -> None:
