@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -287,6 +288,31 @@ def test_summary_pairs_each_controller_with_pi_and_renders_markdown() -> None:
     text = render_markdown(summary, {"n_seeds": 3, "cost_mode": "paper", "fine_tune": True})
     assert "| 4 | PI |" in text and "reference" in text and "(2/3 seeds)" in text
     assert "-2.33 [" in text
+
+
+def test_the_summary_counts_fine_tunes_and_the_checks_that_refused_them() -> None:
+    from types import SimpleNamespace
+
+    from models.simulation.multiseed import fine_tune_tally
+
+    def event(accepted: bool, *failed: str) -> SimpleNamespace:
+        return SimpleNamespace(accepted=accepted, failed_checks=failed)
+
+    first = fine_tune_tally(
+        [event(False, "excitation", "disturbance"), event(True), event(False, "disturbance")]
+    )
+    assert first == {"attempted": 3, "accepted": 1, "refused_by": {"disturbance": 2, "excitation": 1}}
+    outcomes = [_outcome("cohort", s, "srbf", "sRBF-MPC", 8.0) for s in range(2)]
+    outcomes = [
+        dataclasses.replace(outcomes[0], fine_tunes=first),
+        dataclasses.replace(outcomes[1], fine_tunes=first),
+    ]
+    summary = summarise(outcomes)
+    assert summary["cohort"]["4"]["sRBF-MPC"]["fine_tunes"] == {
+        "attempted": 6, "accepted": 2, "refused_by": {"disturbance": 4, "excitation": 2},
+    }  # fmt: skip
+    text = render_markdown(summary, {"n_seeds": 2, "cost_mode": "tracking", "fine_tune": True})
+    assert "Fine-tunes: 2 of 6 accepted" in text and "disturbance 4, excitation 2" in text
 
 
 def test_plan_always_runs_pi_first_on_the_same_patients() -> None:

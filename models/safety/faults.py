@@ -305,10 +305,16 @@ def run_fault_suite(
         },
     )
     longest = max(f.samples for f in faults) + recovery_samples
-    reference = _simulate(loop, None, longest, lambda: make_controller(controller_kind, model, controller_config), seed)
+    reference = _simulate(
+        loop, None, longest, lambda: make_controller(controller_kind, model, controller_config), seed
+    )
     for spec in faults:
         trace = _simulate(
-            loop, spec, spec.samples + recovery_samples, lambda: make_controller(controller_kind, model, controller_config), seed
+            loop,
+            spec,
+            spec.samples + recovery_samples,
+            lambda: make_controller(controller_kind, model, controller_config),
+            seed,
         )
         report.outcomes.append(_outcome(spec, trace, reference, cfg))
     if scenarios:

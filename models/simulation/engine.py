@@ -55,6 +55,7 @@ class FineTuneEvent:
     gain_before_mmhg: float = float("nan")
     gain_after_mmhg: float = float("nan")
     gain_reference_mmhg: float = float("nan")
+    failed_checks: tuple[str, ...] = ()  # the gate's checks that refused the update (FineTuneResult.checks)
 
     def as_dict(self) -> dict[str, Any]:
         def rounded(value: float) -> float | None:
@@ -72,6 +73,7 @@ class FineTuneEvent:
             "epochs_run": self.epochs_run,
             "reason": self.reason,
             "duration_s": round(self.duration_s, 3),
+            "failed_checks": list(self.failed_checks),
         }
 
 
@@ -195,6 +197,11 @@ def run_closed_loop(
                     gain_before_mmhg=float(getattr(outcome, "gain_before_mmhg", float("nan"))),
                     gain_after_mmhg=float(getattr(outcome, "gain_after_mmhg", float("nan"))),
                     gain_reference_mmhg=float(getattr(outcome, "gain_reference_mmhg", float("nan"))),
+                    failed_checks=tuple(
+                        name
+                        for name, check in (getattr(outcome, "checks", None) or {}).items()
+                        if isinstance(check, dict) and check.get("passed") is False
+                    ),
                 )
             )
             if outcome.accepted:

@@ -13,9 +13,10 @@ gives the same numbers as a single process.
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
@@ -80,6 +81,21 @@ class JobOutcome:
     patient_seed: int
     metrics: dict[str, float]
     patient: dict[str, Any]
+    # the run's fine-tunes: how many were tried, accepted, and which gate checks refused them
+    fine_tunes: dict[str, Any] = field(default_factory=dict)
+
+
+def fine_tune_tally(events: Sequence[Any]) -> dict[str, Any]:
+    """``{"attempted", "accepted", "refused_by": {check: count}}`` of one run's fine-tune events."""
+    refused: Counter[str] = Counter()
+    for event in events:
+        if not event.accepted:
+            refused.update(event.failed_checks or ("other",))
+    return {
+        "attempted": len(events),
+        "accepted": sum(1 for e in events if e.accepted),
+        "refused_by": dict(sorted(refused.items())),
+    }
 
 
 def job_metrics(run: Any) -> dict[str, float]:
@@ -107,7 +123,9 @@ def execute_job(spec: JobSpec, uvae: UVAESSM, bnssm: BNSSM | None) -> JobOutcome
     run = run_closed_loop(
         patient, cast("MPCController", controller), uvae, seed=spec.seed, fine_tune=fine_tune
     )
-    return JobOutcome(spec, controller.name, patient_seed, job_metrics(run), run.patient)
+    return JobOutcome(
+        spec, controller.name, patient_seed, job_metrics(run), run.patient, fine_tune_tally(run.fine_tunes)
+    )
 
 
 # --- process pool: each worker loads the checkpoints once ------------------------------------------
@@ -232,9 +250,11 @@ def summarise(outcomes: Sequence[JobOutcome], digits: int = 3) -> dict[str, Any]
     paper = paper_tables()["closed_loop"]["results"]
     # (family, scenario, controller name) -> seed -> metrics
     table: dict[tuple[str, str, str], dict[int, dict[str, float]]] = {}
+    tallies: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     names: dict[str, str] = {}
     for o in outcomes:
         table.setdefault((o.spec.family, o.spec.scenario, o.controller_name), {})[o.spec.seed] = o.metrics
+        tallies.setdefault((o.spec.family, o.spec.scenario, o.controller_name), []).append(o.fine_tunes)
         names[o.spec.controller] = o.controller_name
     reference_name = names.get(REFERENCE_KIND)
     out: dict[str, Any] = {}
@@ -271,8 +291,34 @@ def summarise(outcomes: Sequence[JobOutcome], digits: int = 3) -> dict[str, Any]
                 }
             entry["paired_vs_pi"] = paired
         entry["paper"] = paper.get(scenario, {}).get(name)
+        entry["fine_tunes"] = _sum_tallies(tallies.get((family, scenario, name), []))
         out.setdefault(family, {}).setdefault(scenario, {})[name] = entry
     return out
+
+
+def _sum_tallies(tallies: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    refused: Counter[str] = Counter()
+    for t in tallies:
+        refused.update(t.get("refused_by", {}))
+    return {
+        "attempted": sum(int(t.get("attempted", 0)) for t in tallies),
+        "accepted": sum(int(t.get("accepted", 0)) for t in tallies),
+        "refused_by": dict(sorted(refused.items())),
+    }
+
+
+def fine_tune_line(scenarios: dict[str, Any]) -> str | None:
+    """One family's fine-tunes over all scenarios and controllers, for the report (None if none ran)."""
+    total = _sum_tallies(
+        [e["fine_tunes"] for s in scenarios.values() for e in s.values() if "fine_tunes" in e]
+    )
+    if total["attempted"] == 0:
+        return None
+    refused = ", ".join(f"{check} {n}" for check, n in total["refused_by"].items()) or "none"
+    return (
+        f"Fine-tunes: {total['accepted']} of {total['attempted']} accepted by the gate; the refused ones "
+        f"failed (a refusal may fail several checks): {refused}."
+    )
 
 
 # --- markdown ---------------------------------------------------------------------------------------
@@ -338,4 +384,6 @@ def render_markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
                 row.append("–" if not ref else f"{ref['rmse']:.2f} / {ref['b60']:.1f}")
                 lines.append("| " + " | ".join(row) + " |")
         lines.append("")
+        if (tuned := fine_tune_line(scenarios)) is not None:
+            lines += [tuned, ""]
     return "\n".join(lines)
