@@ -370,9 +370,9 @@ def test_an_instance_starting_leaves_another_instances_running_job_alone(
 def test_two_service_instances_on_one_session_never_store_a_reading_twice(
     settings: Settings, backend: str
 ) -> None:
-    """Instance b restored the session at its start, then a took readings: b's view is stale, so what b
-    is sent is answered as a duplicate or refused (409), never stored a second time or out of order. (Routing a session to
-    the instance that owns it is the next step; the database already keeps the readings right.)"""
+    """Instance b restored the session at its start, then a took readings: b's cached runtime is stale,
+    so b rebuilds it from the database before ingesting. A repeat is a duplicate, a new reading is
+    stored once, in order, whichever instance gets it (tests/test_stateless.py has the rest)."""
     if backend != "postgresql":
         pytest.skip("several instances share a PostgreSQL database, not an SQLite file")
     from tests.conftest import bearer, new_session, post, reading
@@ -386,10 +386,10 @@ def test_two_service_instances_on_one_session_never_store_a_reading_twice(
             assert post(a, s["id"], admin, [reading(i) for i in range(5)]).status_code == 200
             repeat = post(b, s["id"], admin, [reading(0)])  # stored already: a duplicate, as on a
             assert repeat.status_code == 200 and repeat.json()["duplicates"] == 1, repeat.text
-            for batch in ([reading(5)], [reading(3), reading(4), reading(5)]):
-                r = post(b, s["id"], admin, batch)
-                assert r.status_code == 409 and r.json()["error"] == "seq_out_of_order", r.text
-            assert post(a, s["id"], admin, [reading(5)]).status_code == 200
+            r = post(b, s["id"], admin, [reading(3), reading(4), reading(5)])
+            assert r.status_code == 200 and (r.json()["duplicates"], r.json()["accepted"]) == (2, 1), r.text
+            r = post(a, s["id"], admin, [reading(5)])  # now a is behind: b's reading is a duplicate on a
+            assert r.status_code == 200 and r.json()["duplicates"] == 1, r.text
             items = a.get(f"/v1/sessions/{s['id']}/readings?limit=50", headers=admin).json()["items"]
     assert [r["seq"] for r in items] == [0, 1, 2, 3, 4, 5]
 

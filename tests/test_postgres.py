@@ -32,7 +32,7 @@ def test_migrations_upgrade_match_the_tables_and_downgrade_empties() -> None:
                 MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata
             )
             assert diff == [], diff
-            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0004"
+            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0005"
             assert conn.execute(text("SHOW TimeZone")).scalar() == "UTC"
         tables = set(inspect(engine).get_table_names())
         assert tables == set(Base.metadata.tables) | {"alembic_version"}
@@ -41,7 +41,8 @@ def test_migrations_upgrade_match_the_tables_and_downgrade_empties() -> None:
         assert columns["id"]["autoincrement"] and "nextval" in str(columns["id"]["default"])
         sessions = {c["name"]: c for c in inspect(engine).get_columns("sessions")}
         assert "tracking" in str(sessions["cost_mode"]["default"])  # 0003's server default
-        for revision in ("0003", "0002", "0001"):  # one step at a time, each one clean
+        assert str(sessions["revision"]["default"]) == "0" and not sessions["revision"]["nullable"]  # 0005
+        for revision in ("0004", "0003", "0002", "0001"):  # one step at a time, each one clean
             downgrade(url, revision)
         downgrade(url)
         assert set(inspect(engine).get_table_names()) == {"alembic_version"}
@@ -179,6 +180,6 @@ def test_instances_starting_together_migrate_once_and_store_the_shipped_version_
         assert errors == []
         engine = make_engine(url)
         with engine.connect() as conn:
-            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalars().all() == ["0004"]
+            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalars().all() == ["0005"]
             assert conn.execute(text("SELECT count(*) FROM model_versions")).scalar() == 1
         engine.dispose()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -64,8 +65,9 @@ def add_grant(db: Session, token_id: str, session_id: str) -> None:
 # --- sessions and model versions -----------------------------------------------------------------
 
 
-def get_session(db: Session, session_id: str) -> SessionRow | None:
-    return db.get(SessionRow, session_id)
+def get_session(db: Session, session_id: str, *, for_update: bool = False) -> SessionRow | None:
+    """``for_update``: lock the row until the transaction ends (a writer that reads, then changes it)."""
+    return db.get(SessionRow, session_id, with_for_update=for_update or None, populate_existing=for_update)
 
 
 def advance_session(
@@ -88,6 +90,41 @@ def advance_session(
     )
 
 
+@dataclass(frozen=True)
+class SessionStamp:
+    """What a cached runtime must agree with to be current: the session's open/closed status, its last
+    stored seq, its current model version and its revision (settings, mode, infusions)."""
+
+    status: str
+    last_seq: int | None
+    model_version_id: str
+    revision: int
+
+
+def session_stamp(db: Session, session_id: str) -> SessionStamp | None:
+    """The session's stamp (one primary-key read of four columns), or None if there is no such session."""
+    row = db.execute(
+        select(SessionRow.status, SessionRow.last_seq, SessionRow.model_version_id, SessionRow.revision).where(
+            SessionRow.id == session_id
+        )
+    ).first()
+    return None if row is None else SessionStamp(str(row[0]), row[1], str(row[2]), int(row[3]))
+
+
+def bump_revision(db: Session, session_id: str) -> int:
+    """Count one change of the session's cached state (settings, mode, close, infusion); the new revision.
+
+    One UPDATE ... RETURNING: it takes the row lock, so the value returned is exactly this change's."""
+    result = db.execute(
+        update(SessionRow)
+        .where(SessionRow.id == session_id)
+        .values(revision=SessionRow.revision + 1)
+        .returning(SessionRow.revision),
+        execution_options={"synchronize_session": False},
+    )
+    return int(result.scalar_one())
+
+
 def append_readings(
     db: Session,
     session_id: str,
@@ -95,9 +132,13 @@ def append_readings(
     rows: Sequence[ReadingRow],
     first_time: datetime | None,
     now: datetime,
+    *,
+    expected_revision: int | None = None,
+    expected_model_version_id: str | None = None,
 ) -> bool:
     """Store ``rows`` (ascending seq, all after ``expected_last_seq``) and advance the session, only if the
-    session's stored ``last_seq`` is still ``expected_last_seq``; False (nothing written) if not.
+    session is open and its stored ``last_seq`` is still ``expected_last_seq`` (and, when given, its
+    revision and model version are the expected ones); False (nothing written) if not.
 
     The conditional UPDATE comes first: it takes the session row's lock, so a second writer of the same
     session (another thread or another service instance, on PostgreSQL) waits for the first to commit,
@@ -108,9 +149,18 @@ def append_readings(
     if not rows:
         return True
     first_reading_time = SessionRow.__table__.c.first_reading_time
+    guard = [
+        SessionRow.id == session_id,
+        SessionRow.status == "open",
+        SessionRow.last_seq.is_not_distinct_from(expected_last_seq),
+    ]
+    if expected_revision is not None:
+        guard.append(SessionRow.revision == expected_revision)
+    if expected_model_version_id is not None:
+        guard.append(SessionRow.model_version_id == expected_model_version_id)
     result = db.execute(
         update(SessionRow)
-        .where(SessionRow.id == session_id, SessionRow.last_seq.is_not_distinct_from(expected_last_seq))
+        .where(*guard)
         .values(
             last_seq=rows[-1].seq,
             readings_count=SessionRow.readings_count + len(rows),
@@ -376,6 +426,31 @@ def claim_job(
     query = select(JobRow).where(JobRow.id == job_id, _claimable(owner, now))
     row = db.scalar(query.with_for_update(skip_locked=True))
     return None if row is None else _take(row, owner, now, lease_s, started_at)
+
+
+def claim_orphaned_job(
+    db: Session, owner: str, now: datetime, lease_s: float, *, kind: str
+) -> tuple[JobRow, str | None] | None:
+    """The oldest active job whose holder's lease ran out before ``now`` (its instance died), claimed for
+    ``owner``, with its previous holder; None if there is none. Jobs with a live lease, and rows another
+    instance is claiming right now (``SKIP LOCKED``), are left alone."""
+    query = (
+        select(JobRow)
+        .where(
+            JobRow.kind == kind,
+            JobRow.status.in_(ACTIVE_JOB_STATES),
+            JobRow.lease_until.is_not(None),
+            JobRow.lease_until < now,
+        )
+        .order_by(JobRow.created_at, JobRow.id)
+        .limit(1)
+        .with_for_update(skip_locked=True)
+    )
+    row = db.scalar(query)
+    if row is None:
+        return None
+    previous = row.claimed_by
+    return _take(row, owner, now, lease_s, None), previous
 
 
 def claim_next_job(

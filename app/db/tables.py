@@ -87,6 +87,9 @@ class SessionRow(Base):
     model_version_id: Mapped[str] = mapped_column(ForeignKey("model_versions.id"))
     last_seq: Mapped[int | None] = mapped_column(Integer)
     readings_count: Mapped[int] = mapped_column(Integer, default=0)
+    # Bumped by every change a cached runtime holds besides the readings and the model version
+    # (settings, mode, close, enacted infusion): instances compare it to see another's change (0005).
+    revision: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     first_reading_time: Mapped[datetime | None] = mapped_column(UTCDateTime())
     created_by_token_id: Mapped[str | None] = mapped_column(String(40))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime())

@@ -76,6 +76,15 @@ CAPS_BOUND = Counter(
     "rdss_caps_bound", "Safety caps that bound a recommended rate, by cap code.", ["cap"], registry=REGISTRY
 )
 ALARMS = Counter("rdss_alarms", "Alarms stored, by type and level.", ["type", "level"], registry=REGISTRY)
+RUNTIME_LOADS = Counter(
+    "rdss_runtime_loads",
+    "Session runtimes built from the database after start-up: 'miss' (not in this instance's cache) or "
+    "'stale' (rebuilt: another instance took readings, swapped the model or changed settings).",
+    ["reason"],
+    registry=REGISTRY,
+)
+for _reason in ("miss", "stale"):
+    RUNTIME_LOADS.labels(_reason)  # both series exist (at 0) from the start
 JOB_SECONDS = Histogram(
     "rdss_job_duration_seconds",
     "Background job run time (fine-tunes), by outcome.",

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import threading
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from datetime import datetime
 from typing import Any
 
@@ -90,7 +90,21 @@ class PatientRuntime:
     disturbance_history: deque[tuple[int, float]] = field(
         default_factory=lambda: deque(maxlen=DISTURBANCE_HISTORY)
     )
+    # the session row's revision this runtime reflects (settings, mode, infusions; app/services/cache.py)
+    revision: int = 0
     lock: threading.RLock = field(default_factory=threading.RLock)
+
+    def adopt(self, fresh: PatientRuntime) -> None:
+        """Take over the state of ``fresh`` (rebuilt from the database), keeping this object and its lock,
+        so threads queued on the lock find the current state (caller holds ``lock``). The escalation
+        counts (re-notifications this process sent) and the disturbance history (keyed by seq) stay."""
+        if fresh.session_id != self.session_id:
+            raise ValueError(f"cannot adopt session {fresh.session_id} into {self.session_id}")
+        keep = {"session_id", "lock", "escalations", "disturbance_history"}
+        for f in fields(self):
+            if f.name not in keep:
+                setattr(self, f.name, getattr(fresh, f.name))
+        self.urgent_open = True  # the watchdog re-checks the stored alarms
 
     @property
     def mode(self) -> Mode:

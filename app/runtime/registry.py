@@ -1,4 +1,5 @@
-"""The registry of open sessions' runtimes, built from the database at start-up and on create."""
+"""The registry of open sessions' runtimes: this instance's cache, built from the database at start-up,
+on create and on a miss, and checked against the stored session before use (app/services/cache.py)."""
 
 from __future__ import annotations
 
@@ -62,6 +63,18 @@ class Registry:
                 self._weights_cache[version_id] = cached
         return weights.private_copy(cached)
 
+    def install(self, runtime: PatientRuntime) -> PatientRuntime:
+        """Register ``runtime`` unless its session already has one; the registered runtime either way
+        (two threads loading the same session on a registry miss end up with one object and one lock)."""
+        with self._lock:
+            return self._sessions.setdefault(runtime.session_id, runtime)
+
+    def discard(self, runtime: PatientRuntime) -> None:
+        """Unregister ``runtime`` if it is the one registered for its session."""
+        with self._lock:
+            if self._sessions.get(runtime.session_id) is runtime:
+                del self._sessions[runtime.session_id]
+
     def build(
         self,
         row: Any,
@@ -72,7 +85,31 @@ class Registry:
         last_enacted_rate_ml_min: float | None = None,
         last_recommended_rate_ml_min: float | None = None,
     ) -> PatientRuntime:
-        """A runtime for a session row; ``recent`` readings (oldest first) rebuild the safety monitor."""
+        """``make`` a runtime and register it (replacing any): start-up restore and session create."""
+        runtime = self.make(
+            row,
+            model=model,
+            model_version=model_version,
+            recent=recent,
+            last_enacted_rate_ml_min=last_enacted_rate_ml_min,
+            last_recommended_rate_ml_min=last_recommended_rate_ml_min,
+        )
+        with self._lock:
+            self._sessions[row.id] = runtime
+        return runtime
+
+    def make(
+        self,
+        row: Any,
+        *,
+        model: UVAESSM,
+        model_version: str,
+        recent: Sequence[Any] = (),
+        last_enacted_rate_ml_min: float | None = None,
+        last_recommended_rate_ml_min: float | None = None,
+    ) -> PatientRuntime:
+        """A runtime for a session row, not registered; ``recent`` readings (oldest first) rebuild the
+        safety monitor."""
         settings = PatientSettings.model_validate(row)
         safety_cfg = settings.safety_config(self.absolute_u_max_ml_min, self.future_tolerance_s)
         safety = SessionSafety.restore(
@@ -97,6 +134,7 @@ class Registry:
             last_time=last.time if last is not None else None,
             first_reading_time=row.first_reading_time,
             last_delivered_rate_ml_min=last.delivered_rate_ml_min if last is not None else None,
+            revision=int(getattr(row, "revision", 0) or 0),
         )
         placed = safety.monitor.last_time_s
         if placed is not None and last is not None:
@@ -104,8 +142,6 @@ class Registry:
                 placed, tz=UTC
             )  # a flagged future time is not the clock
             runtime.clock_anchor = (placed, last.received_at.timestamp())
-        with self._lock:
-            self._sessions[row.id] = runtime
         return runtime
 
 

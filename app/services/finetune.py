@@ -7,14 +7,16 @@ import hashlib
 import itertools
 import logging
 import math
+from collections.abc import Callable
 from datetime import datetime
 from typing import Any
 
 import numpy as np
+from sqlalchemy.orm import Session
 
 from app.db import repositories as repo
-from app.db.tables import JobRow, ModelVersionRow
-from app.errors import Conflict, TooManyJobs
+from app.db.tables import JobRow, ModelVersionRow, SessionRow
+from app.errors import Conflict, NotReady, TooManyJobs
 from app.ids import new_id
 from app.jsonsafe import finite_or_none
 from app.runtime import weights
@@ -22,7 +24,7 @@ from app.runtime.patient import PatientRuntime
 from app.schemas.enums import TERMINAL_JOB_STATES, JobStatus, JobTrigger
 from app.schemas.jobs import FineTuneRequest, JobList, JobOut
 from app.schemas.sessions import FineTuneSchedule
-from app.services import alarms, audit, frames
+from app.services import alarms, audit, cache, frames
 from app.services.auth import Principal, require_role, require_session_access, visible
 from app.services.context import ServiceContext
 from app.services.sessions import open_runtime_checked
@@ -220,9 +222,6 @@ def _training_rows(
 
 
 def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
-    from models.safety import fine_tune_rejected_alarm
-    from models.ssm.fine_tune import fine_tune_transition
-
     try:
         with ctx.db.write() as db:
             row = repo.claim_job(
@@ -235,69 +234,92 @@ def _run(ctx: ServiceContext, job_id: str, should_stop: Any) -> None:
             )
             if row is None:
                 return  # cancelled while queued (or another instance holds it)
-        _publish(ctx, row)
-        runtime = ctx.registry.get(row.session_id)
-        if runtime is None:
-            _finish(ctx, job_id, "FAILED", error="the session was closed")
-            return
-        with runtime.lock:
-            base = weights.private_copy(runtime.model)
-            version_before, parent_id = runtime.model_version, runtime.model_version_id
-            interval_s = runtime.settings.sample_interval_s
-        params = row.params
-        n = max(2, round(float(params["window_min"]) * 60.0 / interval_s))
-        y, u, mask, seqs = _training_rows(ctx, row.session_id, int(params["trigger_seq"]), n)
-        refusal = held_back_refusal(y, mask)
-        if refusal is not None:
-            refused: dict[str, Any] = {
-                "accepted": False,
-                "rmse_before_mmhg": None,
-                "rmse_after_mmhg": None,
-                "n_windows": 0,
-                "epochs_run": 0,
-                "reason": refusal,
-                "n_readings": int(y.size),
-            }
-            _reject(ctx, runtime, job_id, refused, fine_tune_rejected_alarm)
-            return
-        # the controller's disturbance estimates at the window's readings, when it solved at every one
-        with runtime.lock:
-            disturbance = runtime.disturbance_for(seqs)
-        result = fine_tune_transition(
-            base,
-            y,
-            u,
-            epochs=int(params["epochs"]),
-            seed=int(params["seed"]),
-            should_stop=should_stop,
-            artefact_mask=mask,
-            reference=ctx.registry.base_model,
-            disturbance_ml_min=disturbance,
-        )
-        summary: dict[str, Any] = {
-            "accepted": bool(result.accepted),
-            # NaN when there was too little data or the job was cancelled before an evaluation.
-            "rmse_before_mmhg": finite_or_none(float(result.rmse_before_mmhg)),
-            "rmse_after_mmhg": finite_or_none(float(result.rmse_after_mmhg)),
-            "n_windows": int(result.n_windows),
-            "epochs_run": int(result.epochs_run),
-            "reason": str(result.reason),
-            "n_readings": int(y.size),
-            "gain_before_mmhg": finite_or_none(result.gain_before_mmhg),
-            "gain_after_mmhg": finite_or_none(result.gain_after_mmhg),
-            "gain_reference_mmhg": finite_or_none(result.gain_reference_mmhg),
-            "checks": result.checks,
-        }
-        if result.cancelled or should_stop():
-            _finish(ctx, job_id, "CANCELLED", result=summary)
-            return
-        if not _swappable(result):
-            _reject(ctx, runtime, job_id, summary, fine_tune_rejected_alarm)
-            return
-        _swap(ctx, runtime, job_id, result.model, summary, version_before, parent_id)
+        _execute(ctx, row, should_stop)
     except Exception as exc:
         log.exception("fine-tune job %s failed", job_id)
         _finish(ctx, job_id, "FAILED", error=f"{type(exc).__name__}: {exc}")
+
+
+def _execute(ctx: ServiceContext, row: JobRow, should_stop: Any) -> None:
+    """Run a job this instance has claimed (its own, or one adopted after its holder's lease ran out)."""
+    try:
+        _train(ctx, row, should_stop)
+    except Exception as exc:
+        log.exception("fine-tune job %s failed", row.id)
+        _finish(ctx, row.id, "FAILED", error=f"{type(exc).__name__}: {exc}")
+
+
+def _train(ctx: ServiceContext, row: JobRow, should_stop: Any) -> None:
+    from models.safety import fine_tune_rejected_alarm
+    from models.ssm.fine_tune import fine_tune_transition
+
+    job_id = row.id
+    _publish(ctx, row)
+    # The session need not be cached here (a job adopted from a dead instance): load it like a request.
+    runtime = cache.get_or_load(ctx, row.session_id)
+    if runtime is None:
+        _finish(ctx, job_id, "FAILED", error="the session was closed")
+        return
+    with runtime.lock:
+        try:
+            cache.refresh(ctx, runtime)  # train on the session's current stored model version
+        except (Conflict, NotReady) as exc:
+            _finish(ctx, job_id, "FAILED", error=f"the session cannot be served: {exc}")
+            return
+        base = weights.private_copy(runtime.model)
+        version_before, parent_id = runtime.model_version, runtime.model_version_id
+        interval_s = runtime.settings.sample_interval_s
+    params = row.params
+    n = max(2, round(float(params["window_min"]) * 60.0 / interval_s))
+    y, u, mask, seqs = _training_rows(ctx, row.session_id, int(params["trigger_seq"]), n)
+    refusal = held_back_refusal(y, mask)
+    if refusal is not None:
+        refused: dict[str, Any] = {
+            "accepted": False,
+            "rmse_before_mmhg": None,
+            "rmse_after_mmhg": None,
+            "n_windows": 0,
+            "epochs_run": 0,
+            "reason": refusal,
+            "n_readings": int(y.size),
+        }
+        _reject(ctx, runtime, job_id, refused, fine_tune_rejected_alarm)
+        return
+    # the controller's disturbance estimates at the window's readings, when it solved at every one
+    with runtime.lock:
+        disturbance = runtime.disturbance_for(seqs)
+    result = fine_tune_transition(
+        base,
+        y,
+        u,
+        epochs=int(params["epochs"]),
+        seed=int(params["seed"]),
+        should_stop=should_stop,
+        artefact_mask=mask,
+        reference=ctx.registry.base_model,
+        disturbance_ml_min=disturbance,
+    )
+    summary: dict[str, Any] = {
+        "accepted": bool(result.accepted),
+        # NaN when there was too little data or the job was cancelled before an evaluation.
+        "rmse_before_mmhg": finite_or_none(float(result.rmse_before_mmhg)),
+        "rmse_after_mmhg": finite_or_none(float(result.rmse_after_mmhg)),
+        "n_windows": int(result.n_windows),
+        "epochs_run": int(result.epochs_run),
+        "reason": str(result.reason),
+        "n_readings": int(y.size),
+        "gain_before_mmhg": finite_or_none(result.gain_before_mmhg),
+        "gain_after_mmhg": finite_or_none(result.gain_after_mmhg),
+        "gain_reference_mmhg": finite_or_none(result.gain_reference_mmhg),
+        "checks": result.checks,
+    }
+    if result.cancelled or should_stop():
+        _finish(ctx, job_id, "CANCELLED", result=summary)
+        return
+    if not _swappable(result):
+        _reject(ctx, runtime, job_id, summary, fine_tune_rejected_alarm)
+        return
+    _swap(ctx, runtime, job_id, result.model, summary, version_before, parent_id)
 
 
 def held_back_refusal(y: np.ndarray, mask: np.ndarray | None) -> str | None:
@@ -369,48 +391,73 @@ def _swap(
             _finish(ctx, job_id, "FAILED", error="the session was closed during the fine-tune")
             return
         now = ctx.clock.now()
+        stored: tuple[JobRow, ModelVersionRow] | None = None
         with ctx.db.write() as db:
-            count = repo.count_fine_tuned_versions(db, runtime.session_id)
-            base = ctx.registry.base_version if parent_id is None else version_before.split("/")[0]
-            version = f"{base}/{runtime.session_id}/ft{count + 1}"
-            mv = ModelVersionRow(
-                id=new_id("mv"),
-                session_id=runtime.session_id,
-                version=version,
-                parent_id=parent_id,
-                source="fine_tune",
-                job_id=job_id,
-                created_at=now,
-                metrics=summary,
-                sha256=weights.sha256(blob),
-                weights=blob,
-            )
-            db.add(mv)
-            db.flush()
-            session_row = repo.get_session(db, runtime.session_id)
+            session_row = repo.get_session(db, runtime.session_id, for_update=True)
             assert session_row is not None
-            session_row.model_version_id = mv.id
-            session_row.updated_at = now
-            row = repo.get_job(db, job_id, for_update=True)
-            assert row is not None
-            row.status, row.finished_at, row.result, row.model_version_after = (
-                "SUCCEEDED",
-                now,
-                summary,
-                version,
+            # Another instance may have closed the session or swapped in a version meanwhile: then this
+            # result is not the successor of the version it was trained from, and is not stored.
+            if session_row.status == "open" and session_row.model_version_id == parent_id:
+                stored = _store_swap(ctx, db, session_row, job_id, blob, summary, version_before, parent_id, now)
+        if stored is None:
+            _finish(
+                ctx,
+                job_id,
+                "FAILED",
+                error="the session's model version changed or the session was closed during the fine-tune",
             )
-            audit.record(
-                db,
-                None,
-                "model.swap",
-                at=now,
-                session_id=runtime.session_id,
-                model_version=version,
-                details={"job_id": job_id, "from": version_before, "to": version, **summary},
-            )
+            return
+        row, mv = stored
         # Committed: now the live session uses it (still under the lock, so no solve sees half a swap).
-        runtime.swap_model(model, version, mv.id)
+        runtime.swap_model(model, mv.version, mv.id)
     _publish(ctx, row)
+
+
+def _store_swap(
+    ctx: ServiceContext,
+    db: Session,
+    session_row: SessionRow,
+    job_id: str,
+    blob: bytes,
+    summary: dict[str, Any],
+    version_before: str,
+    parent_id: str,
+    now: datetime,
+) -> tuple[JobRow, ModelVersionRow]:
+    """The new version, the session's pointer to it, the job's result and the audit entry (one transaction)."""
+    session_id = session_row.id
+    count = repo.count_fine_tuned_versions(db, session_id)
+    base = ctx.registry.base_version if parent_id is None else version_before.split("/")[0]
+    version = f"{base}/{session_id}/ft{count + 1}"
+    mv = ModelVersionRow(
+        id=new_id("mv"),
+        session_id=session_id,
+        version=version,
+        parent_id=parent_id,
+        source="fine_tune",
+        job_id=job_id,
+        created_at=now,
+        metrics=summary,
+        sha256=weights.sha256(blob),
+        weights=blob,
+    )
+    db.add(mv)
+    db.flush()
+    session_row.model_version_id = mv.id
+    session_row.updated_at = now
+    row = repo.get_job(db, job_id, for_update=True)
+    assert row is not None
+    row.status, row.finished_at, row.result, row.model_version_after = "SUCCEEDED", now, summary, version
+    audit.record(
+        db,
+        None,
+        "model.swap",
+        at=now,
+        session_id=session_id,
+        model_version=version,
+        details={"job_id": job_id, "from": version_before, "to": version, **summary},
+    )
+    return row, mv
 
 
 def get(ctx: ServiceContext, principal: Principal, job_id: str) -> JobOut:
@@ -447,6 +494,42 @@ def cancel(ctx: ServiceContext, principal: Principal, job_id: str) -> JobOut:
     if row.status == "CANCELLED":
         _publish(ctx, row)
     return JobOut.model_validate(row)
+
+
+def _executor(ctx: ServiceContext, row: JobRow) -> Callable[[Callable[[], bool]], None]:
+    def work(should_stop: Callable[[], bool]) -> None:
+        _execute(ctx, row, should_stop)
+
+    return work
+
+
+def adopt_orphans(ctx: ServiceContext) -> list[str]:
+    """Claim and run the fine-tune jobs whose holder's lease ran out (its instance died), while this
+    instance's job queue has room; the ids adopted. Each is claimed in its own transaction (FOR UPDATE
+    SKIP LOCKED), so two instances sweeping at once never take the same job, and audited."""
+    adopted: list[str] = []
+    while ctx.jobs.has_room():
+        with ctx.db.write() as db:
+            claimed = repo.claim_orphaned_job(
+                db, ctx.settings.instance_id, repo.lease_now(), ctx.settings.job_lease_s, kind="fine_tune"
+            )
+            if claimed is None:
+                break
+            row, previous = claimed
+            audit.record(
+                db,
+                None,
+                "fine_tune.adopt",
+                at=ctx.clock.now(),
+                session_id=row.session_id,
+                model_version=row.model_version_before,
+                details={"job_id": row.id, "from_instance": previous, "to_instance": ctx.settings.instance_id},
+            )
+        log.warning("adopted fine-tune job %s of instance %s (its lease ran out)", row.id, previous)
+        if not ctx.jobs.submit(row.id, _executor(ctx, row)):
+            _finish(ctx, row.id, "FAILED", error="the job queue was full")
+        adopted.append(row.id)
+    return adopted
 
 
 def fail_interrupted(ctx: ServiceContext) -> list[str]:

@@ -17,7 +17,7 @@ from typing import Any
 
 from app.db import repositories as repo
 from app.db.tables import ReadingRow, RecommendationRow
-from app.errors import Conflict, Invalid
+from app.errors import Conflict, Invalid, NotReady
 from app.ids import new_id
 from app.observability import metrics
 from app.runtime.patient import PatientRuntime
@@ -25,7 +25,7 @@ from app.schemas.enums import Role
 from app.schemas.readings import IngestOut, ReadingIn, ReadingResult
 from app.schemas.recommendations import CapOut, HorizonStep, ReasonOut, RecommendationOut, SolverInfo
 from app.schemas.stream import StaleFallback
-from app.services import alarms, finetune, frames
+from app.services import alarms, cache, finetune, frames
 from app.services.alarms import utc_from_s
 from app.services.auth import Principal
 from app.services.context import ServiceContext
@@ -35,6 +35,8 @@ from app.services.timecheck import check_seq, check_time
 from models.safety import Reading, ReasonCode, SafetyDecision
 
 INGEST_ROLES: tuple[Role, ...] = ("admin", "clinician", "device")
+# Tries of one batch when another instance keeps committing between the freshness check and the append.
+INGEST_ATTEMPTS = 3
 RESCUE_CONTROLLER = "safety-rescue"  # what produced a profound-hypotension rescue: not the model
 
 
@@ -53,23 +55,42 @@ def ingest(
         raise Invalid(f"at most {ctx.settings.max_batch_readings} readings per batch", field="readings")
     runtime = open_runtime_checked(ctx, principal, session_id, *INGEST_ROLES)
     with runtime.lock:
-        if not runtime.open:
-            raise Conflict("the session is closed", code="session_closed")
-        new, duplicates = _classify(ctx, runtime, batch)
-        if not new:
-            metrics.DUPLICATES.inc(len(duplicates))
-            return _original_result(ctx, runtime, batch, duplicates)
-        # The safety monitor learns from each reading before the commit; if anything fails before the
-        # commit is done (a value the database refuses, a full disk), the batch was never accepted and
-        # the monitor must not remember it (else the re-posted readings come back time_not_increasing).
-        # A pickle round trip is a deep copy at a third of copy.deepcopy's cost (~2 ms vs ~5 ms here).
-        snapshot = pickle.loads(pickle.dumps(runtime.safety, pickle.HIGHEST_PROTOCOL))
-        try:
-            return _process(ctx, principal, runtime, new, duplicates)
-        except BaseException:
-            if runtime.last_seq is None or runtime.last_seq < new[-1].seq:  # not committed
-                runtime.safety = snapshot
-            raise
+        # The runtime is this instance's cache: check it against the stored stamp (one primary-key
+        # read), rebuild it if another instance moved the session on. If another instance still commits
+        # between this check and ours, the conditional append refuses (StaleRuntime): rebuild, try again.
+        cache.refresh(ctx, runtime)
+        for attempt in range(1, INGEST_ATTEMPTS + 1):
+            try:
+                return _ingest_locked(ctx, principal, runtime, batch)
+            except cache.StaleRuntime:
+                if attempt == INGEST_ATTEMPTS:
+                    break
+                cache.rebuild(ctx, runtime)
+    raise Conflict(
+        f"the session's stored readings kept moving past this instance's view ({INGEST_ATTEMPTS} attempts; "
+        "another writer)",
+        code="seq_out_of_order",
+    )
+
+
+def _ingest_locked(
+    ctx: ServiceContext, principal: Principal, runtime: PatientRuntime, batch: Sequence[ReadingIn]
+) -> IngestOut:
+    new, duplicates = _classify(ctx, runtime, batch)
+    if not new:
+        metrics.DUPLICATES.inc(len(duplicates))
+        return _original_result(ctx, runtime, batch, duplicates)
+    # The safety monitor learns from each reading before the commit; if anything fails before the
+    # commit is done (a value the database refuses, a full disk), the batch was never accepted and
+    # the monitor must not remember it (else the re-posted readings come back time_not_increasing).
+    # A pickle round trip is a deep copy at a third of copy.deepcopy's cost (~2 ms vs ~5 ms here).
+    snapshot = pickle.loads(pickle.dumps(runtime.safety, pickle.HIGHEST_PROTOCOL))
+    try:
+        return _process(ctx, principal, runtime, new, duplicates)
+    except BaseException:
+        if runtime.last_seq is None or runtime.last_seq < new[-1].seq:  # not committed
+            runtime.safety = snapshot
+        raise
 
 
 def _classify(
@@ -230,11 +251,18 @@ def _process(
         rec_row = _recommendation_row(runtime, decision, outcome, new[-1], now, verdict.codes())
     first_time = runtime.first_reading_time or (placed[0].time if placed else None)
     with ctx.db.write() as db:
-        if not repo.append_readings(db, runtime.session_id, runtime.last_seq, rows, first_time, now):
-            raise Conflict(
-                f"the session's stored readings moved past seq {runtime.last_seq} (another writer)",
-                code="seq_out_of_order",
-            )
+        if not repo.append_readings(
+            db,
+            runtime.session_id,
+            runtime.last_seq,
+            rows,
+            first_time,
+            now,
+            expected_revision=runtime.revision,
+            expected_model_version_id=runtime.model_version_id,
+        ):
+            # Another instance committed since this runtime's stamp: nothing was written.
+            raise cache.StaleRuntime(runtime.session_id)
         if rec_row is not None:
             db.add(rec_row)
         stored_alarms = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
@@ -380,6 +408,18 @@ def stale_check(ctx: ServiceContext, runtime: PatientRuntime) -> None:
         decision = runtime.safety.check_stale(session_now(ctx, runtime).timestamp())
         if decision is None or not decision.alarms:
             return
+        if not runtime.open:
+            return
+        if not cache.is_current(ctx, runtime):
+            # This cached copy only looks silent: another instance may be taking the readings. Judge
+            # on the stored state (a stream that really stopped, on a dead instance too, still alarms).
+            try:
+                cache.rebuild(ctx, runtime)
+            except (Conflict, NotReady):
+                return  # closed elsewhere, or quarantined: nothing to watch
+            decision = runtime.safety.check_stale(session_now(ctx, runtime).timestamp())
+            if decision is None or not decision.alarms:
+                return
         with ctx.db.write() as db:
             stored = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
         alarms.note_stored(runtime, stored)

@@ -13,11 +13,10 @@ from app.errors import Conflict, Invalid, NotFound, NotReady, RateLimited
 from app.ids import new_id
 from app.runtime import weights
 from app.runtime.patient import PatientRuntime, PatientSettings
-from app.runtime.registry import RESTORE_READINGS
 from app.schemas.enums import Role, SessionStatus
 from app.schemas.jobs import ModelVersionList, ModelVersionOut
 from app.schemas.sessions import ModeChange, SessionCreate, SessionOut, SessionPage, SessionUpdate
-from app.services import audit
+from app.services import audit, cache
 from app.services.auth import Principal, require_role, require_session_access, visible_session_ids
 from app.services.context import ServiceContext
 
@@ -50,9 +49,9 @@ def ensure_base_version(ctx: ServiceContext) -> str:
 def session_out(ctx: ServiceContext, db: Session, row: SessionRow) -> SessionOut:
     """The session as served, with the model version it runs (the live one if it is open)."""
     runtime = ctx.registry.get(row.id)
-    if runtime is not None:
+    if runtime is not None and runtime.model_version_id == row.model_version_id:
         version = runtime.model_version
-    else:
+    else:  # not cached here, or cached behind another instance's swap: the stored one
         mv = repo.get_model_version(db, row.model_version_id)
         version = mv.version if mv else "unknown"
     return SessionOut.from_row(row, version)
@@ -157,8 +156,10 @@ def update(ctx: ServiceContext, principal: Principal, session_id: str, body: Ses
                 setattr(row, key, value)
             row.updated_at = now
             db.flush()
+            revision = repo.bump_revision(db, session_id)
             if runtime is not None:
                 _apply_settings(ctx, runtime, updated)
+                cache.note_revision(runtime, revision)
             audit.record(
                 db,
                 principal,
@@ -205,8 +206,11 @@ def set_mode(ctx: ServiceContext, principal: Principal, session_id: str, body: M
         before = row.mode
         row.mode = body.mode
         row.updated_at = now
+        db.flush()
+        revision = repo.bump_revision(db, session_id)
         runtime.settings = runtime.settings.model_copy(update={"mode": body.mode})
         runtime.safety.set_mode(Mode(body.mode))
+        cache.note_revision(runtime, revision)
         audit.record(
             db,
             principal,
@@ -242,15 +246,15 @@ def close(ctx: ServiceContext, principal: Principal, session_id: str) -> Session
                 )
             out = session_out(ctx, db, row)
         if runtime is not None and out.status == "closed":
-            runtime.open = False  # committed, still under the lock: no ingest can follow on it
-            ctx.registry.remove(session_id)
+            cache.drop(ctx, runtime)  # committed, still under the lock: no ingest can follow on it
     return out
 
 
 def _open_runtime(ctx: ServiceContext, session_id: str) -> PatientRuntime:
-    runtime = ctx.registry.get(session_id)
+    # Not cached here: an open session is loaded from the database (any instance serves any session).
+    runtime = cache.get_or_load(ctx, session_id)
     if runtime is None:
-        # Closed, or unknown: let the access check decide between 404 and 409.
+        # Closed, unknown or quarantined: let the access check decide between 404 and 409.
         raise _closed_or_missing(ctx, session_id)
     return runtime
 
@@ -287,64 +291,21 @@ def open_runtime_checked(
 
 def restore_all(ctx: ServiceContext) -> int:
     """Start-up: every open session comes back with its current model version and recent window."""
-    from models.safety import readings_to_restore
-
     with ctx.db.read() as db:
-        rows = repo.open_sessions(db)
-        loaded = []
-        for row in rows:
-            mv = repo.get_model_version(db, row.model_version_id)
-            if mv is None:
-                raise RuntimeError(
-                    f"session {row.id} points at a missing model version {row.model_version_id}"
-                )
-            # The whole volume-cap period too, so a restart does not forget the volume already given.
-            count = max(
-                RESTORE_READINGS,
-                readings_to_restore(
-                    sample_interval_s=row.sample_interval_s,
-                    volume_period_min=PatientSettings.model_validate(row).safety.volume_period_min,
-                ),
-            )
-            recent = repo.recent_readings(db, row.id, count)
-            infusion = repo.last_infusion(db, row.id)
-            last_enacted = None
-            if infusion is not None and (not recent or infusion.started_at >= recent[-1].time):
-                last_enacted = infusion.rate_ml_min
-            latest = repo.latest_recommendation(db, row.id)
-            last_recommended = latest.rate_ml_min if latest is not None else None
-            loaded.append((row, mv, recent, last_enacted, last_recommended))
+        snaps = [cache.snapshot(db, row) for row in repo.open_sessions(db)]
     restored = 0
-    for row, mv, recent, last_enacted, last_recommended in loaded:
+    for snap in snaps:
         try:
-            model = ctx.registry.model_from_blob(mv.id, mv.weights, mv.sha256)
-        except weights.IntegrityError as exc:
-            # Never run a patient on weights that are not the ones recorded: the session is refused
-            # (503 model_integrity on every use) and the failure is logged and audited.
-            ctx.registry.quarantined[row.id] = f"model version {mv.version}: {exc}"
-            log.error("session %s NOT restored: %s", row.id, exc)
-            with ctx.db.write() as db:
-                audit.record(
-                    db,
-                    None,
-                    "model.integrity_failed",
-                    at=ctx.clock.now(),
-                    session_id=row.id,
-                    model_version=mv.version,
-                    details={"error": str(exc)},
-                )
-            continue
+            runtime = cache.make(ctx, snap)
+        except NotReady:
+            continue  # quarantined (logged and audited): 503 model_integrity on every use
+        ctx.registry.install(runtime)
         restored += 1
-        ctx.registry.build(
-            row,
-            model=model,
-            model_version=mv.version,
-            recent=recent,
-            last_enacted_rate_ml_min=last_enacted,
-            last_recommended_rate_ml_min=last_recommended,
-        )
         log.info(
-            "restored session %s at model version %s (%d recent readings)", row.id, mv.version, len(recent)
+            "restored session %s at model version %s (%d recent readings)",
+            snap.row.id,
+            snap.version.version,
+            len(snap.recent),
         )
     return restored
 
