@@ -37,6 +37,8 @@ from models.safety import Reading, ReasonCode, SafetyDecision
 INGEST_ROLES: tuple[Role, ...] = ("admin", "clinician", "device")
 # Tries of one batch when another instance keeps committing between the freshness check and the append.
 INGEST_ATTEMPTS = 3
+# Rebuilds of a cached copy that looks stale to the watchdog before it concludes readings arrive elsewhere.
+STALE_REBUILDS = 3
 RESCUE_CONTROLLER = "safety-rescue"  # what produced a profound-hypotension rescue: not the model
 
 
@@ -408,11 +410,11 @@ def stale_check(ctx: ServiceContext, runtime: PatientRuntime) -> None:
         decision = runtime.safety.check_stale(session_now(ctx, runtime).timestamp())
         if decision is None or not decision.alarms:
             return
-        if not runtime.open:
-            return
-        if not cache.is_current(ctx, runtime):
-            # This cached copy only looks silent: another instance may be taking the readings. Judge
-            # on the stored state (a stream that really stopped, on a dead instance too, still alarms).
+        # This cached copy may only look silent: another instance may be taking the readings. Judge on
+        # the stored state (a stream that really stopped, on a dead instance too, still alarms).
+        for _ in range(STALE_REBUILDS):
+            if not runtime.open or cache.is_current(ctx, runtime):
+                break
             try:
                 cache.rebuild(ctx, runtime)
             except (Conflict, NotReady):
@@ -420,6 +422,10 @@ def stale_check(ctx: ServiceContext, runtime: PatientRuntime) -> None:
             decision = runtime.safety.check_stale(session_now(ctx, runtime).timestamp())
             if decision is None or not decision.alarms:
                 return
+        else:
+            return  # readings keep arriving elsewhere while this copy catches up: not stale
+        if not runtime.open:
+            return
         with ctx.db.write() as db:
             stored = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
         alarms.note_stored(runtime, stored)
