@@ -9,6 +9,7 @@ from clients.bedside.errors import (
     AuthenticationFailed,
     BedsideError,
     Conflict,
+    ConnectFailed,
     InvalidRequest,
     NotFound,
     PermissionDenied,
@@ -19,7 +20,7 @@ from clients.bedside.errors import (
     ServiceError,
     TransportError,
 )
-from clients.bedside.retry import RetryPolicy
+from clients.bedside.retry import Failover, RetryPolicy
 from clients.bedside.types import (
     Alarm,
     AuditEntry,
@@ -54,7 +55,9 @@ __all__ = [
     "BedsideError",
     "CapBound",
     "Conflict",
+    "ConnectFailed",
     "CreatedToken",
+    "Failover",
     "History",
     "HorizonStep",
     "Infusion",

@@ -12,6 +12,7 @@ import json
 import sys
 import time
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from enum import StrEnum
 from pathlib import Path
@@ -62,8 +63,10 @@ class ExportFormat(StrEnum):
     json = "json"
 
 
+@dataclass
 class _State:
     url: str = "http://127.0.0.1:8000"
+    fallback_urls: list[str] = field(default_factory=list)  # further instances from a comma-separated --url
     token: str | None = None
     timeout_s: float = 30.0
     retries: int = 4
@@ -75,7 +78,14 @@ err_console = Console(stderr=True)
 
 @app.callback()
 def main(
-    url: Annotated[str, typer.Option(envvar="RDSS_URL", help="Service base URL.")] = "http://127.0.0.1:8000",
+    url: Annotated[
+        str,
+        typer.Option(
+            envvar="RDSS_URL",
+            help="Service base URL; several instances of the service (one database) separated by commas, "
+            "tried in order when one cannot be reached.",
+        ),
+    ] = "http://127.0.0.1:8000",
     token: Annotated[str | None, typer.Option(envvar="RDSS_TOKEN", help="Bearer token.")] = None,
     token_file: Annotated[
         Path | None, typer.Option(help="Read the bearer token from this file (e.g. <data_dir>/admin-token).")
@@ -98,9 +108,12 @@ def main(
             token = token_file.read_text().strip()
         except OSError as exc:
             fail(f"cannot read the token file {str(token_file)!r}: {exc.strerror or exc}")
-    if not url.startswith(("http://", "https://")):
-        fail(f"--url must start with http:// or https://, got {url!r}")
-    STATE.url, STATE.token, STATE.timeout_s = url, token, timeout
+    urls = [u.strip() for u in url.split(",") if u.strip()]
+    for one in urls or [url]:
+        if not one.startswith(("http://", "https://")):
+            fail(f"--url must start with http:// or https://, got {one!r}")
+    STATE.url, STATE.token, STATE.timeout_s = urls[0], token, timeout
+    STATE.fallback_urls = urls[1:]
 
 
 def _client() -> BedsideClient:
@@ -109,7 +122,9 @@ def _client() -> BedsideClient:
     retry = None
     if STATE.retries > 0:
         retry = RetryPolicy(attempts=STATE.retries + 1, on_retry=_say_retry)
-    return BedsideClient(STATE.url, STATE.token, timeout_s=STATE.timeout_s, retry=retry)
+    return BedsideClient(
+        STATE.url, STATE.token, timeout_s=STATE.timeout_s, retry=retry, fallback_urls=STATE.fallback_urls
+    )
 
 
 def _say_retry(attempt: int, error: BaseException, wait_s: float) -> None:

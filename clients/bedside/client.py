@@ -5,11 +5,13 @@ Both clients expose the same methods with the same arguments and return the data
 ``post_readings`` is safe to retry after a ``TransportError``: the service is idempotent by
 (session, seq), a repeated batch returns the original result. With ``retry=RetryPolicy()`` the
 clients retry exactly the safe calls themselves (``clients.bedside.retry``); by default they do not.
+With ``fallback_urls`` the clients know several service instances on one database and move to the
+next one when the current one cannot be reached (``clients.bedside.retry.Failover``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from datetime import datetime
 from types import TracebackType
 from typing import Any, Self, TypeVar
@@ -19,8 +21,8 @@ import httpx
 from clients.bedside import calls
 from clients.bedside import types as wire
 from clients.bedside.calls import Call
-from clients.bedside.errors import RequestTimeout, TransportError
-from clients.bedside.retry import RetryPolicy, is_retry_safe
+from clients.bedside.errors import ConnectFailed, RequestTimeout, TransportError
+from clients.bedside.retry import Failover, RetryPolicy, is_retry_safe
 
 T = TypeVar("T")
 DEFAULT_TIMEOUT_S = 30.0
@@ -34,8 +36,18 @@ def _headers(token: str | None) -> dict[str, str]:
     return headers
 
 
+def _failover(base_url: str, fallback_urls: Sequence[str], has_http_client: bool) -> Failover | None:
+    if not fallback_urls:
+        return None
+    if has_http_client:
+        raise ValueError("fallback_urls needs the client's own connection pool, not http_client")
+    return Failover([base_url, *fallback_urls])
+
+
 def _transport_error(call: Call[Any], exc: httpx.TransportError) -> TransportError:
     what = f"{call.method} {call.path}"
+    if isinstance(exc, httpx.ConnectError | httpx.ConnectTimeout | httpx.UnsupportedProtocol):
+        return ConnectFailed(f"{what}: no connection ({type(exc).__name__}: {exc})")
     if isinstance(exc, httpx.TimeoutException):
         return RequestTimeout(f"{what}: no answer in time ({type(exc).__name__})")
     return TransportError(f"{what}: {type(exc).__name__}: {exc}")
@@ -46,6 +58,8 @@ class BedsideClient:
 
     ``transport`` replaces the network (``httpx.MockTransport`` in tests); ``http_client`` uses an
     existing ``httpx.Client`` instead (for example FastAPI's ``TestClient``), whose base URL is kept.
+    ``fallback_urls``: further instances of the service (on the same database), tried in order after
+    ``base_url`` when a server cannot be reached (``self.failover``, clients.bedside.retry.Failover).
     """
 
     def __init__(
@@ -57,8 +71,10 @@ class BedsideClient:
         transport: httpx.BaseTransport | None = None,
         http_client: httpx.Client | None = None,
         retry: RetryPolicy | None = None,
+        fallback_urls: Sequence[str] = (),
     ) -> None:
         self.retry = retry
+        self.failover = _failover(base_url, fallback_urls, http_client is not None)
         if http_client is not None:
             http_client.headers.update(_headers(token))
             self._http = http_client
@@ -85,8 +101,16 @@ class BedsideClient:
         return self._send(call)
 
     def _send(self, call: Call[T]) -> T:
+        if self.failover is None:
+            return self._send_to("", call)
+        return self.failover.call(lambda url: self._send_to(url, call), is_retry_safe(call.method, call.retry_safe))
+
+    def _send_to(self, base_url: str, call: Call[T]) -> T:
+        """``base_url`` "": the client's own base URL."""
         try:
-            response = self._http.request(call.method, call.path, json=call.json, params=call.params or None)
+            response = self._http.request(
+                call.method, base_url + call.path, json=call.json, params=call.params or None
+            )
         except httpx.TransportError as exc:
             raise _transport_error(call, exc) from exc
         calls.check(response)
@@ -209,7 +233,8 @@ class BedsideClient:
 
 
 class AsyncBedsideClient:
-    """The same API as ``BedsideClient``, for asyncio (every method is a coroutine)."""
+    """The same API as ``BedsideClient``, for asyncio (every method is a coroutine); ``fallback_urls``
+    as there."""
 
     def __init__(
         self,
@@ -220,8 +245,10 @@ class AsyncBedsideClient:
         transport: httpx.AsyncBaseTransport | None = None,
         max_connections: int = 100,
         retry: RetryPolicy | None = None,
+        fallback_urls: Sequence[str] = (),
     ) -> None:
         self.retry = retry
+        self.failover = _failover(base_url, fallback_urls, False)
         self._http = httpx.AsyncClient(
             base_url=base_url.rstrip("/"),
             headers=_headers(token),
@@ -251,9 +278,18 @@ class AsyncBedsideClient:
         return await self._send(call)
 
     async def _send(self, call: Call[T]) -> T:
+        if self.failover is None:
+            return await self._send_to("", call)
+
+        async def send(url: str) -> T:
+            return await self._send_to(url, call)
+
+        return await self.failover.acall(send, is_retry_safe(call.method, call.retry_safe))
+
+    async def _send_to(self, base_url: str, call: Call[T]) -> T:
         try:
             response = await self._http.request(
-                call.method, call.path, json=call.json, params=call.params or None
+                call.method, base_url + call.path, json=call.json, params=call.params or None
             )
         except httpx.TransportError as exc:
             raise _transport_error(call, exc) from exc

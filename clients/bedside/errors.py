@@ -4,6 +4,7 @@ The whole tree, in one place::
 
     BedsideError                  base class: catch this to catch everything the client raises
     ├── TransportError            the service could not be reached, or the connection broke
+    │   ├── ConnectFailed         no connection could be made: the request never reached the service
     │   └── RequestTimeout        no answer within the client's timeout
     ├── ProtocolError             the service answered, but not in the documented shape
     └── ServiceError              the service answered with its JSON error {error, detail, field}
@@ -33,6 +34,11 @@ class BedsideError(Exception):
 
 class TransportError(BedsideError):
     """The request did not reach the service or its answer did not come back."""
+
+
+class ConnectFailed(TransportError):
+    """No connection to the service could be made (refused, unreachable, name unknown, connect timeout):
+    the request was never sent, so any call may go to another instance (clients.bedside.retry.Failover)."""
 
 
 class RequestTimeout(TransportError):

@@ -1,4 +1,5 @@
-"""Retrying what is safe to retry (tenacity, exponential back-off with jitter, Retry-After honoured).
+"""Retrying what is safe to retry (tenacity, exponential back-off with jitter, Retry-After honoured),
+and failing over to the next service instance when one cannot be reached (``Failover``).
 
 Safe: every GET (reads change nothing) and ``post_readings`` (the service is idempotent by (session,
 seq): a batch that did reach the service before the answer was lost comes back as duplicates with the
@@ -13,8 +14,9 @@ front of it). Not retried: 4xx answers (the same request would fail the same way
 
 from __future__ import annotations
 
+import threading
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -28,7 +30,7 @@ from tenacity import (
     wait_exponential_jitter,
 )
 
-from clients.bedside.errors import RateLimited, ServerError, TransportError
+from clients.bedside.errors import ConnectFailed, RateLimited, ServerError, TransportError
 
 T = TypeVar("T")
 RETRY_STATUSES = frozenset({502, 503, 504})
@@ -99,3 +101,83 @@ class RetryPolicy:
 
 def is_retry_safe(method: str, retry_safe: bool) -> bool:
     return method in SAFE_METHODS or retry_safe
+
+
+class Failover:
+    """Several service instances on one database (any of them serves any session): their base URLs,
+    tried in order.
+
+    A call goes to the current server. When no connection can be made (``ConnectFailed``: the request
+    was never sent) it moves on to the next URL at once, whatever the call; when the connection broke
+    after the request was sent (any other ``TransportError``, a timeout included) only a call that is
+    safe to repeat moves on, since another call may already have happened. The server that answers
+    becomes the current one, so later calls go there first. A server's answer, even an error (4xx, 5xx),
+    is final here: a ``RetryPolicy`` decides about those. When no server could be reached the last error
+    is raised, and a ``RetryPolicy`` (if any) waits and runs the round again from the current server.
+    """
+
+    def __init__(self, urls: Sequence[str], *, on_switch: Callable[[str, str, BaseException], None] | None = None):
+        cleaned = tuple(u.rstrip("/") for u in urls)
+        if not cleaned:
+            raise ValueError("Failover needs at least one URL")
+        for url in cleaned:
+            if not url.startswith(("http://", "https://")):
+                raise ValueError(f"a server URL must start with http:// or https://, got {url!r}")
+        self.urls = cleaned
+        self.on_switch = on_switch  # (from_url, to_url, error), told before the call moves on
+        self._current = 0
+        self._lock = threading.Lock()
+
+    @property
+    def current(self) -> str:
+        with self._lock:
+            return self.urls[self._current]
+
+    def order(self) -> list[str]:
+        """The URLs in the order this call tries them: the current one first, then the rest in order."""
+        with self._lock:
+            start = self._current
+        return [self.urls[(start + i) % len(self.urls)] for i in range(len(self.urls))]
+
+    @staticmethod
+    def moves_on(exc: TransportError, retry_safe: bool) -> bool:
+        return isinstance(exc, ConnectFailed) or retry_safe
+
+    def _answered(self, url: str) -> None:
+        with self._lock:
+            self._current = self.urls.index(url)
+
+    def _failed(self, url: str, following: str | None, exc: BaseException) -> None:
+        if following is not None and self.on_switch is not None:
+            self.on_switch(url, following, exc)
+
+    def call(self, send: Callable[[str], T], retry_safe: bool) -> T:
+        """``send(base_url)`` on each server in turn until one answers (see the class docstring)."""
+        order = self.order()
+        for i, url in enumerate(order):
+            try:
+                result = send(url)
+            except TransportError as exc:
+                following = order[i + 1] if i + 1 < len(order) else None
+                if following is None or not self.moves_on(exc, retry_safe):
+                    raise
+                self._failed(url, following, exc)
+                continue
+            self._answered(url)
+            return result
+        raise AssertionError("unreachable: the last server's error is raised above")
+
+    async def acall(self, send: Callable[[str], Awaitable[T]], retry_safe: bool) -> T:
+        order = self.order()
+        for i, url in enumerate(order):
+            try:
+                result = await send(url)
+            except TransportError as exc:
+                following = order[i + 1] if i + 1 < len(order) else None
+                if following is None or not self.moves_on(exc, retry_safe):
+                    raise
+                self._failed(url, following, exc)
+                continue
+            self._answered(url)
+            return result
+        raise AssertionError("unreachable: the last server's error is raised above")
