@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import bindparam, func, or_, select, update
+from sqlalchemy import Connection, bindparam, func, or_, select, update
 from sqlalchemy.orm import Session
 
 from app.db.tables import (
@@ -101,7 +101,7 @@ class SessionStamp:
     revision: int
 
 
-def session_stamp(db: Session, session_id: str) -> SessionStamp | None:
+def session_stamp(db: Session | Connection, session_id: str) -> SessionStamp | None:
     """The session's stamp (one primary-key read of four columns), or None if there is no such session."""
     row = db.execute(
         select(SessionRow.status, SessionRow.last_seq, SessionRow.model_version_id, SessionRow.revision).where(

@@ -56,8 +56,8 @@ def stamp_of(runtime: PatientRuntime) -> SessionStamp:
 
 
 def read_stamp(ctx: ServiceContext, session_id: str) -> SessionStamp | None:
-    with ctx.db.read() as db:
-        return repo.session_stamp(db, session_id)
+    with ctx.db.connection() as conn:  # Core, no ORM session: this runs once per ingested batch
+        return repo.session_stamp(conn, session_id)
 
 
 def snapshot(db: Session, row: SessionRow) -> Snapshot:
