@@ -40,7 +40,7 @@ from app.errors import Invalid
 from app.schemas.history import HistoryExport
 from app.schemas.jobs import InfusionOut
 from app.schemas.readings import MAX_SEQ, IngestOut, ReadingIn, ReadingOut
-from app.services import ingest
+from app.services import cache, ingest
 from app.services.auth import Principal
 from app.services.context import ServiceContext
 from app.services.sessions import open_runtime_checked
@@ -186,6 +186,9 @@ def to_readings(body: Any, anchor: datetime | None, sample_interval_s: float) ->
 
 def ingest_observations(ctx: ServiceContext, principal: Principal, session_id: str, body: Any) -> IngestOut:
     runtime = open_runtime_checked(ctx, principal, session_id, *ingest.INGEST_ROLES)
+    if runtime.first_reading_time is None:  # another instance may have stored the first readings
+        with runtime.lock:
+            cache.refresh(ctx, runtime)
     readings = to_readings(body, runtime.first_reading_time, runtime.settings.sample_interval_s)
     if len(readings) > ctx.settings.max_batch_readings:
         raise Invalid(f"at most {ctx.settings.max_batch_readings} Observations per post", field="entry")

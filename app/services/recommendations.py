@@ -5,7 +5,7 @@ from __future__ import annotations
 from app.db import repositories as repo
 from app.errors import NotFound
 from app.schemas.recommendations import RecommendationOut, RecommendationPage
-from app.services import audit
+from app.services import audit, cache
 from app.services.auth import Principal, require_session_access
 from app.services.context import ServiceContext
 from app.services.ingest import stale_check
@@ -15,7 +15,8 @@ from app.services.session_clock import session_now
 def latest(ctx: ServiceContext, principal: Principal, session_id: str) -> RecommendationOut:
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
-    runtime = ctx.registry.get(session_id)
+    # Any instance serves any open session: load it if it is not cached here (its clock and stale check).
+    runtime = cache.get_or_load(ctx, session_id)
     if runtime is not None:
         stale_check(ctx, runtime)  # serving an expired recommendation raises the stale alarm
     with ctx.db.read() as db:

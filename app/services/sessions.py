@@ -136,7 +136,7 @@ def update(ctx: ServiceContext, principal: Principal, session_id: str, body: Ses
     try:
         with ctx.db.write() as db:
             require_session_access(db, principal, session_id, "admin", "clinician")
-            row = repo.get_session(db, session_id)
+            row = repo.get_session(db, session_id, for_update=True)  # other instances write it too
             assert row is not None
             if row.status != "open":
                 raise Conflict("the session is closed", code="session_closed")
@@ -199,7 +199,7 @@ def set_mode(ctx: ServiceContext, principal: Principal, session_id: str, body: M
     runtime = open_runtime_checked(ctx, principal, session_id, "admin", "clinician")
     with runtime.lock, ctx.db.write() as db:
         require_session_access(db, principal, session_id, "admin", "clinician")
-        row = repo.get_session(db, session_id)
+        row = repo.get_session(db, session_id, for_update=True)  # other instances write it too
         assert row is not None
         if row.status != "open":
             raise Conflict("the session is closed", code="session_closed")
@@ -230,7 +230,7 @@ def close(ctx: ServiceContext, principal: Principal, session_id: str) -> Session
     with runtime.lock if runtime is not None else contextlib.nullcontext():
         with ctx.db.write() as db:
             require_session_access(db, principal, session_id, "admin", "clinician")
-            row = repo.get_session(db, session_id)
+            row = repo.get_session(db, session_id, for_update=True)  # other instances write it too
             assert row is not None
             if row.status == "open":
                 row.status = "closed"
