@@ -436,3 +436,57 @@ def test_the_watchdog_of_an_instance_whose_copy_is_behind_judges_the_stored_stre
         clock.advance(60)  # nobody sends anything any more; a's watchdog does not run (a is "gone")
         watch_once(ctx_of(b))
         assert stale_alarms() == 1
+
+
+def test_a_result_of_a_job_another_instance_took_over_is_dropped(
+    pair: tuple[TestClient, TestClient], admin: dict[str, str], clock: ManualClock, monkeypatch: Any
+) -> None:
+    """a trained past its lease (a long pause) and b adopted the job meanwhile: a's result is not
+    stored and does not overwrite the job b now holds."""
+    a, b = pair
+    s = new_session(a, admin, fine_tune={"enabled": False})
+    for seq in range(WARM_UP):
+        send(a, clock, s["id"], admin, seq)
+    import models.ssm.fine_tune as science
+
+    def taken_over_meanwhile(model: Any, *args: Any, **kwargs: Any) -> Any:
+        with ctx_of(b).db.write() as db:  # b adopts the job while a trains
+            row = repo.get_job(db, "job_paused", for_update=True)
+            assert row is not None
+            row.claimed_by, row.lease_until = "b", repo.lease_deadline(600.0)
+        return types.SimpleNamespace(
+            accepted=True, refused=False, model=weights.private_copy(model), rmse_before_mmhg=2.0,
+            rmse_after_mmhg=1.5, n_windows=4, epochs_run=1, reason="accepted", cancelled=False,
+            gain_before_mmhg=1.0, gain_after_mmhg=1.0, gain_reference_mmhg=1.0, checks={},
+        )  # fmt: skip
+
+    monkeypatch.setattr(science, "fine_tune_transition", taken_over_meanwhile)
+    with ctx_of(a).db.write() as db:
+        db.add(
+            JobRow(
+                id="job_paused",
+                session_id=s["id"],
+                kind="fine_tune",
+                trigger="on_demand",
+                status="PENDING",
+                created_at=T0,
+                params={"epochs": 1, "window_min": 2.0, "trigger_seq": WARM_UP - 1, "seed": 7},
+                model_version_before=s["model_version"],
+                claimed_by="a",
+                lease_until=repo.lease_deadline(600.0),
+            )
+        )
+    finetune._run(ctx_of(a), "job_paused", lambda: False)
+    with ctx_of(a).db.read() as db:
+        row = db.get(JobRow, "job_paused")
+        assert row is not None and (row.status, row.claimed_by, row.model_version_after) == (
+            "RUNNING",
+            "b",
+            None,
+        )
+        session_row = repo.get_session(db, s["id"])
+        assert (
+            session_row is not None
+            and session_row.model_version_id == ctx_of(a).registry.get(s["id"]).model_version_id
+        )  # type: ignore[union-attr]
+        assert repo.count_fine_tuned_versions(db, s["id"]) == 0

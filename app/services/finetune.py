@@ -91,6 +91,8 @@ def maybe_schedule(ctx: ServiceContext, runtime: PatientRuntime, reading_time: d
 
 def request(ctx: ServiceContext, principal: Principal, session_id: str, body: FineTuneRequest) -> JobOut:
     runtime = open_runtime_checked(ctx, principal, session_id, "admin", "clinician")
+    with runtime.lock:
+        cache.refresh(ctx, runtime)  # the trigger seq and version another instance may have moved on
     if runtime.last_seq is None:
         raise Conflict("no readings yet: nothing to fine-tune on", code="no_data")
     with ctx.db.read() as db:
@@ -175,6 +177,9 @@ def _finish(
     with ctx.db.write() as db:
         row = repo.get_job(db, job_id, for_update=True)
         assert row is not None
+        if row.status in TERMINAL_JOB_STATES:
+            log.warning("job %s is already %s; not marking it %s", job_id, row.status, status)
+            return  # a terminal state is never overwritten (another instance may have finished it)
         row.status = status
         row.finished_at = ctx.clock.now()
         row.error = error
@@ -339,6 +344,15 @@ def held_back_refusal(y: np.ndarray, mask: np.ndarray | None) -> str | None:
     )
 
 
+def _still_ours(ctx: ServiceContext, row: JobRow) -> bool:
+    """The job (read FOR UPDATE) is still this instance's to finish: if its lease ran out while it
+    trained (a pause longer than the lease), another instance may have adopted it."""
+    if row.status == "RUNNING" and row.claimed_by == ctx.settings.instance_id:
+        return True
+    log.warning("job %s was taken over (%s, held by %s): its result is dropped", row.id, row.status, row.claimed_by)
+    return False
+
+
 def _swappable(result: Any) -> bool:
     """Swap only an accepted result with a finite, real comparison behind it (never a refused one)."""
     if not bool(result.accepted) or bool(getattr(result, "refused", False)):
@@ -361,6 +375,8 @@ def _reject(
     with ctx.db.write() as db:
         row = repo.get_job(db, job_id, for_update=True)
         assert row is not None
+        if not _still_ours(ctx, row):
+            return
         row.status, row.finished_at, row.result = "SUCCEEDED", now, summary
         stored = alarms.store_specs(db, runtime.session_id, [spec], now)
         audit.record(
@@ -393,12 +409,18 @@ def _swap(
         now = ctx.clock.now()
         stored: tuple[JobRow, ModelVersionRow] | None = None
         with ctx.db.write() as db:
+            job_row = repo.get_job(db, job_id, for_update=True)
+            assert job_row is not None
+            if not _still_ours(ctx, job_row):
+                return
             session_row = repo.get_session(db, runtime.session_id, for_update=True)
             assert session_row is not None
             # Another instance may have closed the session or swapped in a version meanwhile: then this
             # result is not the successor of the version it was trained from, and is not stored.
             if session_row.status == "open" and session_row.model_version_id == parent_id:
-                stored = _store_swap(ctx, db, session_row, job_id, blob, summary, version_before, parent_id, now)
+                stored = _store_swap(
+                    ctx, db, session_row, job_row, blob, summary, version_before, parent_id, now
+                )
         if stored is None:
             _finish(
                 ctx,
@@ -417,7 +439,7 @@ def _store_swap(
     ctx: ServiceContext,
     db: Session,
     session_row: SessionRow,
-    job_id: str,
+    row: JobRow,
     blob: bytes,
     summary: dict[str, Any],
     version_before: str,
@@ -425,7 +447,7 @@ def _store_swap(
     now: datetime,
 ) -> tuple[JobRow, ModelVersionRow]:
     """The new version, the session's pointer to it, the job's result and the audit entry (one transaction)."""
-    session_id = session_row.id
+    session_id, job_id = session_row.id, row.id
     count = repo.count_fine_tuned_versions(db, session_id)
     base = ctx.registry.base_version if parent_id is None else version_before.split("/")[0]
     version = f"{base}/{session_id}/ft{count + 1}"
@@ -445,8 +467,6 @@ def _store_swap(
     db.flush()
     session_row.model_version_id = mv.id
     session_row.updated_at = now
-    row = repo.get_job(db, job_id, for_update=True)
-    assert row is not None
     row.status, row.finished_at, row.result, row.model_version_after = "SUCCEEDED", now, summary, version
     audit.record(
         db,
