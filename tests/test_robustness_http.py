@@ -117,6 +117,39 @@ def test_a_batch_failing_at_commit_leaves_the_in_memory_state_unchanged(
     assert all(x["quality_flags"] == [] for x in r.json()["readings"])
 
 
+def test_a_failed_batch_whose_rebuild_also_fails_is_rebuilt_by_the_next_batch(
+    client: TestClient, admin: dict[str, str], monkeypatch: Any, clock: ManualClock
+) -> None:
+    """The database is gone for the commit and for the rebuild after it: the runtime is marked behind, so
+    the next batch (database back) rebuilds it first and the re-posted readings are judged as new."""
+    from app.db import repositories
+    from app.services import cache
+
+    clock.set(T0 + timedelta(seconds=6 * 19))
+    s = new_session(client, admin, fine_tune={"enabled": False})
+    good = [reading(i, 70.0 + i % 5) for i in range(20)]
+    real_append, real_rebuild = repositories.append_readings, cache.rebuild
+    rebuilds: list[str] = []
+
+    def boom(*args: Any, **kwargs: Any) -> None:
+        raise OSError("database unreachable")
+
+    def counted(ctx: Any, runtime: Any) -> None:
+        rebuilds.append(runtime.session_id)
+        real_rebuild(ctx, runtime)
+
+    monkeypatch.setattr(repositories, "append_readings", boom)
+    monkeypatch.setattr(cache, "rebuild", boom)
+    with pytest.raises(OSError):
+        post(client, s["id"], admin, good)
+    monkeypatch.setattr(repositories, "append_readings", real_append)
+    monkeypatch.setattr(cache, "rebuild", counted)
+    r = post(client, s["id"], admin, good)
+    assert r.status_code == 200 and r.json()["status"] == "ok" and r.json()["accepted"] == 20
+    assert all(x["quality_flags"] == [] for x in r.json()["readings"])
+    assert rebuilds == [s["id"]]  # the refresh before the batch rebuilt the runtime that ran ahead
+
+
 # --- item 11: access check before state check ---------------------------------------------------------
 
 

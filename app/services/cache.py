@@ -175,6 +175,12 @@ def rebuild(ctx: ServiceContext, runtime: PatientRuntime) -> None:
     )
 
 
+def invalidate(runtime: PatientRuntime) -> None:
+    """The runtime's memory ran ahead of the database (a batch failed before its commit, lock held): its
+    stamp no longer matches any stored one, so the next ``refresh`` rebuilds it."""
+    runtime.revision = -1
+
+
 def is_current(ctx: ServiceContext, runtime: PatientRuntime) -> bool:
     return read_stamp(ctx, runtime.session_id) == stamp_of(runtime)
 

@@ -8,8 +8,8 @@ the readings, the recommendation and the alarms in one transaction (now the read
 
 from __future__ import annotations
 
+import contextlib
 import math
-import pickle
 import time
 from collections.abc import Sequence
 from datetime import datetime
@@ -87,13 +87,18 @@ def _ingest_locked(
     # The safety monitor learns from each reading before the commit; if anything fails before the
     # commit is done (a value the database refuses, a full disk), the batch was never accepted and
     # the monitor must not remember it (else the re-posted readings come back time_not_increasing).
-    # A pickle round trip is a deep copy at a third of copy.deepcopy's cost (~2 ms vs ~5 ms here).
-    snapshot = pickle.loads(pickle.dumps(runtime.safety, pickle.HIGHEST_PROTOCOL))
+    # Rather than copy the monitor before every batch (~1.5 ms, a third of the CPU around the solve),
+    # a failed batch rebuilds the runtime from what is stored, as a restart would.
     try:
         return _process(ctx, principal, runtime, new, duplicates)
+    except cache.StaleRuntime:
+        cache.invalidate(runtime)  # the caller rebuilds and retries
+        raise
     except BaseException:
         if runtime.last_seq is None or runtime.last_seq < new[-1].seq:  # not committed
-            runtime.safety = snapshot
+            cache.invalidate(runtime)  # if the rebuild fails too (database down), the next batch's does
+            with contextlib.suppress(Exception):
+                cache.rebuild(ctx, runtime)
         raise
 
 
