@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
+import math
 import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from typing import Any
 
+import httpx
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -126,3 +132,197 @@ def test_a_real_bounded_run_reports_and_stops_by_itself(transport: str) -> None:
     assert result["latency_ms"]["p50_ms"] <= result["latency_ms"]["p99_ms"] <= result["latency_ms"]["max_ms"]
     assert result["resources"]["server"]["rss_mb_max"] > 50
     assert 15.0 <= result["duration_s"] <= 30.0
+
+
+# --------------------------------------------------------------------------------------------------
+# The lean generator (issue 14 item 6): vectorised patients, wire, CPU share, real short runs
+# --------------------------------------------------------------------------------------------------
+
+
+def test_vectorised_cohort_step_equals_the_scalar_patient() -> None:
+    """Random subsets of 12 patients (4 scenarios) step together for 600 intervals at random rates: the
+    batch gives the scalar model's measured and true MAP to 1e-9 mmHg (same noise streams)."""
+    from clients.loadtest.patient_batch import CohortBatch, ScalarBatch
+    from clients.simulated_patient.patients import make_patients
+
+    sims = make_patients(12, kind="cohort", scenarios=["1", "2", "3", "4"], seed=3)
+    vector = CohortBatch([s.patient for s in sims])
+    scalar = ScalarBatch([s.patient for s in sims])
+    np.testing.assert_allclose(vector.reset(), scalar.reset(), rtol=0, atol=1e-9)
+    everyone = np.arange(12)
+    for _ in range(250):  # the hemorrhage phase, every patient at once, no infusion
+        np.testing.assert_allclose(vector.step(everyone, np.zeros(12)), scalar.step(everyone, np.zeros(12)),
+                                   rtol=0, atol=1e-9)  # fmt: skip
+    assert float(np.min(vector.map_hem)) < 70.0  # the bleeds did act
+    rng = np.random.default_rng(0)
+    for _ in range(400):  # then random subsets at random rates (past the 128-step noise block: refills)
+        idx = np.sort(rng.choice(12, size=int(rng.integers(1, 13)), replace=False))
+        rates = rng.uniform(0.0, 100.0, idx.size)
+        np.testing.assert_allclose(vector.step(idx, rates), scalar.step(idx, rates), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(vector.map_true_mmhg(idx), scalar.map_true_mmhg(idx), rtol=0, atol=1e-9)
+    assert vector.k.tolist() == [s.patient._k for s in sims]
+    with pytest.raises(ValueError, match="finite"):
+        vector.step(np.arange(2), np.array([1.0, math.nan]))
+
+
+def test_make_batch_falls_back_to_scalar_for_other_kinds() -> None:
+    from clients.loadtest.patient_batch import CohortBatch, ScalarBatch, make_batch
+    from clients.simulated_patient.patients import make_patients
+
+    cohort = make_patients(2, kind="cohort", scenarios=["1"], seed=0)
+    assert isinstance(make_batch([s.patient for s in cohort]), CohortBatch)
+
+    class Other:
+        scenario = cohort[0].patient.scenario
+
+    assert isinstance(make_batch([cohort[0].patient, Other()]), ScalarBatch)
+
+
+def test_reading_json_is_the_wire_format_and_refuses_non_finite_values() -> None:
+    from clients.loadtest.generator import reading_json
+
+    data = json.loads(reading_json(301, 1_800_000_000.25, 61.234567890123, 25.0))
+    assert data == {"seq": 301, "time": "2027-01-15T08:00:00.250000Z", "map_mmhg": 61.234567890123,
+                    "delivered_rate_ml_min": 25.0}  # fmt: skip
+    with pytest.raises(ValueError, match="not finite"):
+        reading_json(1, 0.0, math.inf, 0.0)
+
+
+def test_canned_answers_are_valid_answers_for_the_bedside_client() -> None:
+    """The fake service replays real answers: the full client models accept them (so "before" runs of
+    the old, model-validating generator against it measure the real parsing cost)."""
+    from clients.bedside.types import IngestResult, Session
+    from clients.loadtest.fake_service import FakeService
+    from clients.stream import frames
+
+    fake = FakeService()
+    result = IngestResult.from_json(fake.ingest("ses_x", [{"seq": 7, "time": "2026-12-17T10:00:00Z"}]))
+    assert result.last_seq == 7 and result.recommendation is not None
+    assert result.recommendation.after_seq == 7 and result.recommendation.session_id == "ses_x"
+    assert Session.from_json(fake._session()).id.startswith("ses_fake")
+    assert isinstance(frames.parse_frame(fake.canned["ws_recommendation"]), frames.RecommendationFrame)
+
+
+async def _serve_then_drop(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    """Answers the first request of a connection, then closes on the second without answering."""
+    served = 0
+    while True:
+        head = await reader.readuntil(b"\r\n\r\n")
+        length = int(head.lower().split(b"content-length:")[1].split(b"\r\n")[0])
+        await reader.readexactly(length)
+        if served == 1:
+            writer.close()
+            return
+        body = b'{"ok": true}'
+        writer.write(b"HTTP/1.1 200 OK\r\ncontent-length: %d\r\n\r\n%s" % (len(body), body))
+        served += 1
+
+
+def test_http_pool_reuses_connections_and_retries_one_the_server_closed() -> None:
+    from clients.loadtest.http_pool import HttpPool
+
+    async def scenario() -> tuple[list[tuple[int, bytes, str | None]], int]:
+        server = await asyncio.start_server(_serve_then_drop, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        pool = HttpPool("127.0.0.1", port, "t", max_connections=2)
+        answers: list[tuple[int, bytes, str | None]] = []
+        for _ in range(3):
+            done = asyncio.get_running_loop().create_future()
+            pool.request("POST", "/x", b"{}", lambda s, b, e, f=done: f.set_result((s, b, e)))
+            answers.append(await asyncio.wait_for(done, 5))
+        opened = pool.connections_opened
+        pool.close()
+        server.close()
+        return answers, opened
+
+    answers, opened = asyncio.run(scenario())
+    # 1st on connection A; 2nd reuses A, which drops it -> retried on B; 3rd reuses B, dropped -> C
+    assert answers == [(200, b'{"ok": true}', None)] * 3
+    assert opened == 3
+
+
+def test_http_pool_reports_a_refused_connection() -> None:
+    from clients.loadtest.http_pool import HttpPool
+
+    async def scenario() -> tuple[int, bytes, str | None]:
+        pool = HttpPool("127.0.0.1", free_loopback_port(), "t")
+        done = asyncio.get_running_loop().create_future()
+        pool.request("GET", "/", b"", lambda s, b, e: done.set_result((s, b, e)))
+        return await asyncio.wait_for(done, 5)
+
+    status, _, error = asyncio.run(scenario())
+    assert status == 0 and error == "ConnectionRefusedError"
+
+
+@pytest.fixture(scope="module")
+def fake_service() -> Iterator[str]:
+    port = free_loopback_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "clients.loadtest.fake_service", "--port", str(port)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                time.sleep(0.2)
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def _loadtest(*args: str) -> dict[str, Any]:
+    out = subprocess.run(
+        [sys.executable, "-m", "clients.loadtest", "--json", *args],
+        capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    result: dict[str, Any] = json.loads(out.stdout)
+    return result
+
+
+@pytest.mark.parametrize("transport", ["http", "ws"])
+def test_against_the_fake_service_every_reading_is_answered_and_the_cpu_share_reported(
+    fake_service: str, transport: str
+) -> None:
+    """30 patients, one reading each per second, 6 s: 5 live rounds of 30 (the first second primes)."""
+    result = _loadtest("--url", fake_service, "--token", "x", "--patients", "30", "--duration", "6",
+                       "--accelerate", "6", "--transport", transport)  # fmt: skip
+    assert result["errors"] == 0, result["errors_by_kind"]
+    assert result["missed_readings"] == 0
+    assert result["readings_answered"] == result["recommendations"] == 150
+    gen = result["resources"]["generator"]
+    assert gen["sessions_opened"] == 30 and gen["ticks"] == 30 * 6
+    share = result["resources"]["generator_cpu_share_of_a_core"]
+    assert share == result["generator_target"]["measured"]
+    assert share == pytest.approx(gen["timed_phase"]["cpu_s"] / gen["timed_phase"]["wall_s"], abs=1e-3)
+    assert 0.0 < share < 1.0 and 5.5 <= gen["timed_phase"]["wall_s"] <= 30.0
+
+
+@pytest.fixture(scope="module")
+def real_service() -> Iterator[Any]:
+    from clients.loadtest.server import start_server
+
+    with start_server() as server:
+        yield server
+
+
+@pytest.mark.parametrize("transport", ["http", "ws"])
+def test_a_short_real_run_with_5_patients(real_service: Any, transport: str) -> None:
+    """5 patients at 3x speed (a reading every 2 s) for 8 s against the real service (shipped weights)."""
+    result = _loadtest("--url", real_service.url, "--token", real_service.token,
+                       "--server-pid", str(real_service.pid), "--patients", "5", "--duration", "8",
+                       "--accelerate", "3", "--transport", transport)  # fmt: skip
+    summary = {k: result[k] for k in ("errors_by_kind", "readings_answered", "missed_readings", "latency_ms")}
+    assert result["errors"] == 0, summary
+    # 3 live rounds of 5 when the service keeps up; a slow first solve on a loaded machine costs a round
+    assert result["readings_answered"] >= 5, summary
+    assert result["recommendations"] >= 0.5 * result["readings_answered"]
+    assert result["service_model_version"].startswith("uvae-ssm-")
+    assert result["resources"]["server"]["cpu_pct_max"] > 0
+    assert 0.0 < result["resources"]["generator_cpu_share_of_a_core"] < 1.0

@@ -18,7 +18,7 @@ import platform
 import re
 import sys
 import time
-from dataclasses import dataclass
+from collections.abc import Coroutine
 from datetime import UTC, datetime
 from enum import StrEnum
 from pathlib import Path
@@ -32,17 +32,20 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from clients.common.cli import fail, print_json
+from clients.loadtest.generator import GeneratorResult, LoadGenerator
 from clients.loadtest.loopback import NotLoopbackError, require_loopback_url
 from clients.loadtest.monitor import ResourceMonitor
 from clients.loadtest.server import ServerStartError, find_listening_pid, log_tail, start_server
 from clients.loadtest.stats import LatencyRecorder, summarize_latencies
-from clients.simulated_patient.driver import DriveConfig, PatientRun, StepRecord, drive_patients
+from clients.simulated_patient.driver import DriveConfig
 from clients.simulated_patient.patients import PATIENT_KINDS, make_patients, provenance
 
 MAX_PATIENTS = 2000
 MAX_DURATION_S = 3600.0
 HARD_STOP_GRACE_S = 60.0
 TARGET_P99_MS = 250.0
+GENERATOR_CPU_TARGET = 0.25  # the generator's own CPU at 1000 patients: at most a quarter of a core
+GENERATOR_CPU_TARGET_PATIENTS = 1000
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 err = Console(stderr=True)
@@ -51,19 +54,6 @@ err = Console(stderr=True)
 class Transport(StrEnum):
     http = "http"
     ws = "ws"
-
-
-@dataclass
-class _Observer:
-    """Feeds every answered reading and every error into the recorder (the progress bar reads it)."""
-
-    recorder: LatencyRecorder
-
-    def on_step(self, index: int, record: StepRecord) -> None:
-        self.recorder.record(record.latency_ms, got_recommendation=record.recommendation is not None)
-
-    def on_error(self, index: int, kind: str) -> None:
-        self.recorder.record_error(kind)
 
 
 @app.command()
@@ -199,8 +189,10 @@ def _run(
     recorder = LatencyRecorder()
     monitor = ResourceMonitor(server_pid)
     timing: dict[str, float] = {}
+    generator = LoadGenerator(sims, config, base_url=url, token=token, recorder=recorder,
+                              max_connections=max_connections)  # fmt: skip
 
-    async def body() -> list[PatientRun]:
+    async def body() -> GeneratorResult:
         progress = Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
@@ -208,6 +200,7 @@ def _run(
             TextColumn("{task.fields[stats]}"),
             console=err,
             transient=True,
+            auto_refresh=False,  # redrawn by the ticker below, once a second: the generator stays cheap
         )
 
         def on_live() -> None:
@@ -216,9 +209,10 @@ def _run(
 
         async def ticker(task_id: Any) -> None:
             while True:
-                await asyncio.sleep(0.5)
+                await asyncio.sleep(1.0)
                 if "live_start" not in timing:
                     progress.update(task_id, stats=f"opening sessions: {recorder.n_errors} errors")
+                    progress.refresh()
                     continue
                 elapsed = time.monotonic() - timing["live_start"]
                 recent = summarize_latencies(recorder.latencies_ms[-2000:])
@@ -231,22 +225,14 @@ def _run(
                         f"{recorder.n_ok / max(elapsed, 1e-9):.1f}/s · recent p99 {recent.p99_ms:.0f} ms"
                     ),
                 )
+                progress.refresh()
 
         with progress:
             task_id = progress.add_task("setup", total=duration_s, stats="")
             tick = asyncio.create_task(ticker(task_id))
             try:
                 return await asyncio.wait_for(
-                    drive_patients(
-                        sims,
-                        config,
-                        base_url=url,
-                        token=token,
-                        observer=_Observer(recorder),
-                        duration_s=duration_s,
-                        max_connections=max_connections,
-                        on_live=on_live,
-                    ),
+                    generator.run(duration_s, on_live=on_live),
                     # Setup (opening sessions) is bounded too: a generous second per patient.
                     timeout=duration_s + HARD_STOP_GRACE_S + 1.0 * len(sims),
                 )
@@ -257,15 +243,17 @@ def _run(
     started = time.monotonic()
     started_utc = datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
     try:
-        runs = asyncio.run(body())
+        outcome = _event_loop_run(body())
     finally:
         monitor.stop()
     ended = time.monotonic()
     live_s = ended - timing.get("live_start", started)
     latency = summarize_latencies(recorder.latencies_ms)
     setup_s = timing.get("live_start", ended) - started
-    missed = sum(r.missed_readings for r in runs)
+    missed = outcome.missed_readings
     resources = monitor.report()
+    resources["generator"] = outcome.as_dict()
+    resources["generator_cpu_share_of_a_core"] = round(outcome.cpu_share, 4)
     met = latency.n > 0 and latency.p99_ms <= TARGET_P99_MS and recorder.n_errors == 0 and missed == 0
     return {
         "started_utc": started_utc,
@@ -289,15 +277,29 @@ def _run(
         "errors": recorder.n_errors,
         "errors_by_kind": dict(sorted(recorder.errors.items())),
         "missed_readings": missed,
-        "stream_reconnects": sum(r.stream_reconnects for r in runs),
+        "stream_reconnects": outcome.stream_reconnects,
         "resources": resources,
         "target": {"p99_ms": TARGET_P99_MS, "errors": 0, "met": met},
+        "generator_target": {
+            "cpu_share_of_a_core_max": GENERATOR_CPU_TARGET,
+            "at_patients": GENERATOR_CPU_TARGET_PATIENTS,
+            "measured": round(outcome.cpu_share, 4),
+        },
         "machine": {
             "cpus": os.cpu_count(),
             "python": platform.python_version(),
             "platform": platform.platform(),
         },
     }
+
+
+def _event_loop_run(coro: Coroutine[Any, Any, GeneratorResult]) -> GeneratorResult:
+    """One event loop for the whole run: uvloop when installed (it comes with uvicorn[standard])."""
+    try:
+        import uvloop
+    except ImportError:  # pragma: no cover - the loadtest extra installs it on Linux and macOS
+        return asyncio.run(coro)
+    return uvloop.run(coro)
 
 
 def _served_model_version(url: str) -> str | None:
@@ -342,7 +344,11 @@ def _print_table(result: dict[str, Any]) -> None:
             f"{server.get('cpu_pct_mean', '-')} / {server.get('cpu_pct_max', '-')} % of a core",
         ),
         ("server RSS mean / max", f"{server.get('rss_mb_mean', '-')} / {server.get('rss_mb_max', '-')} MB"),
-        ("client CPU mean", f"{res['client_cpu_pct_mean']} % of a core"),
+        (
+            "load generator CPU (process time / wall)",
+            f"{100 * res['generator_cpu_share_of_a_core']:.1f} % of a core "
+            f"(sampled mean {res['client_cpu_pct_mean']} %)",
+        ),
         ("other processes CPU mean", f"{res['other_processes_cpu_pct_mean']} % of a core"),
         ("target p99 <= 250 ms, 0 errors", "met" if result["target"]["met"] else "NOT met"),
     ]
