@@ -131,3 +131,68 @@ def test_the_anchor_keeps_the_update_close_to_the_reference(model: UVAESSM, data
         )
 
     assert distance(anchored.model) < 0.5 * distance(free.model)
+
+
+def _reference_rollout_loss(model, data, idx, cfg, steps, gen, targets, disturbance):
+    """uvae_rollout_loss as it was before its fast path: model.encode and model.transition per step."""
+    from models.ssm.losses import _norm, gaussian_nll
+
+    mu_x, std_x = model.encode(data.map_win[idx], data.inf_win[idx])
+    x = model.sample_latent(mu_x, std_x, gen)
+    ahead = idx[:, None] + torch.arange(1, steps + 1)
+    states = []
+    for j in range(steps):
+        x = model.transition(x, data.u_now[ahead[:, j] - 1], disturbance[ahead[:, j] - 1])
+        states.append(x)
+    xs = torch.stack(states, dim=1)
+    mu_y, sigma_y = model.decode(xs)
+    w = data.valid[ahead].float()
+    l_x = ((xs - targets[ahead]) ** 2).sum(-1).mean()
+    steps_ahead = torch.arange(1, steps + 1, dtype=sigma_y.dtype)
+    sigma_total = torch.sqrt((sigma_y / model.y_std) ** 2 + steps_ahead * torch.exp(model.log_process_var))
+    l_y = gaussian_nll(_norm(model, data.y_now[ahead]), _norm(model, mu_y), sigma_total, w)
+    return cfg.w_t * l_x + cfg.w_o * l_y
+
+
+def test_the_fine_tune_fast_path_is_the_plain_computation_bit_for_bit(model: UVAESSM, data) -> None:
+    """The fine-tune's cheaper loss (rates scaled once, transition weights fetched once, the frozen
+    encoder's posterior computed once for all windows) gives the same loss and gradients, bit for bit,
+    as model.encode / model.transition step by step: it learns exactly what it learnt before."""
+    from models.ssm.losses import uvae_rollout_loss
+    from models.ssm.train_config import TrainConfig
+    from models.ssm.windows import Series, build_windows
+
+    y, u = data
+    windows = build_windows([Series("recent", y, u, None)], model.window)
+    dist = torch.linspace(0.0, 30.0, len(windows))
+    idx = torch.arange(0, 32) * 5
+    with torch.no_grad():
+        posterior = model.encode(windows.map_win, windows.inf_win)
+    cfg = TrainConfig()
+    losses, grads = [], []
+    for fast in (True, False):
+        model.zero_grad(set_to_none=True)
+        gen = torch.Generator().manual_seed(3)
+        if fast:
+            loss = uvae_rollout_loss(model, windows, idx, cfg, 20, gen, posterior[0], dist, posterior)
+        else:
+            loss = _reference_rollout_loss(model, windows, idx, cfg, 20, gen, posterior[0], dist)
+        loss.backward()
+        losses.append(loss.detach())
+        grads.append([p.grad.clone() for p in model.transition_net.parameters()])
+    assert torch.equal(losses[0], losses[1])
+    assert all(torch.equal(a, b) for a, b in zip(*grads, strict=True))
+
+
+def test_mlp_forward_is_the_module_calls_bit_for_bit() -> None:
+    from models.ssm.nets import MLP
+
+    torch.manual_seed(1)
+    mlp = MLP(8, 48, 6)
+    h = torch.randn(32, 8)
+    reference = h
+    for i, layer in enumerate(mlp.layers):
+        reference = layer(reference)
+        if i < len(mlp.layers) - 1:
+            reference = torch.tanh(reference)
+    assert torch.equal(mlp(h), reference)

@@ -326,3 +326,71 @@ def test_a_short_real_run_with_5_patients(real_service: Any, transport: str) -> 
     assert result["service_model_version"].startswith("uvae-ssm-")
     assert result["resources"]["server"]["cpu_pct_max"] > 0
     assert 0.0 < result["resources"]["generator_cpu_share_of_a_core"] < 1.0
+
+
+class _SlowPrimeService:
+    """A raw HTTP/1.1 service: sessions, and readings answered at once, except a batch (the priming
+    window), answered after ``prime_delay_s``; it keeps every session's seqs in arrival order."""
+
+    def __init__(self, prime_delay_s: float) -> None:
+        self.prime_delay_s = prime_delay_s
+        self.seqs: dict[str, list[int]] = {}
+
+    async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while True:
+                head = await reader.readuntil(b"\r\n\r\n")
+                length = int(head.lower().split(b"content-length:")[1].split(b"\r\n")[0])
+                payload = json.loads(await reader.readexactly(length))
+                path = head.split(b" ")[1].decode()
+                if path == "/v1/sessions":
+                    status, answer = 201, {"id": f"ses_{len(self.seqs)}"}
+                    self.seqs[answer["id"]] = []
+                else:
+                    sid, readings = path.split("/")[3], payload["readings"]
+                    self.seqs[sid] += [r["seq"] for r in readings]
+                    if len(readings) > 1:
+                        await asyncio.sleep(self.prime_delay_s)
+                    rec = {"id": "rec", "rate_ml_min": 12.5}
+                    status, answer = 200, {"status": "ok", "recommendation": rec}
+                body = json.dumps(answer).encode()
+                writer.write(b"HTTP/1.1 %d X\r\ncontent-length: %d\r\n\r\n%s" % (status, len(body), body))
+        except (asyncio.IncompleteReadError, ConnectionError):
+            writer.close()
+
+
+def test_no_live_reading_overtakes_the_priming_window_and_a_late_answer_is_a_missed_reading() -> None:
+    """Readings every 0.5 s; the priming batch is answered after 0.8 s: each patient misses its first
+    live tick (the window is still in flight), sends every later one, and the service sees each
+    session's seqs in order with the one missed seq left out."""
+    from clients.loadtest.generator import LoadGenerator
+    from clients.simulated_patient.driver import DriveConfig
+    from clients.simulated_patient.patients import make_patients
+
+    service = _SlowPrimeService(prime_delay_s=0.8)
+    recorder = LatencyRecorder()
+    config = DriveConfig(duration_min=40.0, start_min=30.0, accelerate=12.0, transport="http",
+                         mode="closed_loop", record_infusions=False)  # fmt: skip
+    sims = make_patients(3, kind="cohort", scenarios=["1", "2"], seed=0)
+
+    async def scenario() -> Any:
+        server = await asyncio.start_server(service.handle, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        generator = LoadGenerator(
+            sims, config, base_url=f"http://127.0.0.1:{port}", token="t", recorder=recorder
+        )
+        try:
+            return await generator.run(3.0), generator
+        finally:
+            server.close()
+
+    result, generator = asyncio.run(scenario())
+    assert recorder.errors == {}
+    assert result.sessions_opened == 3 and result.missed_readings == 3
+    for seqs in service.seqs.values():
+        assert seqs[:20] == list(range(280, 300))  # the window: the 20 readings before minute 30
+        assert seqs[20] == 301 and seqs[20:] == sorted(set(seqs[20:]))  # seq 300 was the missed tick
+    assert recorder.n_ok == sum(len(s) - 20 for s in service.seqs.values())
+    assert recorder.recommendations == recorder.n_ok
+    assert np.all(generator.p.rate == 12.5)  # the answered rate runs (control starts at minute 30)
+    assert 0.0 < result.cpu_share < 1.0

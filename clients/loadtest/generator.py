@@ -126,6 +126,7 @@ class _Patients:
     last_reported: list[float | None]
     streams: list[WsConnection | None]
     opening: list[bool] = field(default_factory=list)
+    priming: list[bool] = field(default_factory=list)  # the in-flight request is the priming batch
 
 
 class LoadGenerator:
@@ -173,6 +174,7 @@ class LoadGenerator:
             last_reported=[None] * n,
             streams=[None] * n,
             opening=[False] * n,
+            priming=[False] * n,
         )
         self.missed = 0
         self.reconnects = 0
@@ -334,10 +336,16 @@ class LoadGenerator:
             )
             if items:
                 assert self._pool is not None
+                # In flight like a reading: no live reading (on either transport) overtakes the window.
+                last_seq = first_seq + width - 1
+                p.in_flight[i], p.sent_at[i], p.priming[i] = last_seq, time.monotonic(), True
                 body = f'{{"readings":[{items}]}}'.encode()
-                self._pool.request("POST", p.readings_path[i], body, partial(self._on_prime, i))
+                self._pool.request("POST", p.readings_path[i], body, partial(self._on_prime, i, last_seq))
 
-    def _on_prime(self, i: int, status: int, raw: bytes, error: str | None) -> None:
+    def _on_prime(self, i: int, seq: int, status: int, raw: bytes, error: str | None) -> None:
+        p = self.p
+        if p.in_flight[i] == seq and p.priming[i]:
+            p.in_flight[i], p.priming[i] = -1, False
         if status != 200:
             self.recorder.record_error("prime:" + (error or _error_kind(status, raw)))
 
@@ -357,7 +365,8 @@ class LoadGenerator:
                 if now - p.sent_at[i] > timeout:
                     p.in_flight[i] = -1  # a late answer is ignored (its seq no longer matches)
                     self.timeouts += 1
-                    self.recorder.record_error("RequestTimeout")
+                    self.recorder.record_error(("prime:" if p.priming[i] else "") + "RequestTimeout")
+                    p.priming[i] = False
                 else:
                     self.missed += 1
                     continue
@@ -446,7 +455,7 @@ class LoadGenerator:
     def _on_drop(self, i: int) -> None:
         p = self.p
         p.streams[i] = None
-        if p.in_flight[i] >= 0:
+        if p.in_flight[i] >= 0 and not p.priming[i]:
             p.in_flight[i] = -1
             self.recorder.record_error("ConnectionClosed")
 

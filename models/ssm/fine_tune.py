@@ -102,6 +102,11 @@ def _holdback_rmse(
     return math.sqrt(sq / n) if n > 0 else math.nan
 
 
+def _same_weights(a: UVAESSM, b: UVAESSM) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
 def _refused(original: UVAESSM, reason: str, **kwargs: Any) -> FineTuneResult:
     values: dict[str, Any] = {
         "rmse_before_mmhg": math.nan,
@@ -202,7 +207,13 @@ def fine_tune_transition(
     last_map, last_inf = data.map_win[-1], data.inf_win[-1]
     rate_now, d_now = float(u[-1]), float(d[-1])
     gain_reference = step_response_gain_mmhg(anchor, last_map, last_inf, rate_now, d_now)
-    gain_before = step_response_gain_mmhg(original, last_map, last_inf, rate_now, d_now)
+    # a session not fine-tuned yet runs the reference weights: the same computation, done once
+    same_as_reference = _same_weights(original, anchor)
+    gain_before = (
+        gain_reference
+        if same_as_reference
+        else step_response_gain_mmhg(original, last_map, last_inf, rate_now, d_now)
+    )
     common = {"n_windows": len(data), "gain_before_mmhg": gain_before, "gain_reference_mmhg": gain_reference}
     unmet = [name for name in ("excitation", "disturbance") if not checks[name]["passed"]]
     if unmet:
@@ -214,14 +225,15 @@ def fine_tune_transition(
 
     tuned = copy.deepcopy(model).eval()
     with torch.no_grad():  # the encoder is frozen: its targets are fixed
-        targets = tuned.encode(data.map_win, data.inf_win)[0]
+        posterior = tuned.encode(data.map_win, data.inf_win)
+        targets = posterior[0]
     cfg = TrainConfig()
     params = list(tuned.transition_net.parameters())
     anchors = [p.detach().clone() for p in anchor.transition_net.parameters()]
     n_params = sum(p.numel() for p in params)
     for p in (*tuned.encoder.parameters(), *tuned.decoder.parameters(), tuned.log_process_var):
         p.requires_grad_(False)
-    optimiser = torch.optim.Adam(params, lr=lr)
+    optimiser = torch.optim.Adam(params, lr=lr, foreach=True)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     epochs_run, cancelled = 0, False
@@ -236,12 +248,12 @@ def fine_tune_transition(
                 cancelled = True
                 break
             idx = torch.as_tensor(order[start : start + batch_size])
-            loss = uvae_rollout_loss(tuned, data, idx, cfg, horizon, gen, targets, dist)
+            loss = uvae_rollout_loss(tuned, data, idx, cfg, horizon, gen, targets, dist, posterior)
             pull = sum(((p - a) ** 2).sum() for p, a in zip(params, anchors, strict=True))
             loss = loss + gate.anchor_weight * pull / n_params
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            nn.utils.clip_grad_norm_(params, cfg.grad_clip, foreach=True)
             optimiser.step()
         if cancelled:
             break

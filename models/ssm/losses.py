@@ -11,8 +11,9 @@ import math
 import torch
 
 from models.ssm.bnssm import BNSSM
+from models.ssm.nets import mlp_apply
 from models.ssm.train_config import TrainConfig
-from models.ssm.uvae_ssm import UVAESSM
+from models.ssm.uvae_ssm import U_SCALE, UVAESSM
 from models.ssm.windows import WindowSet
 
 LOG_2PI = math.log(2.0 * math.pi)
@@ -72,6 +73,7 @@ def uvae_rollout_loss(
     gen: torch.Generator | None,
     targets: torch.Tensor | None = None,
     disturbance: torch.Tensor | None = None,
+    posterior: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """``w_t |x_hat_{k+j} - enc(window_{k+j})|^2 + w_o NLL(y_{k+j})`` averaged over j = 1..steps.
 
@@ -79,13 +81,21 @@ def uvae_rollout_loss(
     input is the record's bleeding (``data.h_now``) unless ``disturbance`` (one value per window) is given.
     ``targets`` may hold precomputed encoder means of every window of ``data`` (frozen encoder).
     """
-    mu_x, std_x = model.encode(data.map_win[idx], data.inf_win[idx])
+    if posterior is None:
+        mu_x, std_x = model.encode(data.map_win[idx], data.inf_win[idx])
+    else:
+        mu_x, std_x = posterior[0][idx], posterior[1][idx]
     x = model.sample_latent(mu_x, std_x, gen) if gen is not None else mu_x
     ahead = idx[:, None] + torch.arange(1, steps + 1)  # [B, steps]
     d_all = data.h_now if disturbance is None else disturbance
+    # model.transition(x, u, d) = x + f(transition_input(x, u, d)); the scaled rates of every step are
+    # gathered and divided once (the same element-wise float32 division), then sliced per step.
+    u_in = data.u_now[ahead - 1].to(x.dtype) / U_SCALE
+    d_in = d_all[ahead - 1].to(x.dtype) / U_SCALE
+    net = model.transition_net.weights()
     states = []
     for j in range(steps):
-        x = model.transition(x, data.u_now[ahead[:, j] - 1], d_all[ahead[:, j] - 1])
+        x = x + mlp_apply(net, torch.cat((x, u_in[:, j : j + 1], d_in[:, j : j + 1]), dim=-1))
         states.append(x)
     xs = torch.stack(states, dim=1)  # [B, steps, L]
     if targets is None:

@@ -8,10 +8,12 @@ evaluate the networks and their Jacobians without torch overhead.
 from __future__ import annotations
 
 from itertools import pairwise
+from typing import cast
 
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 
 class MLP(nn.Module):
@@ -23,11 +25,23 @@ class MLP(nn.Module):
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise(sizes))
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
-        for i, layer in enumerate(self.layers):
-            h = layer(h)
-            if i < len(self.layers) - 1:
-                h = torch.tanh(h)
-        return h
+        return mlp_apply(self.weights(), h)
+
+    def weights(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The layers' ``(weight, bias)`` parameters themselves (not copies: gradients flow through)."""
+        return [(cast(nn.Linear, layer).weight, cast(nn.Linear, layer).bias) for layer in self.layers]
+
+
+def mlp_apply(weights: list[tuple[torch.Tensor, torch.Tensor]], h: torch.Tensor) -> torch.Tensor:
+    """``MLP.forward`` on ``MLP.weights()``: F.linear is what nn.Linear.forward calls, so this is the
+    same computation without the module-call and attribute overhead that dominate a small MLP; a loop
+    applying one MLP many times fetches its weights once."""
+    last = len(weights) - 1
+    for i, (w, b) in enumerate(weights):
+        h = F.linear(h, w, b)
+        if i < last:
+            h = torch.tanh(h)
+    return h
 
 
 def export_layers(mlp: MLP) -> list[tuple[np.ndarray, np.ndarray]]:
