@@ -22,6 +22,7 @@ Nothing passes or fails on a time; the script measures and prints, targets besid
 from __future__ import annotations
 
 import copy
+import multiprocessing
 import os
 import statistics
 import threading
@@ -146,8 +147,32 @@ def _solve_block(
     return wall, cpu
 
 
+def _job_process(y: np.ndarray, u: np.ndarray, torch_threads: int, stop: Any, started: Any) -> None:
+    """Fine-tune jobs one after another in a process of their own, until ``stop`` is set."""
+    torch.set_num_threads(torch_threads)
+    model, _ = load_uvae_ssm(None)
+    run_job(model, y, u, 1)  # warm up (imports, kernels) before the measured block starts
+    started.set()
+    while not stop.is_set():
+        run_job(model, y, u, EPOCHS, stop)
+
+
+def lower_thread_priority(increment: int) -> None:
+    """Raise the calling thread's nice value by ``increment`` (Linux: a thread is a task of its own)."""
+    tid = threading.get_native_id()
+    os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + increment))
+
+
 def measure_concurrency(
-    model: UVAESSM, record: SubjectRecord, y: np.ndarray, u: np.ndarray, first: int, solves: int, rounds: int
+    model: UVAESSM,
+    record: SubjectRecord,
+    y: np.ndarray,
+    u: np.ndarray,
+    first: int,
+    solves: int,
+    rounds: int,
+    job_nice: int = 0,
+    job_process: bool = False,
 ) -> dict[str, Any]:
     config = ControllerConfig()  # the session defaults: tracking cost, target 80, floor 60, 95 %, u_max 100
     controller = make_controller("srbf", copy.deepcopy(model).eval(), config)
@@ -163,12 +188,26 @@ def measure_concurrency(
         wall, cpu = _solve_block(controller, windows)
         alone_wall += wall
         alone_cpu += cpu
+        if job_process:
+            ctx = multiprocessing.get_context("spawn")
+            pstop, started = ctx.Event(), ctx.Event()
+            proc = ctx.Process(target=_job_process, args=(y, u, torch.get_num_threads(), pstop, started))
+            proc.start()
+            started.wait(120)
+            wall, cpu = _solve_block(controller, windows)
+            busy_wall += wall
+            busy_cpu += cpu
+            pstop.set()
+            proc.join(60)
+            continue
         stop = threading.Event()
         done: list[int] = []
 
         def jobs(stop: threading.Event = stop, done: list[int] = done) -> None:
             # as the service's job thread: no torch.set_num_threads of its own (the process setting holds)
             job_threads.add(torch.get_num_threads())
+            if job_nice:
+                lower_thread_priority(job_nice)
             while not stop.is_set():
                 result = run_job(model, y, u, EPOCHS, stop)
                 if not result.cancelled:
@@ -191,6 +230,10 @@ def measure_concurrency(
         "rounds": rounds,
         "fine_tune_jobs_completed_during_busy_blocks": jobs_done,
         "torch_threads_seen_in_the_job_thread": sorted(job_threads),
+        "job_thread_nice_increment": job_nice,
+        "job_runs_in": "a process of its own"
+        if job_process
+        else "a thread of the solving process (as the service)",
         "without_job": {"wall_ms": alone, "cpu_ms": _percentiles(alone_cpu)},
         "with_job": {"wall_ms": busy, "cpu_ms": _percentiles(busy_cpu)},
         "p99_ratio_with_over_without": round(ratio, 3),
@@ -209,6 +252,11 @@ def main(
     subject: str = typer.Option("held_out:0", help="cohort subject as split:index"),
     from_min: float = typer.Option(30.0, help="earliest start of the 30-min training stretch"),
     torch_threads: int = typer.Option(1, help="torch intra-op threads (the service's RDSS_TORCH_THREADS)"),
+    job_nice: int = typer.Option(0, help="raise the job thread's nice value by this much (0: as is)"),
+    skip_job_cpu: bool = typer.Option(False, help="only the latency part"),
+    job_process: bool = typer.Option(
+        False, help="run the concurrent job in a process of its own instead of a thread (no shared GIL)"
+    ),
 ) -> None:
     if repeats < 1 or solves < 10 or rounds < 1:
         fail("--repeats must be >= 1, --solves >= 10, --rounds >= 1")
@@ -238,12 +286,13 @@ def main(
     if json_output:
         print_json(out)
         return
-    job, lat = out["job"], out["recommendation_latency"]
-    typer.echo(
-        f"fine-tune job ({job['epochs']} epochs, {job['readings']} readings): CPU {job['cpu_s']['median']:.3f} s "
-        f"median (min {job['cpu_s']['min']:.3f}); fixed {job['fixed_cpu_s_median (0 epochs: windows, gate, no training)']:.3f} s "
-        f"+ {job['cpu_s_per_epoch']:.3f} s/epoch   [target <= {TARGET_JOB_CPU_S:g} s]"
-    )
+    job, lat = out.get("job"), out["recommendation_latency"]
+    if job is not None:
+        typer.echo(
+            f"fine-tune job ({job['epochs']} epochs, {job['readings']} readings): CPU {job['cpu_s']['median']:.3f} s "
+            f"median (min {job['cpu_s']['min']:.3f}); fixed {job['fixed_cpu_s_median (0 epochs: windows, gate, no training)']:.3f} s "
+            f"+ {job['cpu_s_per_epoch']:.3f} s/epoch   [target <= {TARGET_JOB_CPU_S:g} s]"
+        )
     typer.echo(
         f"recommendation solve p99: {lat['without_job']['wall_ms']['p99']:.1f} ms alone, "
         f"{lat['with_job']['wall_ms']['p99']:.1f} ms with a job running: x{lat['p99_ratio_with_over_without']:.2f}"
