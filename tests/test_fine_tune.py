@@ -196,3 +196,16 @@ def test_mlp_forward_is_the_module_calls_bit_for_bit() -> None:
         if i < len(mlp.layers) - 1:
             reference = torch.tanh(reference)
     assert torch.equal(mlp(h), reference)
+
+
+def test_the_gain_is_the_rollouts_last_mean_bit_for_bit(model: UVAESSM, data) -> None:
+    from models.ssm.fine_tune import GAIN_HORIZON_STEPS, GAIN_STEP_ML_MIN, step_response_gain_mmhg
+    from models.ssm.windows import Series, build_windows
+
+    windows = build_windows([Series("recent", *data, None)], model.window)
+    m, i = windows.map_win[-1], windows.inf_win[-1]
+    with torch.no_grad():
+        x0 = model.encode(m[None], i[None])[0].expand(2, -1)
+        rates = torch.tensor([[30.0], [30.0 + GAIN_STEP_ML_MIN]]).expand(2, GAIN_HORIZON_STEPS)
+        mu, _ = model.rollout(x0, rates, torch.full((2, GAIN_HORIZON_STEPS), 5.0))
+    assert step_response_gain_mmhg(model, m, i, 30.0, 5.0) == float(mu[1, -1] - mu[0, -1])

@@ -31,8 +31,9 @@ import torch
 from torch import nn
 
 from models.ssm.losses import uvae_rollout_loss
+from models.ssm.nets import mlp_apply
 from models.ssm.train_config import StopFn, TrainConfig
-from models.ssm.uvae_ssm import UVAESSM
+from models.ssm.uvae_ssm import U_SCALE, UVAESSM
 from models.ssm.windows import Series, WindowSet, build_windows
 
 FINE_TUNE_HORIZON = 20  # steps: the controller's 2-min prediction horizon
@@ -78,11 +79,17 @@ def step_response_gain_mmhg(
     """Predicted MAP 10 min after raising the infusion by 20 ml/min, minus holding it (mean latent)."""
     with torch.no_grad():
         x0, _ = model.encode(map_window[None], infusion_window[None])
-        x0 = x0.expand(2, -1)
+        x = x0.expand(2, -1)
         rates = torch.tensor([[rate_ml_min], [rate_ml_min + GAIN_STEP_ML_MIN]]).expand(2, GAIN_HORIZON_STEPS)
         dist = torch.full((2, GAIN_HORIZON_STEPS), float(disturbance_ml_min))
-        mu, _ = model.rollout(x0, rates, dist)
-    return float(mu[1, -1] - mu[0, -1])
+        # model.rollout(x0, rates, dist)[0][:, -1], without decoding the 99 states before the last and
+        # with the rates scaled once (the same operations on the same values: the same result)
+        u_in, d_in = rates.to(x.dtype) / U_SCALE, dist.to(x.dtype) / U_SCALE
+        net = model.transition_net.weights()
+        for j in range(GAIN_HORIZON_STEPS):
+            x = x + mlp_apply(net, torch.cat((x, u_in[:, j : j + 1], d_in[:, j : j + 1]), dim=-1))
+        mu, _ = model.decode(x)
+    return float(mu[1] - mu[0])
 
 
 def _holdback_rmse(
