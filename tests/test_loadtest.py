@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import importlib.util
 import json
 import math
 import os
@@ -10,6 +11,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -192,7 +194,7 @@ def test_canned_answers_are_valid_answers_for_the_bedside_client() -> None:
     """The fake service replays real answers: the full client models accept them (so "before" runs of
     the old, model-validating generator against it measure the real parsing cost)."""
     from clients.bedside.types import IngestResult, Session
-    from clients.loadtest.fake_service import FakeService
+    FakeService = _fake_service_module().FakeService
     from clients.stream import frames
 
     fake = FakeService()
@@ -254,11 +256,23 @@ def test_http_pool_reports_a_refused_connection() -> None:
     assert status == 0 and error == "ConnectionRefusedError"
 
 
+FAKE_SERVICE = Path(__file__).resolve().parents[1] / "benchmarks" / "fake_service.py"
+
+
+def _fake_service_module() -> Any:
+    """benchmarks/fake_service.py (a script, not a package: clients never import the web layer)."""
+    spec = importlib.util.spec_from_file_location("fake_service", FAKE_SERVICE)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.fixture(scope="module")
 def fake_service() -> Iterator[str]:
     port = free_loopback_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "clients.loadtest.fake_service", "--port", str(port)],
+        [sys.executable, str(FAKE_SERVICE), "--port", str(port)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     url = f"http://127.0.0.1:{port}"

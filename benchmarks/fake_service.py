@@ -1,12 +1,13 @@
 """A stand-in service that does almost nothing, to measure the load generator's own cost.
 
-``python -m clients.loadtest.fake_service --port P`` serves, on loopback only, the few routes the load
-test uses, each answered with a real answer of the service (``canned_answers.json``, captured once from
+``python benchmarks/fake_service.py --port P`` serves, on loopback only, the few routes the load
+test uses, each answered with a real answer of the service (``fake_service_answers.json``, captured once from
 ``python -m app serve``) carrying the request's session id and seq: ``GET /readyz``,
 ``POST /v1/sessions``, ``POST /v1/sessions/{id}/readings``, ``POST /v1/sessions/{id}/infusions`` and
 the session WebSocket (auth -> ready; each reading -> ack + recommendation). Any token is accepted.
 It is a raw ASGI app under uvicorn (no framework, no database, no model), so nearly all the CPU a load
-run costs on this side is the generator's. Never imports ``app``.
+run costs on this side is the generator's. Never imports ``app``; it lives here, not in ``clients``,
+because clients never import the web layer (``tests/test_clients_architecture.py``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-CANNED_PATH = Path(__file__).with_name("canned_answers.json")
+CANNED_PATH = Path(__file__).with_name("fake_service_answers.json")
 
 Scope = dict[str, Any]
 Message = dict[str, Any]
