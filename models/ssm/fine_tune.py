@@ -35,8 +35,9 @@ import torch
 from torch import nn
 
 from models.ssm.losses import uvae_rollout_loss
+from models.ssm.nets import mlp_apply
 from models.ssm.train_config import StopFn, TrainConfig
-from models.ssm.uvae_ssm import UVAESSM
+from models.ssm.uvae_ssm import U_SCALE, UVAESSM
 from models.ssm.windows import Series, WindowSet, build_windows
 
 FINE_TUNE_HORIZON = 20  # steps: the controller's 2-min prediction horizon
@@ -83,11 +84,17 @@ def step_response_gain_mmhg(
     """Predicted MAP 10 min after raising the infusion by 20 ml/min, minus holding it (mean latent)."""
     with torch.no_grad():
         x0, _ = model.encode(map_window[None], infusion_window[None])
-        x0 = x0.expand(2, -1)
+        x = x0.expand(2, -1)
         rates = torch.tensor([[rate_ml_min], [rate_ml_min + GAIN_STEP_ML_MIN]]).expand(2, GAIN_HORIZON_STEPS)
         dist = torch.full((2, GAIN_HORIZON_STEPS), float(disturbance_ml_min))
-        mu, _ = model.rollout(x0, rates, dist)
-    return float(mu[1, -1] - mu[0, -1])
+        # model.rollout(x0, rates, dist)[0][:, -1], without decoding the 99 states before the last and
+        # with the rates scaled once (the same operations on the same values: the same result)
+        u_in, d_in = rates.to(x.dtype) / U_SCALE, dist.to(x.dtype) / U_SCALE
+        net = model.transition_net.weights()
+        for j in range(GAIN_HORIZON_STEPS):
+            x = x + mlp_apply(net, torch.cat((x, u_in[:, j : j + 1], d_in[:, j : j + 1]), dim=-1))
+        mu, _ = model.decode(x)
+    return float(mu[1] - mu[0])
 
 
 def _holdback_rmse(
@@ -105,6 +112,11 @@ def _holdback_rmse(
             sq += float((((mu_y - data.y_now[idx + j]) ** 2) * w).sum())
             n += float(w.sum())
     return math.sqrt(sq / n) if n > 0 else math.nan
+
+
+def _same_weights(a: UVAESSM, b: UVAESSM) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
 def _refused(original: UVAESSM, reason: str, **kwargs: Any) -> FineTuneResult:
@@ -219,7 +231,13 @@ def fine_tune_transition(
     last_map, last_inf = data.map_win[-1], data.inf_win[-1]
     rate_now, d_now = float(u[-1]), float(d[-1])
     gain_reference = step_response_gain_mmhg(anchor, last_map, last_inf, rate_now, d_now)
-    gain_before = step_response_gain_mmhg(original, last_map, last_inf, rate_now, d_now)
+    # a session not fine-tuned yet runs the reference weights: the same computation, done once
+    same_as_reference = _same_weights(original, anchor)
+    gain_before = (
+        gain_reference
+        if same_as_reference
+        else step_response_gain_mmhg(original, last_map, last_inf, rate_now, d_now)
+    )
     common = {"n_windows": len(data), "gain_before_mmhg": gain_before, "gain_reference_mmhg": gain_reference}
     unmet = [name for name in ("excitation", "disturbance") if not checks[name]["passed"]]
     if unmet:
@@ -231,14 +249,15 @@ def fine_tune_transition(
 
     tuned = copy.deepcopy(model).eval()
     with torch.no_grad():  # the encoder is frozen: its targets are fixed
-        targets = tuned.encode(data.map_win, data.inf_win)[0]
+        posterior = tuned.encode(data.map_win, data.inf_win)
+        targets = posterior[0]
     cfg = TrainConfig()
     params = list(tuned.transition_net.parameters())
     anchors = [p.detach().clone() for p in anchor.transition_net.parameters()]
     n_params = sum(p.numel() for p in params)
     for p in (*tuned.encoder.parameters(), *tuned.decoder.parameters(), tuned.log_process_var):
         p.requires_grad_(False)
-    optimiser = torch.optim.Adam(params, lr=lr)
+    optimiser = torch.optim.Adam(params, lr=lr, foreach=True)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     epochs_run, cancelled = 0, False
@@ -253,12 +272,12 @@ def fine_tune_transition(
                 cancelled = True
                 break
             idx = torch.as_tensor(order[start : start + batch_size])
-            loss = uvae_rollout_loss(tuned, data, idx, cfg, horizon, gen, targets, dist)
+            loss = uvae_rollout_loss(tuned, data, idx, cfg, horizon, gen, targets, dist, posterior)
             pull = sum(((p - a) ** 2).sum() for p, a in zip(params, anchors, strict=True))
             loss = loss + gate.anchor_weight * pull / n_params
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            nn.utils.clip_grad_norm_(params, cfg.grad_clip, foreach=True)
             optimiser.step()
         if cancelled:
             break
