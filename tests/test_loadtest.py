@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import importlib.util
 import json
 import math
@@ -270,6 +271,12 @@ def _fake_service_module() -> Any:
 
 @pytest.fixture(scope="module")
 def fake_service() -> Iterator[str]:
+    with _started_fake_service() as url:
+        yield url
+
+
+@contextlib.contextmanager
+def _started_fake_service() -> Iterator[str]:
     port = free_loopback_port()
     proc = subprocess.Popen(
         [sys.executable, str(FAKE_SERVICE), "--port", str(port)],
@@ -316,6 +323,19 @@ def test_against_the_fake_service_every_reading_is_answered_and_the_cpu_share_re
     assert share == result["generator_target"]["measured"]
     assert share == pytest.approx(gen["timed_phase"]["cpu_s"] / gen["timed_phase"]["wall_s"], abs=1e-3)
     assert 0.0 < share < 1.0 and 5.5 <= gen["timed_phase"]["wall_s"] <= 30.0
+
+
+def test_patients_are_split_over_several_instances_and_their_cpu_summed(fake_service: str) -> None:
+    """--url a,b (two instances of one service): patient i goes to instance i % 2, every reading is
+    answered, and the report carries both instances' CPU."""
+    with _started_fake_service() as second:
+        result = _loadtest("--url", f"{fake_service},{second}", "--token", "x", "--patients", "30",
+                           "--duration", "6", "--accelerate", "6")  # fmt: skip
+    assert result["errors"] == 0 and result["missed_readings"] == 0
+    assert result["readings_answered"] == result["recommendations"] == 150
+    assert result["resources"]["generator"]["sessions_opened"] == 30
+    assert result["url"] == f"{fake_service},{second}"
+    assert len(result["resources"]["server"]["instances"]) == 2
 
 
 @pytest.fixture(scope="module")

@@ -65,7 +65,13 @@ def main(
     ] = Transport.http,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")] = False,
     url: Annotated[
-        str | None, typer.Option(help="A running service on loopback (default: start one).")
+        str | None,
+        typer.Option(
+            help=(
+                "A running service on loopback (default: start one); several instances of one service "
+                "(one database) comma-separated: the patients are split over them round-robin."
+            )
+        ),
     ] = None,
     token: Annotated[
         str | None, typer.Option(envvar="RDSS_TOKEN", help="Admin or clinician token for --url.")
@@ -117,11 +123,16 @@ def main(
         except OSError as exc:
             fail(f"cannot read --token-file {str(token_file)!r}: {exc.strerror or exc}")
 
+    urls: list[str] = []
     if url is not None:
         try:
-            url = require_loopback_url(url)
+            urls = [require_loopback_url(u.strip()) for u in url.split(",") if u.strip()]
         except NotLoopbackError as exc:
             fail(str(exc))
+        if not urls:
+            fail("--url names no service")
+        if server_pid is not None and len(urls) > 1:
+            fail("--server-pid names one process; with several --url instances their pids are found by port")
         if not token:
             fail("--url needs --token or --token-file (an admin or clinician token)")
     scenario_list = [s.strip() for s in scenarios.split(",") if s.strip()]
@@ -140,11 +151,12 @@ def main(
         sims = make_patients(patients, kind=patient_kind, scenarios=scenario_list, seed=seed)
     except ValueError as exc:
         fail(str(exc))
-    if url is not None:
+    if urls:
         assert token is not None
-        pid = server_pid or find_listening_pid(urlsplit(url).port or 80)
+        found = [server_pid] if server_pid else [find_listening_pid(urlsplit(u).port or 80) for u in urls]
+        pids = [pid for pid in found if pid is not None]
         result = _run(
-            sims, config, url, token, pid, duration, started_server=False, max_connections=max_connections
+            sims, config, urls, token, pids, duration, started_server=False, max_connections=max_connections
         )
     else:
         env = {"RDSS_COMPUTE_WORKERS": str(compute_workers)} if compute_workers else None
@@ -155,9 +167,9 @@ def main(
                 result = _run(
                     sims,
                     config,
-                    server.url,
+                    [server.url],
                     server.token,
-                    server.pid,
+                    [server.pid],
                     duration,
                     started_server=True,
                     max_connections=max_connections,
@@ -178,19 +190,31 @@ def main(
 def _run(
     sims: list[Any],
     config: DriveConfig,
-    url: str,
+    urls: list[str],
     token: str,
-    server_pid: int | None,
+    server_pids: list[int],
     duration_s: float,
     *,
     started_server: bool,
     max_connections: int,
 ) -> dict[str, Any]:
     recorder = LatencyRecorder()
-    monitor = ResourceMonitor(server_pid)
+    monitor = ResourceMonitor(server_pids)
     timing: dict[str, float] = {}
-    generator = LoadGenerator(sims, config, base_url=url, token=token, recorder=recorder,
-                              max_connections=max_connections)  # fmt: skip
+    # One generator per instance, on one event loop and one recorder: patient i goes to urls[i % n].
+    generators = [
+        LoadGenerator(
+            sims[k :: len(urls)],
+            config,
+            base_url=u,
+            token=token,
+            recorder=recorder,
+            max_connections=max(1, max_connections // len(urls)),
+        )
+        for k, u in enumerate(urls)
+        if sims[k :: len(urls)]
+    ]
+    url = ",".join(urls)
 
     async def body() -> GeneratorResult:
         progress = Progress(
@@ -204,8 +228,9 @@ def _run(
         )
 
         def on_live() -> None:
-            timing["live_start"] = time.monotonic()
-            monitor.start()
+            if "live_start" not in timing:  # the first generator to go live starts the clock
+                timing["live_start"] = time.monotonic()
+                monitor.start()
 
         async def ticker(task_id: Any) -> None:
             while True:
@@ -231,15 +256,18 @@ def _run(
             task_id = progress.add_task("setup", total=duration_s, stats="")
             tick = asyncio.create_task(ticker(task_id))
             try:
-                return await asyncio.wait_for(
-                    generator.run(duration_s, on_live=on_live),
-                    # Setup (opening sessions) is bounded too: a generous second per patient.
-                    timeout=duration_s + HARD_STOP_GRACE_S + 1.0 * len(sims),
+                parts = asyncio.gather(*(g.run(duration_s, on_live=on_live) for g in generators))
+                return GeneratorResult.combined(
+                    await asyncio.wait_for(
+                        parts,
+                        # Setup (opening sessions) is bounded too: a generous second per patient.
+                        timeout=duration_s + HARD_STOP_GRACE_S + 1.0 * len(sims),
+                    )
                 )
             finally:
                 tick.cancel()
 
-    model_version = _served_model_version(url)
+    model_version = _served_model_version(urls[0])
     started = time.monotonic()
     started_utc = datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
     try:

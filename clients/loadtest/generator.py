@@ -73,6 +73,24 @@ class GeneratorResult:
     setup_wall_s: float
     setup_cpu_s: float
 
+    @classmethod
+    def combined(cls, parts: Sequence[GeneratorResult]) -> GeneratorResult:
+        """Several generators in one process (one per service instance): counts add up; the CPU figures
+        are this process's over overlapping phases, so the largest is the process's, not their sum."""
+        return cls(
+            patients=sum(p.patients for p in parts),
+            sessions_opened=sum(p.sessions_opened for p in parts),
+            missed_readings=sum(p.missed_readings for p in parts),
+            stream_reconnects=sum(p.stream_reconnects for p in parts),
+            timeouts=sum(p.timeouts for p in parts),
+            ticks=max(p.ticks for p in parts),
+            http_connections_opened=sum(p.http_connections_opened for p in parts),
+            live_wall_s=max(p.live_wall_s for p in parts),
+            live_cpu_s=max(p.live_cpu_s for p in parts),
+            setup_wall_s=max(p.setup_wall_s for p in parts),
+            setup_cpu_s=max(p.setup_cpu_s for p in parts),
+        )
+
     @property
     def cpu_share(self) -> float:
         """The generator's CPU time over wall time in the timed phase (1.0 = one core busy)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,12 +28,16 @@ class _Series:
 class ResourceMonitor:
     """Samples every ``period_s`` in a background thread; CPU in percent of one core (200 = both cores)."""
 
-    def __init__(self, server_pid: int | None, period_s: float = 1.0) -> None:
+    def __init__(self, server_pid: int | Sequence[int] | None, period_s: float = 1.0) -> None:
+        """``server_pid``: the service's pid, or every instance's pid (their CPU and memory are summed)."""
         self.period_s = period_s
-        self._server = _process(server_pid)
+        pids = [] if server_pid is None else [server_pid] if isinstance(server_pid, int) else list(server_pid)
+        self._servers = [proc for proc in map(_process, pids) if proc is not None]
+        self._server = self._servers[0] if self._servers else None
         self._client = psutil.Process(os.getpid())
         self.server_cpu = _Series()
         self.server_rss_mb = _Series()
+        self.instance_cpu: dict[int, _Series] = {proc.pid: _Series() for proc in self._servers}
         self.client_cpu = _Series()
         self.machine_cpu = _Series()
         self._stop = threading.Event()
@@ -40,9 +45,8 @@ class ResourceMonitor:
         self._load_start = os.getloadavg()
 
     def start(self) -> None:
-        for proc in (self._server, self._client):
-            if proc is not None:
-                _cpu(proc)  # the first cpu_percent() call only sets the baseline
+        for proc in (*self._servers, self._client):
+            _cpu(proc)  # the first cpu_percent() call only sets the baseline
         psutil.cpu_percent(None)
         self._thread.start()
 
@@ -53,11 +57,16 @@ class ResourceMonitor:
 
     def _loop(self) -> None:
         while not self._stop.wait(self.period_s):
-            if self._server is not None:
-                cpu = _cpu(self._server)
-                if cpu is not None:
-                    self.server_cpu.add(cpu)
-                    self.server_rss_mb.add(_rss_mb(self._server))
+            if self._servers:
+                total_cpu, total_rss, seen = 0.0, 0.0, 0
+                for proc in self._servers:
+                    cpu = _cpu(proc)
+                    if cpu is not None:
+                        self.instance_cpu[proc.pid].add(cpu)
+                        total_cpu, total_rss, seen = total_cpu + cpu, total_rss + _rss_mb(proc), seen + 1
+                if seen:
+                    self.server_cpu.add(total_cpu)
+                    self.server_rss_mb.add(total_rss)
             cpu = _cpu(self._client)
             if cpu is not None:
                 self.client_cpu.add(cpu)
@@ -69,6 +78,7 @@ class ResourceMonitor:
         if self._server is not None:
             server = {
                 "pid": self._server.pid,
+                "instances": {str(pid): round(series.mean(), 1) for pid, series in self.instance_cpu.items()},
                 "cpu_pct_mean": round(self.server_cpu.mean(), 1),
                 "cpu_pct_max": round(self.server_cpu.max(), 1),
                 "rss_mb_mean": round(self.server_rss_mb.mean(), 1),
