@@ -115,7 +115,9 @@ async def _watchdog(ctx: ServiceContext) -> None:
         await to_thread.run_sync(watch_once, ctx)
 
 
-def create_app(settings: Settings | None = None, *, clock: Clock | None = None, migrate: bool = True) -> FastAPI:
+def create_app(
+    settings: Settings | None = None, *, clock: Clock | None = None, migrate: bool = True
+) -> FastAPI:
     """``migrate=False``: the caller has brought the database to head (``python -m app serve``)."""
     settings = settings or Settings()
     clock = clock or SystemClock()

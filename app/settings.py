@@ -179,6 +179,14 @@ class Settings(BaseSettings):
         max_length=120,
         description="Name of this service instance in job leases (default: host name); unique per instance.",
     )
+    shared_database: bool | None = Field(
+        default=None,
+        description=(
+            "Other instances write this database too: every batch first checks this instance's cached "
+            "session against the stored stamp (~0.6 ms). Default: yes on PostgreSQL, no on SQLite (one "
+            "instance per SQLite file, the embedded default, where the check would find nothing)."
+        ),
+    )
     job_lease_s: float = Field(
         default=60.0,
         ge=5,

@@ -341,7 +341,9 @@ def test_an_instance_starting_leaves_another_instances_running_job_alone(
     if backend != "postgresql":
         pytest.skip("one instance per SQLite file: start-up fails every active job (tests/test_restart.py)")
     clock = ManualClock(T0)
-    with TestClient(create_app(settings.model_copy(update={"instance_id": "a"}), clock=clock)) as client:
+    with TestClient(
+        create_app(settings.model_copy(update={"instance_id": "a", "shared_database": True}), clock=clock)
+    ) as client:
         ctx = client.app.state.ctx
         admin = {"Authorization": f"Bearer {settings.admin_token_file.read_text().strip()}"}
         sid = client.post("/v1/sessions", json={"patient_label": "x", "weight_kg": 40}, headers=admin).json()[
@@ -363,9 +365,13 @@ def test_an_instance_starting_leaves_another_instances_running_job_alone(
                 )
             )
         # instance b starts on the same database while a is running
-        with TestClient(create_app(settings.model_copy(update={"instance_id": "b"}), clock=clock)) as other:
+        with TestClient(
+            create_app(settings.model_copy(update={"instance_id": "b", "shared_database": True}), clock=clock)
+        ) as other:
             assert other.get("/v1/jobs/job_of_a", headers=admin).json()["status"] == "RUNNING"
-    with TestClient(create_app(settings.model_copy(update={"instance_id": "a"}), clock=clock)) as client:
+    with TestClient(
+        create_app(settings.model_copy(update={"instance_id": "a", "shared_database": True}), clock=clock)
+    ) as client:
         job = client.get("/v1/jobs/job_of_a", headers=admin).json()
         assert job["status"] == "FAILED" and "server stopped" in job["error"]
 
@@ -381,10 +387,14 @@ def test_two_service_instances_on_one_session_never_store_a_reading_twice(
     from tests.conftest import bearer, new_session, post, reading
 
     clock = ManualClock(T0)
-    with TestClient(create_app(settings.model_copy(update={"instance_id": "a"}), clock=clock)) as a:
+    with TestClient(
+        create_app(settings.model_copy(update={"instance_id": "a", "shared_database": True}), clock=clock)
+    ) as a:
         admin = bearer(settings.admin_token_file.read_text().strip())
         s = new_session(a, admin, fine_tune={"enabled": False})
-        with TestClient(create_app(settings.model_copy(update={"instance_id": "b"}), clock=clock)) as b:
+        with TestClient(
+            create_app(settings.model_copy(update={"instance_id": "b", "shared_database": True}), clock=clock)
+        ) as b:
             clock.advance(6 * 5)
             assert post(a, s["id"], admin, [reading(i) for i in range(5)]).status_code == 200
             repeat = post(b, s["id"], admin, [reading(0)])  # stored already: a duplicate, as on a
@@ -401,7 +411,9 @@ def test_the_lease_keeper_renews_this_instances_active_jobs(settings: Settings) 
     from app.runtime.leases import renew_once
 
     clock = ManualClock(T0)
-    with TestClient(create_app(settings.model_copy(update={"instance_id": "me"}), clock=clock)) as client:
+    with TestClient(
+        create_app(settings.model_copy(update={"instance_id": "me", "shared_database": True}), clock=clock)
+    ) as client:
         ctx = client.app.state.ctx
         admin = {"Authorization": f"Bearer {settings.admin_token_file.read_text().strip()}"}
         sid = client.post("/v1/sessions", json={"patient_label": "x", "weight_kg": 40}, headers=admin).json()[

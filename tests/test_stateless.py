@@ -37,8 +37,14 @@ WARM_UP = 20  # readings until the encoder window is full (the first recommendat
 @pytest.fixture
 def pair(settings: Settings, clock: ManualClock) -> Iterator[tuple[TestClient, TestClient]]:
     # a long lease: the lease keepers' own sweeps (every third of it) stay out of these tests
-    a_app = create_app(settings.model_copy(update={"instance_id": "a", "job_lease_s": 600.0}), clock=clock)
-    b_app = create_app(settings.model_copy(update={"instance_id": "b", "job_lease_s": 600.0}), clock=clock)
+    a_app = create_app(
+        settings.model_copy(update={"instance_id": "a", "shared_database": True, "job_lease_s": 600.0}),
+        clock=clock,
+    )
+    b_app = create_app(
+        settings.model_copy(update={"instance_id": "b", "shared_database": True, "job_lease_s": 600.0}),
+        clock=clock,
+    )
     with TestClient(a_app) as a, TestClient(b_app) as b:
         assert a.app.state.ctx.db.backend == b.app.state.ctx.db.backend
         yield a, b
@@ -411,8 +417,12 @@ def test_the_watchdog_of_an_instance_whose_copy_is_behind_judges_the_stored_stre
     alive, so b's watchdog raises no stale-data alarm; once the stream really stops, it does (even with
     a gone). The watchdogs run only when called here, so the manual clock cannot move under a pass."""
     quiet = {"job_lease_s": 600.0, "watchdog_period_s": 3600.0}
-    a_app = create_app(settings.model_copy(update={"instance_id": "a", **quiet}), clock=clock)
-    b_app = create_app(settings.model_copy(update={"instance_id": "b", **quiet}), clock=clock)
+    a_app = create_app(
+        settings.model_copy(update={"instance_id": "a", "shared_database": True, **quiet}), clock=clock
+    )
+    b_app = create_app(
+        settings.model_copy(update={"instance_id": "b", "shared_database": True, **quiet}), clock=clock
+    )
     with TestClient(a_app) as a, TestClient(b_app) as b:
         admin = bearer(settings.admin_token_file.read_text().strip())
         s = new_session(a, admin, fine_tune={"enabled": False})
@@ -490,3 +500,21 @@ def test_a_result_of_a_job_another_instance_took_over_is_dropped(
             and session_row.model_version_id == ctx_of(a).registry.get(s["id"]).model_version_id
         )  # type: ignore[union-attr]
         assert repo.count_fine_tuned_versions(db, s["id"]) == 0
+
+
+def test_the_sole_instance_of_an_sqlite_file_reads_no_stamp_per_batch(
+    settings: Settings, clock: ManualClock, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The embedded default (one instance per SQLite file) skips the per-batch stamp read; a shared
+    database (PostgreSQL, or RDSS_SHARED_DATABASE=true) reads it once per batch."""
+    reads: list[str] = []
+    real = cache.read_stamp
+    monkeypatch.setattr(cache, "read_stamp", lambda ctx, sid: (reads.append(sid), real(ctx, sid))[1])
+    with TestClient(create_app(settings, clock=clock)) as client:
+        admin = bearer(settings.admin_token_file.read_text().strip())
+        sid = new_session(client, admin)["id"]
+        for seq in range(3):
+            send(client, clock, sid, admin, seq)
+        shared = cache.database_shared(ctx_of(client))
+    assert shared == (ctx_of(client).db.backend != "sqlite")
+    assert len(reads) == (3 if shared else 0)

@@ -24,9 +24,7 @@ from app.services import alarms
 router = APIRouter(tags=["alarms and audit"], responses=ERRORS)
 
 
-@router.get(
-    "/v1/sessions/{session_id}/alarms", response_model=AlarmPage, summary="The session's alarms"
-)
+@router.get("/v1/sessions/{session_id}/alarms", response_model=AlarmPage, summary="The session's alarms")
 def list_alarms(
     session_id: SessionIdPath,
     ctx: CtxDep,

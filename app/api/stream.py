@@ -151,5 +151,9 @@ async def _read_loop(conn: _Connection, ctx: ServiceContext, token: str, session
         message = await conn.ws.receive()
         if message["type"] == "websocket.disconnect":
             raise WebSocketDisconnect(message.get("code", 1000))
-        principal = await to_thread.run_sync(streams.recheck, ctx, token)  # revoked since the last frame: 1008
-        await conn.send(await to_thread.run_sync(streams.reading, ctx, principal, session_id, message.get("text")))
+        principal = await to_thread.run_sync(
+            streams.recheck, ctx, token
+        )  # revoked since the last frame: 1008
+        await conn.send(
+            await to_thread.run_sync(streams.reading, ctx, principal, session_id, message.get("text"))
+        )

@@ -41,9 +41,7 @@ def list_tokens(ctx: CtxDep, principal: PrincipalDep) -> TokenList:
     return tokens.list_all(ctx, principal)
 
 
-@router.delete(
-    "/v1/tokens/{token_id}", status_code=status.HTTP_204_NO_CONTENT, summary="Revoke a token"
-)
+@router.delete("/v1/tokens/{token_id}", status_code=status.HTTP_204_NO_CONTENT, summary="Revoke a token")
 def revoke_token(token_id: TokenIdPath, ctx: CtxDep, principal: PrincipalDep) -> Response:
     tokens.revoke(ctx, principal, token_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

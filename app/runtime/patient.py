@@ -145,4 +145,6 @@ class PatientRuntime:
 
     def rebuild_controller(self) -> None:
         """New targets/limits: a fresh controller on the same model (caller holds ``lock``)."""
-        self.controller = make_controller(self.settings.controller, self.model, self.settings.controller_config())
+        self.controller = make_controller(
+            self.settings.controller, self.model, self.settings.controller_config()
+        )

@@ -29,9 +29,12 @@ class SolverInfo(Out):
     solve_ms: float | None
     cost_mode: str | None = Field(None, description="tracking (offset-free, default) or paper")
     disturbance_ml_min: float | None = Field(
-        None, description="the unmeasured disturbance (blood loss > 0) the prediction assumed, estimated online"
+        None,
+        description="the unmeasured disturbance (blood loss > 0) the prediction assumed, estimated online",
     )
-    disturbance_fitted: bool | None = Field(None, description="false while the history is too short to fit it")
+    disturbance_fitted: bool | None = Field(
+        None, description="false while the history is too short to fit it"
+    )
     steady_state_rate_ml_min: float | None = Field(
         None, description="tracking mode: the rate predicted to hold the target under that disturbance"
     )

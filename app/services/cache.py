@@ -101,7 +101,9 @@ def quarantine(ctx: ServiceContext, row: SessionRow, mv: ModelVersionRow, exc: E
             model_version=mv.version,
             details={"error": str(exc)},
         )
-    return NotReady(f"the session's stored weights failed their integrity check ({reason})", code="model_integrity")
+    return NotReady(
+        f"the session's stored weights failed their integrity check ({reason})", code="model_integrity"
+    )
 
 
 def make(ctx: ServiceContext, snap: Snapshot) -> PatientRuntime:
@@ -185,11 +187,22 @@ def is_current(ctx: ServiceContext, runtime: PatientRuntime) -> bool:
     return read_stamp(ctx, runtime.session_id) == stamp_of(runtime)
 
 
+def database_shared(ctx: ServiceContext) -> bool:
+    """Whether other instances may write this database (RDSS_SHARED_DATABASE; default: not on SQLite)."""
+    shared = ctx.settings.shared_database
+    return shared if shared is not None else ctx.db.backend != "sqlite"
+
+
 def refresh(ctx: ServiceContext, runtime: PatientRuntime) -> None:
     """Make ``runtime`` current (caller holds its lock): one read of the stored stamp; a rebuild if it
-    differs (another instance took readings, swapped the model, changed settings or closed it)."""
+    differs (another instance took readings, swapped the model, changed settings or closed it). The sole
+    instance of a database only checks a runtime it marked behind itself (``invalidate``)."""
     if not runtime.open:
         raise Conflict("the session is closed", code="session_closed")
+    if not database_shared(ctx):
+        if runtime.revision < 0:
+            rebuild(ctx, runtime)
+        return
     if not is_current(ctx, runtime):
         rebuild(ctx, runtime)
 

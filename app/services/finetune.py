@@ -349,7 +349,9 @@ def _still_ours(ctx: ServiceContext, row: JobRow) -> bool:
     trained (a pause longer than the lease), another instance may have adopted it."""
     if row.status == "RUNNING" and row.claimed_by == ctx.settings.instance_id:
         return True
-    log.warning("job %s was taken over (%s, held by %s): its result is dropped", row.id, row.status, row.claimed_by)
+    log.warning(
+        "job %s was taken over (%s, held by %s): its result is dropped", row.id, row.status, row.claimed_by
+    )
     return False
 
 
@@ -543,7 +545,11 @@ def adopt_orphans(ctx: ServiceContext) -> list[str]:
                 at=ctx.clock.now(),
                 session_id=row.session_id,
                 model_version=row.model_version_before,
-                details={"job_id": row.id, "from_instance": previous, "to_instance": ctx.settings.instance_id},
+                details={
+                    "job_id": row.id,
+                    "from_instance": previous,
+                    "to_instance": ctx.settings.instance_id,
+                },
             )
         log.warning("adopted fine-tune job %s of instance %s (its lease ran out)", row.id, previous)
         if not ctx.jobs.submit(row.id, _executor(ctx, row)):

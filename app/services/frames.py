@@ -28,7 +28,9 @@ def recommendation(row: RecommendationRow, now: datetime) -> RecommendationFrame
 def alarm(
     row: AlarmRow, *, fallback: StaleFallback | None = None, escalation: Escalation | None = None
 ) -> AlarmFrame:
-    return AlarmFrame(seq=row.after_seq, alarm=AlarmOut.from_row(row), fallback=fallback, escalation=escalation)
+    return AlarmFrame(
+        seq=row.after_seq, alarm=AlarmOut.from_row(row), fallback=fallback, escalation=escalation
+    )
 
 
 def job(row: JobRow) -> JobFrame:

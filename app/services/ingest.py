@@ -348,7 +348,8 @@ def _recommendation_row(
         horizon = _horizon(result, runtime.settings.sample_interval_s / 60.0)
         # The controller's own binding limits come first; the caps after it follow in decision.reasons.
         reasons = [
-            ReasonOut(code=b, level="info", message=f"controller first move bound by {b}") for b in result.bound
+            ReasonOut(code=b, level="info", message=f"controller first move bound by {b}")
+            for b in result.bound
         ] + reasons
     caps = [
         CapOut(

@@ -33,9 +33,12 @@ def page(
     with ctx.db.read() as db:
         require_session_access(db, principal, session_id)
         items = [
-            RecommendationOut.from_row(r, now) for r in repo.recommendations_page(db, session_id, since_seq, limit)
+            RecommendationOut.from_row(r, now)
+            for r in repo.recommendations_page(db, session_id, since_seq, limit)
         ]
     audit.record_read(
         ctx, principal, "recommendations.read", session_id, {"since_seq": since_seq, "count": len(items)}
     )
-    return RecommendationPage(items=items, next_since_seq=items[-1].after_seq if len(items) == limit else None)
+    return RecommendationPage(
+        items=items, next_since_seq=items[-1].after_seq if len(items) == limit else None
+    )

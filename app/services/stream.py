@@ -83,7 +83,9 @@ def recheck(ctx: ServiceContext, token: str) -> Principal:
         raise TokenRejected(exc.detail) from None
 
 
-def reading(ctx: ServiceContext, principal: Principal, session_id: str, raw: str | None) -> AckFrame | ErrorFrame:
+def reading(
+    ctx: ServiceContext, principal: Principal, session_id: str, raw: str | None
+) -> AckFrame | ErrorFrame:
     """A frame the client sent: ingested (its ack), or why not (an error frame, never a dropped connection)."""
     if raw is None:
         return ErrorFrame(error="bad_request", detail="binary frames are not accepted; send JSON text frames")

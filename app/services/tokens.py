@@ -76,7 +76,12 @@ def create(ctx: ServiceContext, principal: Principal | None, body: TokenCreate) 
     now = ctx.clock.now()
     with ctx.db.write() as db:
         row, raw = create_token(
-            db, role=body.role, label=body.label, session_id=body.session_id, now=now, expires_at=body.expires_at
+            db,
+            role=body.role,
+            label=body.label,
+            session_id=body.session_id,
+            now=now,
+            expires_at=body.expires_at,
         )
         audit.record(
             db,
