@@ -99,7 +99,7 @@ class StageTimer:
 
 
 def _instrument(timer: StageTimer) -> None:
-    timer.wrap(ingest, "ingest", "ingest (rest: classify, snapshot, bookkeeping)")
+    timer.wrap(ingest, "ingest", "ingest (rest: classify, bookkeeping)")
     timer.wrap(ingest, "open_runtime_checked", "auth + session lookup")
     timer.wrap(auth, "authenticate_cached", "auth + session lookup")
     timer.wrap(SessionSafety, "observe", "quality (safety monitor)")
