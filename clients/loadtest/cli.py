@@ -159,7 +159,14 @@ def main(
             sims, config, urls, token, pids, duration, started_server=False, max_connections=max_connections
         )
     else:
-        env = {"RDSS_COMPUTE_WORKERS": str(compute_workers)} if compute_workers else None
+        # A capacity test, not an admission test: the service it starts admits all the run's sessions
+        # on its one token (the defaults cap a token at 1000 open sessions and 1000 creates a minute).
+        env = {
+            "RDSS_MAX_OPEN_SESSIONS_PER_TOKEN": str(max(1000, patients)),
+            "RDSS_SESSIONS_PER_TOKEN_PER_MIN": str(float(max(1000, patients))),
+        }
+        if compute_workers:
+            env["RDSS_COMPUTE_WORKERS"] = str(compute_workers)
         err.print("starting the service on a free loopback port ...")
         try:
             with start_server(env=env) as server:
