@@ -185,3 +185,21 @@ def test_a_served_history_export_matches_its_documented_schema(
     assert export["recommendations"] and export["infusions"] and export["model_versions"]
     errors = list(validator(spec, {"$ref": "#/components/schemas/HistoryExport"}).iter_errors(export))
     assert not errors, [e.message for e in errors]
+
+
+def test_every_bound_reaches_the_document_as_json_schema(spec: dict[str, Any]) -> None:
+    """A pydantic bound that misses its type shows up as a raw "ge"/"le" key: clients and schemathesis
+    cannot see it, and a schema-valid request is refused (it happened to fine_tune.seed)."""
+    raw: list[str] = []
+
+    def walk(node: Any, path: str) -> None:
+        if isinstance(node, dict):
+            raw.extend(f"{path}/{k}" for k in ("ge", "le", "gt", "lt") if k in node)
+            for key, value in node.items():
+                walk(value, f"{path}/{key}")
+        elif isinstance(node, list):
+            for i, value in enumerate(node):
+                walk(value, f"{path}[{i}]")
+
+    walk(spec, "")
+    assert raw == []

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Annotated
 
 from pydantic import Field, ValidationInfo, field_validator
 from pydantic_core import PydanticCustomError
 
 from app.schemas import examples as ex
-from app.schemas.base import JsonInt, Label, Out, Strict, with_examples
+from app.schemas.base import JSON_INTEGER, JsonInt, Label, Out, Strict, with_examples
 from app.schemas.enums import ClockSource, ControllerKind, CostMode, FallbackPolicy, Mode, SessionStatus
 
 
@@ -27,10 +28,10 @@ class FineTuneSchedule(Strict):
         default=30.0, ge=2, le=600, description="Train on the latest this many minutes of data."
     )
     epochs: JsonInt = Field(default=12, ge=1, le=200, description="Epochs per fine-tune (the paper's 12).")
-    seed: JsonInt | None = Field(
+    # Bounds before the validator, inside the optional type: else the OpenAPI shows raw "ge"/"le" keys
+    # instead of minimum/maximum, and clients (and schemathesis) cannot see them.
+    seed: Annotated[int, Field(ge=0, le=2**31 - 1), JSON_INTEGER] | None = Field(
         default=None,
-        ge=0,
-        le=2**31 - 1,
         description="Fine-tune seed (with the trigger seq) for reproducible runs; null = derived from the session id.",
     )
 

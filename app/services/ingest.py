@@ -405,7 +405,7 @@ def _horizon(result: Any, dt_min: float) -> list[dict[str, Any]]:
         np.asarray(result.sigma_mmhg, dtype=np.float64).tolist(),
         np.asarray(result.lower_mmhg, dtype=np.float64).tolist(),
         np.asarray(result.margin_mmhg, dtype=np.float64).tolist(),
-        strict=True,
+        strict=False,  # a controller may plan further than it predicts (PI): the predicted steps count
     )
     return [
         {
