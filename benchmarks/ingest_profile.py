@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -45,6 +43,7 @@ from app.main import create_app
 from app.schemas.readings import IngestOut, ReadingBatch
 from app.services import alarms, auth, finetune, frames, ingest
 from app.settings import Settings
+from clients.loadtest.server import start_server
 from models.control.mpc import MPCController
 from models.safety.session import SessionSafety
 
@@ -192,61 +191,29 @@ def _proc_cpu_s(pid: int) -> float:
 
 
 def _whole_server(sessions: int, readings: int) -> dict[str, Any]:
-    with tempfile.TemporaryDirectory() as tmp:
-        port = _free_port()
-        env = {**os.environ, "RDSS_DATA_DIR": tmp, "RDSS_PORT": str(port), "RDSS_COMPUTE_WORKERS": "1"}
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "app", "serve", "--port", str(port)],
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        try:
-            base = f"http://127.0.0.1:{port}"
-            token_file = Path(tmp) / "admin-token"
-            deadline = time.monotonic() + 120
-            while time.monotonic() < deadline:
-                try:
-                    if token_file.exists() and httpx.get(f"{base}/readyz", timeout=1).status_code == 200:
-                        break
-                except httpx.HTTPError:
-                    pass
-                time.sleep(0.2)
-            headers = {"Authorization": f"Bearer {token_file.read_text().strip()}"}
-            rng = np.random.default_rng(7)
-            with httpx.Client(base_url=base, headers=headers, timeout=60) as client:
-                ids = [
-                    client.post("/v1/sessions", json=_session_body(k)).json()["id"] for k in range(sessions)
-                ]
+    rng = np.random.default_rng(7)
+    with start_server(env={"RDSS_COMPUTE_WORKERS": "1"}) as server:
+        headers = {"Authorization": f"Bearer {server.token}"}
+        with httpx.Client(base_url=server.url, headers=headers, timeout=60) as client:
+            ids = [client.post("/v1/sessions", json=_session_body(k)).json()["id"] for k in range(sessions)]
+            for sid in ids:
+                client.post(
+                    f"/v1/sessions/{sid}/readings", json={"readings": _readings(rng, 0, WARMUP)}
+                ).raise_for_status()
+            cpu0, wall0 = _proc_cpu_s(server.pid), time.perf_counter()
+            for step in range(readings):
                 for sid in ids:
                     client.post(
-                        f"/v1/sessions/{sid}/readings", json={"readings": _readings(rng, 0, WARMUP)}
+                        f"/v1/sessions/{sid}/readings",
+                        json={"readings": _readings(rng, WARMUP + step, 1)},
                     ).raise_for_status()
-                cpu0, wall0 = _proc_cpu_s(proc.pid), time.perf_counter()
-                for step in range(readings):
-                    for sid in ids:
-                        client.post(
-                            f"/v1/sessions/{sid}/readings",
-                            json={"readings": _readings(rng, WARMUP + step, 1)},
-                        ).raise_for_status()
-                cpu1, wall1 = _proc_cpu_s(proc.pid), time.perf_counter()
-        finally:
-            proc.terminate()
-            proc.wait(timeout=30)
+            cpu1, wall1 = _proc_cpu_s(server.pid), time.perf_counter()
     n = sessions * readings
     return {
         "readings": n,
         "server_cpu_ms_per_reading": round(1000.0 * (cpu1 - cpu0) / n, 3),
         "wall_ms_per_reading": round(1000.0 * (wall1 - wall0) / n, 3),
     }
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @app.command()

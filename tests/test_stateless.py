@@ -305,6 +305,25 @@ def test_a_commit_lost_to_another_instance_is_rebuilt_and_retried(
     assert out["accepted"] == 1 and out["status"] == "ok"
 
 
+def accepted_result(model: Any) -> Any:
+    """A stand-in for an accepted ``fine_tune_transition`` result carrying ``model``."""
+    return types.SimpleNamespace(
+        accepted=True,
+        refused=False,
+        model=model,
+        rmse_before_mmhg=2.0,
+        rmse_after_mmhg=1.5,
+        n_windows=4,
+        epochs_run=1,
+        reason="accepted",
+        cancelled=False,
+        gain_before_mmhg=1.0,
+        gain_after_mmhg=1.0,
+        gain_reference_mmhg=1.0,
+        checks={},
+    )
+
+
 def test_a_job_left_by_a_dead_instance_is_adopted_and_its_swap_seen_everywhere(
     pair: tuple[TestClient, TestClient], admin: dict[str, str], clock: ManualClock, monkeypatch: Any
 ) -> None:
@@ -335,21 +354,7 @@ def test_a_job_left_by_a_dead_instance_is_adopted_and_its_swap_seen_everywhere(
         tuned = weights.private_copy(model)
         with torch.no_grad():
             next(tuned.parameters()).add_(0.01)
-        return types.SimpleNamespace(
-            accepted=True,
-            refused=False,
-            model=tuned,
-            rmse_before_mmhg=2.0,
-            rmse_after_mmhg=1.5,
-            n_windows=4,
-            epochs_run=1,
-            reason="accepted",
-            cancelled=False,
-            gain_before_mmhg=1.0,
-            gain_after_mmhg=1.0,
-            gain_reference_mmhg=1.0,
-            checks={},
-        )
+        return accepted_result(tuned)
 
     monkeypatch.setattr(science, "fine_tune_transition", accepted)
     assert ctx_b.registry.get(s["id"]) is None  # b never served this session
@@ -386,21 +391,7 @@ def test_a_job_is_not_swapped_over_a_version_another_instance_swapped_in(
 
     def meanwhile(model: Any, *args: Any, **kwargs: Any) -> Any:  # b swaps while a trains
         swapped.append(_store_version(ctx_of(b), s["id"], parent_id))
-        return types.SimpleNamespace(
-            accepted=True,
-            refused=False,
-            model=weights.private_copy(model),
-            rmse_before_mmhg=2.0,
-            rmse_after_mmhg=1.5,
-            n_windows=4,
-            epochs_run=1,
-            reason="accepted",
-            cancelled=False,
-            gain_before_mmhg=1.0,
-            gain_after_mmhg=1.0,
-            gain_reference_mmhg=1.0,
-            checks={},
-        )
+        return accepted_result(weights.private_copy(model))
 
     monkeypatch.setattr(science, "fine_tune_transition", meanwhile)
     r = a.post(f"/v1/sessions/{s['id']}/fine-tunes", json={"epochs": 1}, headers=admin)
@@ -464,11 +455,7 @@ def test_a_result_of_a_job_another_instance_took_over_is_dropped(
             row = repo.get_job(db, "job_paused", for_update=True)
             assert row is not None
             row.claimed_by, row.lease_until = "b", repo.lease_deadline(600.0)
-        return types.SimpleNamespace(
-            accepted=True, refused=False, model=weights.private_copy(model), rmse_before_mmhg=2.0,
-            rmse_after_mmhg=1.5, n_windows=4, epochs_run=1, reason="accepted", cancelled=False,
-            gain_before_mmhg=1.0, gain_after_mmhg=1.0, gain_reference_mmhg=1.0, checks={},
-        )  # fmt: skip
+        return accepted_result(weights.private_copy(model))
 
     monkeypatch.setattr(science, "fine_tune_transition", taken_over_meanwhile)
     with ctx_of(a).db.write() as db:

@@ -75,29 +75,6 @@ class Registry:
             if self._sessions.get(runtime.session_id) is runtime:
                 del self._sessions[runtime.session_id]
 
-    def build(
-        self,
-        row: Any,
-        *,
-        model: UVAESSM,
-        model_version: str,
-        recent: Sequence[Any] = (),
-        last_enacted_rate_ml_min: float | None = None,
-        last_recommended_rate_ml_min: float | None = None,
-    ) -> PatientRuntime:
-        """``make`` a runtime and register it (replacing any): start-up restore and session create."""
-        runtime = self.make(
-            row,
-            model=model,
-            model_version=model_version,
-            recent=recent,
-            last_enacted_rate_ml_min=last_enacted_rate_ml_min,
-            last_recommended_rate_ml_min=last_recommended_rate_ml_min,
-        )
-        with self._lock:
-            self._sessions[row.id] = runtime
-        return runtime
-
     def make(
         self,
         row: Any,

@@ -102,7 +102,7 @@ def create(ctx: ServiceContext, principal: Principal, body: SessionCreate) -> Se
         )
     # The runtime exists only once the row is committed.
     model = weights.private_copy(ctx.registry.base_model)
-    ctx.registry.build(row, model=model, model_version=ctx.registry.base_version)
+    ctx.registry.install(ctx.registry.make(row, model=model, model_version=ctx.registry.base_version))
     return SessionOut.from_row(row, ctx.registry.base_version)
 
 

@@ -33,7 +33,6 @@ class ResourceMonitor:
         self.period_s = period_s
         pids = [] if server_pid is None else [server_pid] if isinstance(server_pid, int) else list(server_pid)
         self._servers = [proc for proc in map(_process, pids) if proc is not None]
-        self._server = self._servers[0] if self._servers else None
         self._client = psutil.Process(os.getpid())
         self.server_cpu = _Series()
         self.server_rss_mb = _Series()
@@ -75,9 +74,9 @@ class ResourceMonitor:
     def report(self) -> dict[str, Any]:
         cores = psutil.cpu_count() or 1
         server = None
-        if self._server is not None:
+        if self._servers:
             server = {
-                "pid": self._server.pid,
+                "pid": self._servers[0].pid,
                 "instances": {str(pid): round(series.mean(), 1) for pid, series in self.instance_cpu.items()},
                 "cpu_pct_mean": round(self.server_cpu.mean(), 1),
                 "cpu_pct_max": round(self.server_cpu.max(), 1),
