@@ -2,9 +2,10 @@
 
     python benchmarks/tune_tracking.py --variants default,r0.1,tq5,rw1,rw8 --seeds 100,101,102 --json
 
-Each variant changes one setting of ``ControllerConfig`` (``r`` tracking_r, ``s`` tracking_s, ``tq``
-terminal_q, ``conf`` confidence) or of the disturbance estimate (``rw`` its random-walk sd, ml/min per
-reading); every variant and PI run on the same patients (cohort and baroreflex families, the chosen
+Each variant changes settings of ``ControllerConfig`` (``r`` tracking_r, ``s`` tracking_s, ``tq``
+terminal_q, ``conf`` confidence, ``tau`` reference_tau_min) or of the disturbance estimate (``rw`` its
+random-walk sd, ml/min per reading; ``sy`` its measurement sd, mmHg; ``fit`` its window, readings; ``chg`` its change threshold, mmHg);
+``+`` joins several (``sy2+rw1``). Every variant and PI run on the same patients (cohort and baroreflex families, the chosen
 scenarios, fine-tuning on for the MPC). The report's seeds are 0..9: tuning on seeds >= 100 keeps
 the report's patients out of the choice. It measures and prints means per (family, scenario,
 variant); nothing passes or fails.
@@ -22,20 +23,44 @@ import typer
 
 app = typer.Typer(add_completion=False, help=__doc__)
 
-_FIELDS = {"r": "tracking_r", "s": "tracking_s", "tq": "terminal_q", "conf": "confidence", "rw": "rw"}
+_FIELDS = {
+    "r": "tracking_r",
+    "s": "tracking_s",
+    "tq": "terminal_q",
+    "conf": "confidence",
+    "tau": "reference_tau_min",
+    "ed": "estimate_disturbance",  # ed0: no disturbance estimate (d = 0)
+}
+# settings of the disturbance estimate (DisturbanceConfig), not of the controller
+_DISTURBANCE_FIELDS = {
+    "rw": "random_walk_sd_ml_min",
+    "sy": "measurement_sd_mmhg",
+    "fit": "fit_steps",
+    "chg": "change_threshold_mmhg",
+}
 
 
 def parse_variant(name: str) -> dict[str, float]:
-    """``default`` -> {}; ``r0.1`` -> {"tracking_r": 0.1}; ``rw8`` -> {"rw": 8.0} (longest prefix wins)."""
+    """``default`` -> {}; ``r0.1`` -> {"tracking_r": 0.1}; ``sy2+rw1`` -> both (``+`` joins settings)."""
     if name == "default":
         return {}
-    for prefix in sorted(_FIELDS, key=len, reverse=True):
-        if name.startswith(prefix):
-            try:
-                return {_FIELDS[prefix]: float(name[len(prefix) :])}
-            except ValueError:
+    out: dict[str, float] = {}
+    known = {**_FIELDS, **_DISTURBANCE_FIELDS}
+    for part in name.split("+"):
+        for prefix in sorted(known, key=len, reverse=True):
+            if part.startswith(prefix):
+                try:
+                    out[known[prefix]] = float(part[len(prefix) :])
+                except ValueError:
+                    break
                 break
-    raise typer.BadParameter(f"unknown variant {name!r}: use default or r|s|tq|conf|rw followed by a number")
+        else:
+            raise typer.BadParameter(
+                f"unknown variant {name!r}: use default or {'|'.join(known)} followed by a number, joined by +"
+            )
+        if known[prefix] not in out:
+            raise typer.BadParameter(f"variant {name!r}: {part!r} needs a number after {prefix!r}")
+    return out
 
 
 def _job(args: tuple[str, str, str, int]) -> tuple[str, str, str, int, dict[str, float]]:
@@ -60,10 +85,17 @@ def _job(args: tuple[str, str, str, int]) -> tuple[str, str, str, int, dict[str,
         fine_tune = FineTuneSettings(enabled=False)
     else:
         overrides = parse_variant(variant)
-        random_walk = overrides.pop("rw", None)
-        controller = make_controller("srbf", uvae, ControllerConfig(**overrides))
-        if random_walk is not None:
-            controller.disturbance_config = DisturbanceConfig(random_walk_sd_ml_min=random_walk)
+        estimate: dict[str, Any] = {
+            k: overrides.pop(k) for k in list(overrides) if k in _DISTURBANCE_FIELDS.values()
+        }
+        if "fit_steps" in estimate:
+            estimate["fit_steps"] = int(estimate["fit_steps"])
+        config: dict[str, Any] = dict(overrides)
+        if "estimate_disturbance" in config:
+            config["estimate_disturbance"] = bool(config["estimate_disturbance"])
+        controller = make_controller("srbf", uvae, ControllerConfig(**config))
+        if estimate:
+            controller.disturbance_config = DisturbanceConfig(**estimate)
         fine_tune = FineTuneSettings(enabled=True)
     run = run_closed_loop(patient, controller, uvae, seed=seed, fine_tune=fine_tune)
     return variant, family, scenario, seed, job_metrics(run)

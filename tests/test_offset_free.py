@@ -73,3 +73,51 @@ def test_a_step_bleed_settles_at_the_target(models, family: str) -> None:
     assert overshoot_pct <= 10.0, f"{family}: overshoot {overshoot_pct:.1f} %"
     bleed = patient.hemorrhage_ml_min_at_step(round((STEP_START_MIN + 1.0) / 0.1))
     assert bleed is not None and bleed > 0.0  # the step really bleeds, in ml/min
+
+
+def test_the_estimate_fits_the_finite_stretch_after_a_flagged_reading(models) -> None:
+    """A flagged (NaN) reading shortens the fit to the readings after it instead of dropping the estimate,
+    and a history too short for the minimum fit returns the prior, marked unfitted."""
+    from models.control.disturbance import DisturbanceConfig
+
+    uvae, _ = models
+    net = NumpyUVAESSM(uvae)
+    rng = np.random.default_rng(5)
+    n = 220
+    u = np.full(n, 30.0)
+    y = np.empty(n)
+    y[:20] = 75.0 + 0.3 * rng.standard_normal(20)
+    x, _ = net.encode(y[:20], u[:20])
+    true_d = 25.0
+    mu = net.rollout(x, u[19:-1], with_jacobian=False, disturbance_ml_min=true_d).mu_mmhg[0]
+    y[20:] = mu[: n - 20] + 0.2 * rng.standard_normal(n - 20)
+    cfg = DisturbanceConfig(fit_steps=150, min_fit_steps=30)
+    whole = estimate_disturbance(net, y, u, 0.0, cfg)
+    assert whole.fitted
+    flagged = y.copy()
+    flagged[n - 70] = np.nan  # 69 finite readings after it: 49 of them fit after one encoder window
+    after_flag = estimate_disturbance(net, flagged, u, 0.0, cfg)
+    assert after_flag.fitted and np.isfinite(after_flag.value_ml_min)
+    assert after_flag.value_ml_min > 5.0  # it still sees the loss (the prior was 0)
+    flagged[n - 40] = np.nan  # 39 finite readings: 19 after one window, below the minimum fit
+    too_short = estimate_disturbance(net, flagged, u, 7.0, cfg)
+    assert not too_short.fitted and too_short.value_ml_min == 7.0
+
+
+def test_the_reference_path_starts_at_the_reading_or_the_floor_and_approaches_the_target() -> None:
+    from models.control.problem import reference_path
+
+    cfg = ControllerConfig(reference_tau_min=2.0, horizon=20, target_mmhg=80.0, floor_mmhg=60.0)
+    path = reference_path(cfg, 70.0)
+    assert path is not None and path.shape == (20,)
+    assert 70.0 < path[0] < path[-1] < 80.0 and np.all(np.diff(path) > 0)
+    # after one time constant (2 min = 20 steps) 1/e of the gap is left
+    assert path[-1] == pytest.approx(80.0 - 10.0 * np.exp(-1.0), abs=1e-9)
+    below_floor = reference_path(cfg, 45.0)
+    assert below_floor is not None and below_floor[0] > 60.0  # hypotensive: no slowing below the floor
+    above = reference_path(cfg, 90.0)
+    assert above is not None and np.all(np.diff(above) < 0) and above[-1] > 80.0
+    assert reference_path(ControllerConfig(reference_tau_min=0.0), 70.0) is None
+    assert reference_path(cfg, float("nan")) is None
+    with pytest.raises(ValueError, match="reference_tau_min"):
+        ControllerConfig(reference_tau_min=-1.0)

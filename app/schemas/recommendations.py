@@ -35,6 +35,13 @@ class SolverInfo(Out):
     disturbance_fitted: bool | None = Field(
         None, description="false while the history is too short to fit it"
     )
+    disturbance_change_detected: bool | None = Field(
+        None,
+        description=(
+            "true when the newest 3 min left the last estimate (a bleed starting or stopping): "
+            "the estimate was refitted on them alone"
+        ),
+    )
     steady_state_rate_ml_min: float | None = Field(
         None, description="tracking mode: the rate predicted to hold the target under that disturbance"
     )

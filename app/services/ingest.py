@@ -328,6 +328,7 @@ def _recommendation_row(
         cost_mode=None,
         disturbance_ml_min=None,
         disturbance_fitted=None,
+        disturbance_change_detected=None,
         steady_state_rate_ml_min=None,
     )
     if outcome is not None and not isinstance(outcome, BaseException):
@@ -339,6 +340,7 @@ def _recommendation_row(
             cost_mode=getattr(outcome, "cost_mode", None),
             disturbance_ml_min=_finite(getattr(outcome, "disturbance_ml_min", None)),
             disturbance_fitted=getattr(outcome, "disturbance_fitted", None),
+            disturbance_change_detected=getattr(outcome, "disturbance_change_detected", None),
             steady_state_rate_ml_min=_finite(getattr(outcome, "steady_state_rate_ml_min", None)),
         )
     elif isinstance(outcome, BaseException):

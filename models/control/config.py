@@ -41,6 +41,10 @@ class ControllerConfig:
     terminal_q: float = 30.0  # on the last step's error (approximates the cost beyond the horizon)
     steady_state_steps: int = 60  # the settling horizon of the steady-state target calculation (6 min)
     steady_state_every: int = 5  # recompute the steady-state rate every this many solves (it moves slowly)
+    # tracking mode: the cost tracks a first-order path from the newest reading to the target with this
+    # time constant (a reference trajectory) instead of a step; 0 tracks the step. Below the floor the
+    # path starts at the floor, so a hypotensive patient is brought up at full speed.
+    reference_tau_min: float = 0.0
     # None: by mode (tracking estimates the disturbance, paper predicts from the infusion only, d = 0)
     estimate_disturbance: bool | None = None
 
@@ -60,6 +64,8 @@ class ControllerConfig:
             raise ValueError("cost weights must be non-negative and q > 0")
         if self.cost_mode not in COST_MODES:
             raise ValueError(f"cost_mode must be one of {COST_MODES}, got {self.cost_mode!r}")
+        if not (np.isfinite(self.reference_tau_min) and self.reference_tau_min >= 0.0):
+            raise ValueError(f"reference_tau_min must be finite and >= 0, got {self.reference_tau_min}")
         if self.epsilon <= 0.0 or self.max_iter < 1 or self.max_outer < 1:
             raise ValueError("epsilon, max_iter and max_outer must be positive")
 
@@ -97,6 +103,7 @@ class ControlResult:
     cost_mode: str = "paper"
     disturbance_ml_min: float = 0.0  # the disturbance estimate the prediction used (blood loss > 0)
     disturbance_fitted: bool = False  # False: not enough history yet, the prior (0) was used
+    disturbance_change_detected: bool = False  # the newest readings left the last estimate: refitted on them
     steady_state_rate_ml_min: float = float("nan")  # tracking mode: the rate holding the target
 
     def to_dict(self) -> dict[str, Any]:

@@ -25,7 +25,11 @@ from models.control.network import NumpyUVAESSM
 
 @dataclass(frozen=True)
 class DisturbanceConfig:
-    fit_steps: int = 30  # M: readings the estimate explains (3 min)
+    fit_steps: int = 150  # M: readings the estimate explains (15 min: slow variation averages out)
+    min_fit_steps: int = 30  # a shorter history fits over what there is, down to this many readings
+    # a change (a bleed starting or stopping): the newest min_fit_steps readings sit further than this
+    # from the prediction at the last estimate, on average; the fit then restarts on them alone
+    change_threshold_mmhg: float = 6.0
     measurement_sd_mmhg: float = 0.7  # s_y: reading noise plus the model's short-term error
     random_walk_sd_ml_min: float = 3.0  # s_d: how far the disturbance may move between two readings
     lower_ml_min: float = -60.0  # net gain (refill, fluid shift) down to this
@@ -45,6 +49,8 @@ class DisturbanceEstimate:
     sd_ml_min: float  # posterior std of the estimate (Gauss-Newton)
     residual_rms_mmhg: float  # fit of the M readings at the estimate
     fitted: bool  # False: too little history, the prior was returned
+    change_detected: bool = False  # the newest readings left the last estimate: refitted on them alone
+    fit_steps: int = 0  # readings the fit explained
 
 
 def estimate_disturbance(
@@ -53,17 +59,25 @@ def estimate_disturbance(
     infusion_history_ml_min: np.ndarray,
     prior_ml_min: float,
     config: DisturbanceConfig | None = None,
+    fit_limit: int | None = None,
 ) -> DisturbanceEstimate:
     """The moving-horizon estimate at the newest reading of the history.
 
     ``map_history_mmhg = y[k-T+1..k]`` and ``infusion_history_ml_min = u[k-T..k-1]`` (the encoder's
-    window convention, stretched to ``T`` readings); ``T >= window + fit_steps`` fits, shorter returns
-    the prior.
+    window convention, stretched to ``T`` readings). The fit explains the newest ``fit_steps`` readings,
+    or fewer where the history is shorter or holds a non-finite value (a flagged reading): the finite
+    stretch after it, down to ``min_fit_steps``; below that the prior is returned. ``fit_limit`` caps
+    the fit at the readings since the last detected change (the caller counts them).
+
+    Change detection: a long fit averages out the slow variation of MAP, which a 3-min fit mistakes for
+    bleeding and refill (and the controller, which cannot give negative fluid, answers every phantom
+    bleed with fluid it cannot take back). But a real change must still show at once: when the newest
+    ``min_fit_steps`` readings sit further than ``change_threshold_mmhg`` on average from the
+    prediction at the prior, the fit restarts on them alone.
     """
     cfg = config or DisturbanceConfig()
     y = np.asarray(map_history_mmhg, dtype=np.float64)
     u = np.asarray(infusion_history_ml_min, dtype=np.float64)
-    n, m = model.window, cfg.fit_steps
     prior = (
         float(np.clip(prior_ml_min, cfg.lower_ml_min, cfg.upper_ml_min))
         if math.isfinite(prior_ml_min)
@@ -71,8 +85,18 @@ def estimate_disturbance(
     )
     if y.shape != u.shape or y.ndim != 1:
         raise ValueError("the MAP and infusion histories must be 1-D and of equal length")
-    if y.size < n + m or not (np.all(np.isfinite(y[-(n + m) :])) and np.all(np.isfinite(u[-(n + m) :]))):
+    n = model.window
+    bad = np.flatnonzero(~(np.isfinite(y) & np.isfinite(u)))
+    finite_tail = y.size - (int(bad[-1]) + 1 if bad.size else 0)
+    shortest = max(1, min(cfg.min_fit_steps, cfg.fit_steps))
+    m = min(
+        cfg.fit_steps, finite_tail - n, max(fit_limit, shortest) if fit_limit is not None else cfg.fit_steps
+    )
+    if m < shortest:
         return DisturbanceEstimate(prior, cfg.random_walk_sd_ml_min, math.nan, False)
+    changed = False
+    if m > shortest and _recent_bias_mmhg(model, y, u, prior, shortest) > cfg.change_threshold_mmhg:
+        m, changed = shortest, True
     # reading index t in the history: y[t]; the start state is encoded at t0 = T - 1 - m
     t0 = y.size - 1 - m
     mu_x, _ = model.encode(y[t0 - n + 1 : t0 + 1], u[t0 - n + 1 : t0 + 1])
@@ -96,4 +120,45 @@ def estimate_disturbance(
         residual = residual - slope * (d_new - d)  # linearised: the fit at the new estimate
         d = d_new
     rms = float(np.sqrt(np.mean(residual**2)))
-    return DisturbanceEstimate(d, 1.0 / math.sqrt(information), rms, True)
+    return DisturbanceEstimate(d, 1.0 / math.sqrt(information), rms, True, changed, m)
+
+
+def _recent_bias_mmhg(model: NumpyUVAESSM, y: np.ndarray, u: np.ndarray, d: float, steps: int) -> float:
+    """``|mean(y - yhat)|`` over the newest ``steps`` readings, predicted from the state ``steps`` back."""
+    n = model.window
+    t0 = y.size - 1 - steps
+    mu_x, _ = model.encode(y[t0 - n + 1 : t0 + 1], u[t0 - n + 1 : t0 + 1])
+    predicted = model.rollout(mu_x, u[t0 + 1 :], with_jacobian=False, disturbance_ml_min=d).mu_mmhg[0]
+    return abs(float(np.mean(y[t0 + 1 :] - predicted)))
+
+
+class DisturbanceTracker:
+    """The sequential estimate as a controller runs it, one call per reading: the last estimate is the
+    next one's prior, and after a detected change the fit grows back one reading per call."""
+
+    def __init__(self, config: DisturbanceConfig | None = None) -> None:
+        self.config = config or DisturbanceConfig()
+        self.value_ml_min = 0.0
+        self._since_change: int | None = None  # readings since the last detected change (None: none seen)
+
+    def reset(self) -> None:
+        self.value_ml_min = 0.0
+        self._since_change = None
+
+    def update(
+        self, model: NumpyUVAESSM, map_history_mmhg: np.ndarray, infusion_history_ml_min: np.ndarray
+    ) -> DisturbanceEstimate:
+        estimate = estimate_disturbance(
+            model,
+            map_history_mmhg,
+            infusion_history_ml_min,
+            self.value_ml_min,
+            self.config,
+            fit_limit=self._since_change,
+        )
+        self.value_ml_min = estimate.value_ml_min
+        if estimate.change_detected:
+            self._since_change = estimate.fit_steps
+        if self._since_change is not None:
+            self._since_change += 1
+        return estimate

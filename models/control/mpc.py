@@ -29,7 +29,7 @@ from scipy.optimize import minimize
 from threadpoolctl import threadpool_limits
 
 from models.control.config import CONTROLLER_NAMES, ControllerConfig, ControlResult
-from models.control.disturbance import DisturbanceConfig, DisturbanceEstimate, estimate_disturbance
+from models.control.disturbance import DisturbanceConfig, DisturbanceEstimate, DisturbanceTracker
 from models.control.network import NumpyUVAESSM
 from models.control.problem import (
     CostTerms,
@@ -109,13 +109,21 @@ class MPCController:
         self._basis_pinv = np.linalg.pinv(self.basis)
         self._lock = threading.Lock()
         self._model = NumpyUVAESSM(model)
-        self.disturbance_config = disturbance or DisturbanceConfig()
+        self._tracker = DisturbanceTracker(disturbance)
         self._warm_u: np.ndarray | None = None
         self._expect_active = False  # did the chance constraint (nearly) bind at the last solve?
-        self._disturbance = 0.0  # the last estimate: the next one's random-walk prior
         self._steady_rate: float | None = None  # the last steady-state rate: the next search's start
         self._steady_age = 0  # solves since the steady-state rate was computed
         limit_blas_threads()
+
+    @property
+    def disturbance_config(self) -> DisturbanceConfig:
+        return self._tracker.config
+
+    @disturbance_config.setter
+    def disturbance_config(self, config: DisturbanceConfig) -> None:
+        with self._lock:
+            self._tracker = DisturbanceTracker(config)
 
     @property
     def history_length(self) -> int:
@@ -134,7 +142,7 @@ class MPCController:
         with self._lock:
             self._warm_u = None
             self._expect_active = False
-            self._disturbance = 0.0
+            self._tracker.reset()
             self._steady_rate = None
             self._steady_age = 0
 
@@ -182,11 +190,9 @@ class MPCController:
         if not self.config.uses_disturbance:
             return DisturbanceEstimate(0.0, 0.0, float("nan"), False)
         try:
-            estimate = estimate_disturbance(model, y_hist, u_hist, self._disturbance, self.disturbance_config)
+            return self._tracker.update(model, y_hist, u_hist)
         except Exception:  # an estimate is an improvement, never a reason to give no answer
-            return DisturbanceEstimate(self._disturbance, float("nan"), float("nan"), False)
-        self._disturbance = estimate.value_ml_min
-        return estimate
+            return DisturbanceEstimate(self._tracker.value_ml_min, float("nan"), float("nan"), False)
 
     def _steady_state_rate(
         self, model: NumpyUVAESSM, mu_x: np.ndarray, disturbance: float, prev: float
@@ -241,7 +247,7 @@ class MPCController:
             raise FloatingPointError("the encoder returned a non-finite latent state")
         d = estimate.value_ml_min
         steady = self._steady_state_rate(model, mu_x, d, prev) if cfg.cost_mode == "tracking" else None
-        ctx = _Context(mu_x, std_x, d, CostTerms.of(cfg, steady))
+        ctx = _Context(mu_x, std_x, d, CostTerms.of(cfg, steady, float(y_win[-1])))
         w_ref = self._warm_weights(prev)
         lin: Linearisation | None = None
         if self.enforce_chance and self._expect_active:
@@ -517,6 +523,7 @@ class MPCController:
             cost_mode=cfg.cost_mode,
             disturbance_ml_min=float(estimate.value_ml_min),
             disturbance_fitted=bool(estimate.fitted),
+            disturbance_change_detected=bool(estimate.change_detected),
             steady_state_rate_ml_min=float(steady) if steady is not None else float("nan"),
         )
 

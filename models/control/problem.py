@@ -58,6 +58,22 @@ class Linearisation:
     d_sigma: np.ndarray
 
 
+def reference_path(config: ControllerConfig, current_mmhg: float) -> np.ndarray | None:
+    """The per-step target ``r_j = T - (T - y0) exp(-(j+1) dt / tau)``, ``y0 = max(current, floor)``.
+
+    ``None`` (the constant target) when ``reference_tau_min`` is 0 or the reading is not finite.  The
+    path asks the plan to close the gap at the pace of a first-order response instead of within the
+    horizon: fluid still in transit when MAP reaches the target cannot be taken back, so a step target
+    invites overshoot wherever the model's response is faster than the patient's.
+    """
+    tau = config.reference_tau_min
+    if tau <= 0.0 or not np.isfinite(current_mmhg):
+        return None
+    start = max(float(current_mmhg), config.floor_mmhg)
+    decay = np.exp(-config.dt_min * np.arange(1, config.horizon + 1) / tau)
+    return config.target_mmhg - (config.target_mmhg - start) * decay
+
+
 @dataclass(frozen=True)
 class CostTerms:
     """The cost's mode-dependent weights for one solve."""
@@ -66,12 +82,28 @@ class CostTerms:
     u_ref_ml_min: float
     s: float
     q_terminal: float
+    target_path: np.ndarray | None = None  # per-step target (reference trajectory); None: the constant target
 
     @classmethod
-    def of(cls, config: ControllerConfig, steady_state_rate_ml_min: float | None) -> CostTerms:
+    def of(
+        cls,
+        config: ControllerConfig,
+        steady_state_rate_ml_min: float | None,
+        current_mmhg: float = float("nan"),
+    ) -> CostTerms:
         if config.cost_mode == "paper" or steady_state_rate_ml_min is None:
             return cls(config.r, 0.0, config.s, 0.0)
-        return cls(config.tracking_r, float(steady_state_rate_ml_min), config.tracking_s, config.terminal_q)
+        return cls(
+            config.tracking_r,
+            float(steady_state_rate_ml_min),
+            config.tracking_s,
+            config.terminal_q,
+            reference_path(config, current_mmhg),
+        )
+
+    def error(self, config: ControllerConfig, centre: np.ndarray) -> np.ndarray:
+        """The predicted MAP's distance from the target (or from the reference path)."""
+        return centre - (config.target_mmhg if self.target_path is None else self.target_path)
 
 
 @dataclass
@@ -91,7 +123,7 @@ def tracking_cost(
 ) -> float:
     """The normalised cost without the slack (used by the solver and by the fallback's ranking)."""
     du = np.diff(u, prepend=previous_rate)
-    error = centre - config.target_mmhg
+    error = terms.error(config, centre)
     raw = (
         config.q * np.sum(error**2)
         + terms.q_terminal * error[-1] ** 2
@@ -119,7 +151,7 @@ def evaluate(
     u = basis @ w
     norm = 1.0 / (config.q * config.horizon)
     du = np.diff(u, prepend=previous_rate)
-    error = centre - config.target_mmhg
+    error = terms.error(config, centre)
     offset = u - terms.u_ref_ml_min
     cost = norm * (
         config.q * error @ error

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.control.disturbance import DisturbanceConfig, estimate_disturbance
+from models.control.disturbance import DisturbanceConfig, DisturbanceTracker
 from models.control.network import NumpyUVAESSM
 from models.control.uncertainty import sigma_points
 from models.ssm.uvae_ssm import UVAESSM
@@ -60,17 +60,17 @@ def predict_horizons(
     scale = net.sigma_scale[index]
     process = net.process_var_mmhg2[index]
     origins, means, raws, dists = [], [], [], []
-    prior = 0.0
+    tracker = DisturbanceTracker(cfg)
     for k in range(window, n - steps):
         if estimate and known_disturbance_ml_min is None:
             lo = max(k - history + 1, 1)
-            prior = estimate_disturbance(net, y[lo : k + 1], u[lo - 1 : k], prior, cfg).value_ml_min
+            tracker.update(net, y[lo : k + 1], u[lo - 1 : k])
         if (k - window) % stride:
             continue
         if known_disturbance_ml_min is not None:
             d: float | np.ndarray = np.asarray(known_disturbance_ml_min, dtype=np.float64)[k : k + steps]
         else:
-            d = prior
+            d = tracker.value_ml_min
         mu_x, std_x = net.encode(y[k - window + 1 : k + 1], u[k - window : k])
         points, weights = sigma_points(mu_x, std_x)
         roll = net.rollout(points, u[k : k + steps], with_jacobian=False, disturbance_ml_min=d)
