@@ -121,3 +121,36 @@ def test_the_reference_path_starts_at_the_reading_or_the_floor_and_approaches_th
     assert reference_path(cfg, float("nan")) is None
     with pytest.raises(ValueError, match="reference_tau_min"):
         ControllerConfig(reference_tau_min=-1.0)
+
+
+def test_change_detection_follows_a_new_bleed_at_once_and_stays_quiet_before_it(models) -> None:
+    """The 15-min fit alone would need about 10 min to follow a new bleed; the change detection restarts
+    the fit on the newest 3 min, so the estimate follows a fast bleed within a few minutes, and nothing
+    is 'detected' while the data agree with the estimate. (A bleed lowering MAP by less than about
+    4 mmHg/min stays under the 6 mmHg threshold and is followed by the 15-min fit alone.)"""
+    from models.control.disturbance import DisturbanceTracker
+
+    uvae, _ = models
+    net = NumpyUVAESSM(uvae)
+    rng = np.random.default_rng(11)
+    n, step = 420, 300
+    u = np.full(n, 30.0)
+    # a bleed of 150 ml/min (MAP falls ~4.5 mmHg/min, scenario 4's re-bleed) starts at reading 300
+    d = np.where(np.arange(n) >= step, 150.0, 0.0)
+    y = np.empty(n)
+    y[:20] = 78.0 + 0.3 * rng.standard_normal(20)
+    x, _ = net.encode(y[:20], u[:20])
+    mu = net.rollout(x, u[19:-1], with_jacobian=False, disturbance_ml_min=d[19:-1]).mu_mmhg[0]
+    y[20:] = mu[: n - 20] + 0.3 * rng.standard_normal(n - 20)
+    tracker = DisturbanceTracker()
+    history = 20 + tracker.config.fit_steps
+    detected_at: list[int] = []
+    values = np.zeros(n)
+    for k in range(history, n):
+        est = tracker.update(net, y[k - history + 1 : k + 1], u[k - history : k])
+        values[k] = est.value_ml_min
+        if est.change_detected:
+            detected_at.append(k)
+    assert not [k for k in detected_at if k < step], "a change was detected before the bleed"
+    assert detected_at and detected_at[0] - step <= 40, detected_at[:3]
+    assert values[step + 60] > 100.0  # 6 min after the start the estimate has followed most of it
