@@ -62,6 +62,9 @@ def test_warm_up_then_a_full_recommendation(
     assert abs(step["lower_bound_mmhg"] - 60.0 - step["margin_mmhg"]) < 1e-9
     assert rec["min_margin_mmhg"] == min(h["margin_mmhg"] for h in rec["horizon"])
     assert rec["solver"]["status"] and rec["solver"]["solve_ms"] > 0 and rec["constraint_enforced"] is True
+    # what produced it: the disturbance estimate (too little history yet to fit) and its change flag
+    assert rec["solver"]["cost_mode"] == "tracking" and rec["solver"]["disturbance_fitted"] is False
+    assert rec["solver"]["disturbance_change_detected"] is False
     # valid_until = reading time + 2 sample intervals
     assert rec["valid_until"].startswith((T0 + timedelta(seconds=6 * (WINDOW - 1) + 12)).isoformat()[:19])
     assert (
