@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import timedelta
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from pydantic import ValidationError
@@ -51,25 +51,65 @@ def migrate() -> None:
 def serve(
     host: Annotated[str | None, typer.Option(help="Override RDSS_HOST.")] = None,
     port: Annotated[int | None, typer.Option(help="Override RDSS_PORT.")] = None,
+    workers: Annotated[
+        int | None, typer.Option(min=1, max=64, help="Override RDSS_WORKERS (worker processes on one port).")
+    ] = None,
 ) -> None:
-    """Apply migrations, then serve with uvicorn (one process: sessions live in memory)."""
+    """Apply migrations, then serve with uvicorn: RDSS_WORKERS processes on one port (each its own cache
+    of the sessions, checked against the database)."""
     import uvicorn
 
     from app.main import create_app
     from app.observability.logs import configure as configure_json_logs
 
     settings = _settings()
+    count = workers if workers is not None else settings.workers
+    if count > 1 and settings.shared_database is False:
+        fail("RDSS_WORKERS > 1 needs RDSS_SHARED_DATABASE on (or unset): the workers share the database")
     _migrate(settings)
     configure_json_logs(settings.log_level)
-    uvicorn.run(
-        create_app(settings, migrate=False),  # migrated just above: once per start
-        host=host or settings.host,
-        port=port or settings.port,
-        log_level=settings.log_level.lower(),
-        log_config=None,  # keep the JSON handler configured above for uvicorn's loggers too
-        access_log=False,  # the app logs one JSON event per request (app.observability.logs)
-        workers=1,
+    options: dict[str, Any] = {
+        "host": host or settings.host,
+        "port": port or settings.port,
+        "log_level": settings.log_level.lower(),
+        "log_config": None,  # keep the JSON handler configured above for uvicorn's loggers too
+        "access_log": False,  # the app logs one JSON event per request (app.observability.logs)
+    }
+    if count == 1:
+        uvicorn.run(create_app(settings, migrate=False), workers=1, **options)  # migrated just above
+        return
+    _serve_workers(settings, count, options)
+
+
+def _serve_workers(settings: Settings, count: int, options: dict[str, Any]) -> None:
+    """Once, here in the parent: migrations (done), failing a previous run's jobs, the admin token. Then
+    uvicorn's supervisor starts ``count`` workers on one socket (each builds ``app.main:worker_app`` from
+    the same environment) and restarts any that dies."""
+    import os
+    import shutil
+    import tempfile
+
+    import uvicorn
+
+    from app.db.engine import Database, make_engine
+    from app.main import prepare
+    from app.runtime.clock import SystemClock
+    from app.runtime.workers import PARENT_PID_ENV, WORKER_DIR_ENV
+
+    db = Database(
+        make_engine(settings.resolved_database_url(), busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     )
+    try:
+        prepare(db, settings, SystemClock())
+    finally:
+        db.dispose()
+    fanout = tempfile.mkdtemp(prefix="rdss-workers-")  # 0700: the workers' fan-out sockets
+    os.environ[WORKER_DIR_ENV] = fanout
+    os.environ[PARENT_PID_ENV] = str(os.getpid())
+    try:
+        uvicorn.run("app.main:worker_app", factory=True, workers=count, **options)
+    finally:
+        shutil.rmtree(fanout, ignore_errors=True)
 
 
 @tokens.command("create")

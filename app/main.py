@@ -5,7 +5,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 from collections.abc import AsyncIterator
+from pathlib import Path
 
 from anyio import to_thread
 from fastapi import FastAPI
@@ -24,7 +26,8 @@ from app.runtime.leases import keep_job_leases
 from app.runtime.limits import Admission
 from app.runtime.offload import ComputePool
 from app.runtime.registry import Registry
-from app.services import finetune, ingest
+from app.runtime.workers import WORKER_DIR_ENV, die_with_parent
+from app.services import finetune, ingest, watchdog
 from app.services import sessions as session_service
 from app.services import tokens as token_service
 from app.services.context import ServiceContext
@@ -76,6 +79,13 @@ def build_context(settings: Settings, clock: Clock, *, migrate: bool = True) -> 
 
 
 def _broker(settings: Settings, url: str) -> EventBroker:
+    worker_dir = os.environ.get(WORKER_DIR_ENV)
+    if settings.ws_fanout == "local" and worker_dir:
+        from app.runtime.siblings import SiblingBroker  # serve --workers N: frames cross the workers
+
+        siblings = SiblingBroker(Path(worker_dir))
+        siblings.start()
+        return siblings
     if settings.ws_fanout == "local":
         return EventBroker()
     from app.runtime.pg_broker import PostgresBroker  # RDSS_WS_FANOUT=postgres: frames cross instances
@@ -85,23 +95,41 @@ def _broker(settings: Settings, url: str) -> EventBroker:
     return broker
 
 
-def start(ctx: ServiceContext) -> None:
-    """Recover after a restart: fail interrupted jobs, restore open sessions, bootstrap the admin token."""
-    failed = finetune.fail_interrupted(ctx)
+def prepare(db: Database, settings: Settings, clock: Clock) -> None:
+    """The start-up steps that run once per start (in `serve`'s parent before its workers, or in the one
+    process): fail the jobs a previous run left active, bootstrap the admin token."""
+    failed = finetune.fail_interrupted_in(
+        db, clock.now(), None if db.backend == "sqlite" else settings.instance_id
+    )
     if failed:
         log.warning("marked %d interrupted job(s) FAILED: %s", len(failed), ", ".join(failed))
-    session_service.ensure_base_version(ctx)
-    restored = session_service.restore_all(ctx)
-    log.info("serving %s; %d open session(s) restored", ctx.registry.base_version, restored)
-    if ctx.settings.bootstrap_admin_token:
-        path = token_service.bootstrap_admin(ctx)
+    if settings.bootstrap_admin_token:
+        path = token_service.bootstrap_admin_in(db, settings, clock.now())
         if path:
             log.warning("created the first admin token; it is in %s (mode 0600)", path)
 
 
+def start(ctx: ServiceContext, *, worker: bool = False) -> None:
+    """Recover after a restart: fail interrupted jobs, restore open sessions, bootstrap the admin token.
+
+    ``worker``: one of several worker processes. The parent ran ``prepare``, and sessions load on first
+    use (each worker keeps its own cache); failing "interrupted" jobs here would fail a sibling's."""
+    if not worker:
+        prepare(ctx.db, ctx.settings, ctx.clock)
+    session_service.ensure_base_version(ctx)
+    if worker:
+        log.info("worker %d serving %s", os.getpid(), ctx.registry.base_version)
+        return
+    restored = session_service.restore_all(ctx)
+    log.info("serving %s; %d open session(s) restored", ctx.registry.base_version, restored)
+
+
 def watch_once(ctx: ServiceContext) -> None:
-    """One watchdog pass: the stale-data alarm for every stopped stream, due escalations."""
-    for runtime in ctx.registry.all():
+    """One watchdog pass over every open session of the database (loaded when not cached here): the
+    stale-data alarm for every stopped stream, due escalations of unacknowledged urgent alarms."""
+    for runtime, urgent in watchdog.watched(ctx):
+        if urgent:
+            runtime.urgent_open = True  # stored by another worker or instance: this one escalates it
         try:
             ingest.stale_check(ctx, runtime)
         except Exception:
@@ -109,31 +137,43 @@ def watch_once(ctx: ServiceContext) -> None:
 
 
 async def _watchdog(ctx: ServiceContext) -> None:
-    """``watch_once`` every RDSS_WATCHDOG_PERIOD_S (real time), off the event loop."""
+    """``watch_once`` every RDSS_WATCHDOG_PERIOD_S (real time), off the event loop, while this process
+    holds the database's watchdog lease (one watchdog per database, whatever the workers and instances)."""
     while True:
         await asyncio.sleep(ctx.settings.watchdog_period_s)
-        await to_thread.run_sync(watch_once, ctx)
+        try:
+            owner = await to_thread.run_sync(watchdog.hold, ctx)
+        except Exception:  # the database is busy or gone: the next tick tries again
+            log.exception("taking the watchdog lease failed")
+            continue
+        if owner:
+            await to_thread.run_sync(watch_once, ctx)
 
 
 def create_app(
-    settings: Settings | None = None, *, clock: Clock | None = None, migrate: bool = True
+    settings: Settings | None = None,
+    *,
+    clock: Clock | None = None,
+    migrate: bool = True,
+    worker: bool = False,
 ) -> FastAPI:
-    """``migrate=False``: the caller has brought the database to head (``python -m app serve``)."""
+    """``migrate=False``: the caller has brought the database to head (``python -m app serve``).
+    ``worker``: one of `serve --workers N`'s processes (``worker_app``)."""
     settings = settings or Settings()
     clock = clock or SystemClock()
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         ctx = await to_thread.run_sync(lambda: build_context(settings, clock, migrate=migrate))
-        await to_thread.run_sync(start, ctx)
+        await to_thread.run_sync(lambda: start(ctx, worker=worker))
         app.state.ctx = ctx  # read through app.api.deps.service_context (typed)
         metrics.LIVE.track(ctx)
-        watchdog = asyncio.create_task(_watchdog(ctx))
+        watching = asyncio.create_task(_watchdog(ctx))
         leases = asyncio.create_task(keep_job_leases(ctx))
         try:
             yield
         finally:
-            for task in (watchdog, leases):
+            for task in (watching, leases):
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
@@ -170,9 +210,34 @@ def create_app(
 
 
 def _stop(ctx: ServiceContext) -> None:
+    with contextlib.suppress(Exception):  # a sibling takes the watchdog over at once, not after the lease
+        watchdog.release(ctx)
     close_broker = getattr(ctx.broker, "close", None)
     if close_broker is not None:
         close_broker()
     ctx.jobs.shutdown()
     ctx.compute.shutdown()
     ctx.db.dispose()
+
+
+def worker_settings(settings: Settings, pid: int) -> Settings:
+    """A worker's settings: its own instance id (job and watchdog leases name the process) and the stamp
+    check on, since its siblings write the same database (what orders each session's readings)."""
+    if settings.shared_database is False:
+        raise ValueError("RDSS_WORKERS > 1 needs RDSS_SHARED_DATABASE on (the workers share the database)")
+    return settings.model_copy(
+        update={"instance_id": f"{settings.instance_id[:100]}/{pid}", "shared_database": True}
+    )
+
+
+def worker_app() -> FastAPI:
+    """The app factory of each `serve --workers N` process (uvicorn imports it by name): settings from the
+    environment as the parent saw them; the parent migrated and ran ``prepare``."""
+    from app.observability.logs import configure as configure_json_logs
+
+    die_with_parent()
+    settings = worker_settings(Settings(), os.getpid())
+    configure_json_logs(settings.log_level)
+    # uvicorn's access log stays off (the app logs one event per request); configure() re-enabled it
+    logging.getLogger("uvicorn.access").propagate = False
+    return create_app(settings, migrate=False, worker=True)

@@ -194,6 +194,17 @@ class Settings(BaseSettings):
         description="A job's lease, renewed every third of it; an expired one is another instance's to claim.",
     )
 
+    workers: int = Field(
+        default_factory=_cores,
+        ge=1,
+        le=64,
+        description=(
+            "Worker processes of `python -m app serve` on one port (default: CPU cores). Each session's "
+            "readings stay in order and once across them (the stored stamp check, RDSS_SHARED_DATABASE on); "
+            "WebSocket frames reach a client whichever worker took the reading; one watchdog per database."
+        ),
+    )
+
     ws_fanout: Literal["local", "postgres"] = Field(
         default="local",
         description=(

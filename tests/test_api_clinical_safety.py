@@ -166,7 +166,10 @@ def test_an_unacknowledged_urgent_alarm_escalates_on_the_stream_and_in_the_audit
     monkeypatch.setattr(
         ctx.broker,
         "publish",
-        lambda sid, frame: (frames.append(frame.model_dump(mode="json")), real_publish(sid, frame)),
+        lambda sid, frame, *rest: (
+            frames.append(frame.model_dump(mode="json")),
+            real_publish(sid, frame, *rest),
+        ),
     )
     send(client, clock, s["id"], admin, [55.0 + 0.3 * (k % 3) for k in range(WINDOW)], start=0)
     urgent = [a for a in alarms_of(client, s["id"], admin) if a["level"] == "urgent"]

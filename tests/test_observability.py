@@ -30,6 +30,7 @@ EXPECTED_NAMES = {
     "rdss_caps_bound_total": "counter",
     "rdss_alarms_total": "counter",
     "rdss_runtime_loads_total": "counter",
+    "rdss_worker_fanout_dropped_total": "counter",
     "rdss_sessions_active": "gauge",
     "rdss_websockets_active": "gauge",
     "rdss_job_queue_depth": "gauge",

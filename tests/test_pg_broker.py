@@ -49,15 +49,15 @@ def test_a_frame_reaches_the_other_instances_subscribers_once() -> None:
         on_a, on_b, other_session = a.subscribe("ses_1"), b.subscribe("ses_1"), b.subscribe("ses_2")
         for frame in frames:
             await to_thread.run_sync(a.publish, "ses_1", frame)
-        got_b = [await asyncio.wait_for(on_b.queue.get(), 10) for _ in range(2)]
+        got_b = [(await asyncio.wait_for(on_b.queue.get(), 10)).frame for _ in range(2)]
         assert got_b == frames[:2]
-        got_a = [await asyncio.wait_for(on_a.queue.get(), 10) for _ in range(3)]
+        got_a = [(await asyncio.wait_for(on_a.queue.get(), 10)).frame for _ in range(3)]
         assert got_a == frames
         await asyncio.sleep(0.5)  # nothing else arrives: no echo of a's own frames, no third on b
         assert on_a.queue.empty() and on_b.queue.empty() and other_session.queue.empty()
         # and the other direction
         await to_thread.run_sync(b.publish, "ses_2", _ack(9))
-        assert await asyncio.wait_for(other_session.queue.get(), 10) == _ack(9)
+        assert (await asyncio.wait_for(other_session.queue.get(), 10)).frame == _ack(9)
 
     try:
         asyncio.run(scenario())

@@ -20,8 +20,8 @@ from anyio import to_thread
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 
 from app.api.deps import service_context
-from app.runtime.broker import Subscription
-from app.schemas.stream import ErrorFrame, ServerFrame
+from app.runtime.broker import Delivery, Subscription
+from app.schemas.stream import ErrorFrame, RecommendationFrame, ServerFrame
 from app.services import frames
 from app.services import stream as streams
 from app.services.context import ServiceContext
@@ -44,6 +44,8 @@ class _Connection:
         self.lock = asyncio.Lock()
         self.sent: set[tuple[str, str]] = set()
         self.send_timeout_s = send_timeout_s
+        # seq of the newest recommendation this client has (sent, or before its since_seq): None until known
+        self.cursor: int | None = None
 
     async def send(self, frame: ServerFrame) -> None:
         key = frames.key(frame)
@@ -52,6 +54,8 @@ class _Connection:
                 if key in self.sent:
                     return  # replayed already: never twice on one connection
                 self.sent.add(key)
+            if isinstance(frame, RecommendationFrame):
+                self.cursor = frame.seq if self.cursor is None else max(self.cursor, frame.seq)
             try:
                 await asyncio.wait_for(self.ws.send_text(frames.encode(frame)), self.send_timeout_s)
             except TimeoutError:
@@ -87,10 +91,11 @@ async def stream(ws: WebSocket, session_id: str) -> None:
     try:
         await conn.send(await to_thread.run_sync(streams.ready, ctx, session_id))
         if grant.since_seq is not None:
+            conn.cursor = grant.since_seq
             await _replay(conn, ctx, session_id, grant.since_seq)
         tasks = {
             asyncio.create_task(_read_loop(conn, ctx, grant.token, session_id)),
-            asyncio.create_task(_write_loop(conn, sub)),
+            asyncio.create_task(_write_loop(conn, ctx, session_id, sub)),
             asyncio.create_task(_token_watch(ctx, grant.token)),
         }
         done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
@@ -115,19 +120,41 @@ async def stream(ws: WebSocket, session_id: str) -> None:
         ctx.broker.unsubscribe(sub)
 
 
-async def _replay(conn: _Connection, ctx: ServiceContext, session_id: str, since_seq: int) -> None:
-    """Everything after since_seq, one bounded page at a time (never the whole session in memory)."""
+async def _replay(
+    conn: _Connection, ctx: ServiceContext, session_id: str, since_seq: int, before_seq: int | None = None
+) -> None:
+    """Everything after since_seq (and before ``before_seq``), one bounded page at a time (never the
+    whole session in memory)."""
     cursor: int | None = since_seq
     while cursor is not None:
         page, cursor = await to_thread.run_sync(
             streams.replay_page, ctx, session_id, cursor, ctx.settings.ws_replay_page
         )
         for frame in page:
+            seq = getattr(frame, "seq", None)
+            if before_seq is not None and seq is not None and seq >= before_seq:
+                return
             await conn.send(frame)
         await asyncio.sleep(0)  # let other connections and requests run between pages
 
 
-async def _write_loop(conn: _Connection, sub: Subscription) -> None:
+async def _send_live(conn: _Connection, ctx: ServiceContext, session_id: str, delivery: Delivery) -> None:
+    """A live frame, after the recommendations this client missed before it: a recommendation published
+    by another worker or instance may overtake one or be dropped on the way, so one whose previous
+    recommendation is newer than the client's is preceded by the stored ones in between (seq order kept,
+    each sent once: the connection never sends a record twice)."""
+    frame = delivery.frame
+    if (
+        isinstance(frame, RecommendationFrame)
+        and conn.cursor is not None
+        and delivery.previous_seq is not None
+        and delivery.previous_seq > conn.cursor
+    ):
+        await _replay(conn, ctx, session_id, conn.cursor, before_seq=frame.seq)
+    await conn.send(frame)
+
+
+async def _write_loop(conn: _Connection, ctx: ServiceContext, session_id: str, sub: Subscription) -> None:
     while True:
         get = asyncio.ensure_future(sub.queue.get())
         overflow = asyncio.ensure_future(sub.overflow_event.wait())
@@ -136,7 +163,7 @@ async def _write_loop(conn: _Connection, sub: Subscription) -> None:
         if sub.overflowed:
             get.cancel()
             raise TooSlow
-        await conn.send(get.result())
+        await _send_live(conn, ctx, session_id, get.result())
 
 
 async def _token_watch(ctx: ServiceContext, token: str) -> None:

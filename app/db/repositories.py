@@ -15,6 +15,7 @@ from app.db.tables import (
     AuditRow,
     InfusionRow,
     JobRow,
+    LeaseRow,
     ModelVersionRow,
     ReadingRow,
     RecommendationRow,
@@ -200,6 +201,10 @@ def list_sessions(
     total = db.scalar(select(func.count()).select_from(query.subquery())) or 0
     rows = db.scalars(query.order_by(SessionRow.created_at, SessionRow.id).limit(limit).offset(offset)).all()
     return rows, total
+
+
+def open_session_ids(db: Session) -> list[str]:
+    return list(db.scalars(select(SessionRow.id).where(SessionRow.status == "open")).all())
 
 
 def open_sessions(db: Session) -> Sequence[SessionRow]:
@@ -493,7 +498,62 @@ def renew_lease(db: Session, job_id: str, owner: str, now: datetime, lease_s: fl
     return int(getattr(result, "rowcount", 0)) == 1
 
 
+def take_named_lease(db: Session, name: str, holder: str, now: datetime, lease_s: float) -> bool:
+    """Hold (or renew) the lease ``name`` until now + lease_s if it is free, expired or already
+    ``holder``'s; False while another holder's lease runs. One conditional UPDATE: the row's write lock
+    orders concurrent takers, so at most one holds it at any time."""
+    values = {"holder": holder, "expires_at": now + timedelta(seconds=lease_s)}
+    result = db.execute(
+        update(LeaseRow)
+        .where(
+            LeaseRow.name == name,
+            or_(LeaseRow.holder == holder, LeaseRow.expires_at.is_(None), LeaseRow.expires_at < now),
+        )
+        .values(**values),
+        execution_options={"synchronize_session": False},
+    )
+    if int(getattr(result, "rowcount", 0)) == 1:
+        return True
+    if db.get(LeaseRow, name) is not None:
+        return False
+    with db.begin_nested():  # first use of this lease name: whoever inserts first holds it
+        db.add(LeaseRow(name=name, **values))
+    return True
+
+
+def release_named_lease(db: Session, name: str, holder: str) -> None:
+    db.execute(
+        update(LeaseRow)
+        .where(LeaseRow.name == name, LeaseRow.holder == holder)
+        .values(holder=None, expires_at=None),
+        execution_options={"synchronize_session": False},
+    )
+
+
 # --- alarms ----------------------------------------------------------------------------------------
+
+
+def sessions_with_unacknowledged(db: Session, level: str) -> set[str]:
+    """Open sessions that have an unacknowledged alarm at ``level`` (the watchdog's escalation list)."""
+    query = (
+        select(AlarmRow.session_id)
+        .join(SessionRow, SessionRow.id == AlarmRow.session_id)
+        .where(AlarmRow.level == level, AlarmRow.acknowledged_at.is_(None), SessionRow.status == "open")
+        .distinct()
+    )
+    return set(db.scalars(query).all())
+
+
+def mark_escalated(db: Session, alarm_id: str, count: int) -> bool:
+    """Record the ``count``-th re-notification of an alarm; False if it was recorded already (by another
+    worker or instance, or before a hand-over of the watchdog): then it must not be sent again."""
+    result = db.execute(
+        update(AlarmRow)
+        .where(AlarmRow.id == alarm_id, AlarmRow.escalations < count, AlarmRow.acknowledged_at.is_(None))
+        .values(escalations=count),
+        execution_options={"synchronize_session": False},
+    )
+    return int(getattr(result, "rowcount", 0)) == 1
 
 
 def get_alarm(db: Session, alarm_id: str) -> AlarmRow | None:

@@ -202,6 +202,17 @@ class AlarmRow(Base):
     acknowledged_by: Mapped[str | None] = mapped_column(String(200))
     acknowledged_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     silenced_until: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    # re-notifications of this (urgent, unacknowledged) alarm sent so far: stored, so each goes out once
+    escalations: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+
+
+class LeaseRow(Base):
+    """A named lease one process holds at a time (the watchdog: migration 0006)."""
+
+    __tablename__ = "leases"
+    name: Mapped[str] = mapped_column(String(40), primary_key=True)
+    holder: Mapped[str | None] = mapped_column(String(160))
+    expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
 
 class AuditRow(Base):

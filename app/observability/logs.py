@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextvars
 import json
+import os
 import logging
 import re
 import sys
@@ -133,6 +134,7 @@ def _emit(scope: Scope, outcome: dict[str, int | None], duration_s: float) -> No
         "route": route,
         "status": outcome["status"],
         "duration_ms": round(duration_s * 1000.0, 3),
+        "pid": os.getpid(),  # which worker process of `serve --workers N` answered
     }
     for key in _PATH_IDS:
         value = params.get(key)

@@ -85,6 +85,12 @@ RUNTIME_LOADS = Counter(
 )
 for _reason in ("miss", "stale"):
     RUNTIME_LOADS.labels(_reason)  # both series exist (at 0) from the start
+FANOUT_DROPPED = Counter(
+    "rdss_worker_fanout_dropped",
+    "WebSocket frames a sibling worker did not take in time (serve --workers N); its sockets catch up "
+    "from the database.",
+    registry=REGISTRY,
+)
 JOB_SECONDS = Histogram(
     "rdss_job_duration_seconds",
     "Background job run time (fine-tunes), by outcome.",

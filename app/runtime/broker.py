@@ -6,10 +6,20 @@ import asyncio
 import threading
 from collections import defaultdict
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from app.schemas.stream import ServerFrame
 
 QUEUE_LIMIT = 256
+
+
+class Delivery(NamedTuple):
+    """A frame for a session's sockets. ``previous_seq``: for a recommendation frame, the seq of the
+    session's recommendation before it (None: none, or unknown), so a socket that did not get that one
+    (it was published by another worker or instance) can fetch the gap from the database first."""
+
+    frame: ServerFrame
+    previous_seq: int | None = None
 
 
 @dataclass(eq=False)
@@ -17,7 +27,7 @@ class Subscription:
     session_id: str
     loop: asyncio.AbstractEventLoop
     limit: int = QUEUE_LIMIT
-    queue: asyncio.Queue[ServerFrame] = field(init=False)
+    queue: asyncio.Queue[Delivery] = field(init=False)
     overflowed: bool = False
     # Set on overflow so the writer wakes up at once (it may be blocked on a send, not on the queue).
     overflow_event: asyncio.Event = field(init=False)
@@ -40,23 +50,35 @@ class EventBroker:
 
     def unsubscribe(self, sub: Subscription) -> None:
         with self._lock:
-            self._subs[sub.session_id].discard(sub)
+            subs = self._subs.get(sub.session_id)
+            if subs is not None:
+                subs.discard(sub)
+                if not subs:
+                    del self._subs[sub.session_id]
 
     def subscriber_count(self) -> int:
         with self._lock:
             return sum(len(subs) for subs in self._subs.values())
 
-    def publish(self, session_id: str, frame: ServerFrame) -> None:
+    def has_subscribers(self, session_id: str) -> bool:
+        with self._lock:
+            return bool(self._subs.get(session_id))
+
+    def publish(self, session_id: str, frame: ServerFrame, previous_seq: int | None = None) -> None:
+        self.deliver(session_id, Delivery(frame, previous_seq))
+
+    def deliver(self, session_id: str, delivery: Delivery) -> None:
+        """To this process's subscribers only (what a fan-out receiver calls)."""
         with self._lock:
             subs = list(self._subs.get(session_id, ()))
         for sub in subs:
-            sub.loop.call_soon_threadsafe(_offer, sub, frame)
+            sub.loop.call_soon_threadsafe(_offer, sub, delivery)
 
 
-def _offer(sub: Subscription, frame: ServerFrame) -> None:
+def _offer(sub: Subscription, delivery: Delivery) -> None:
     # A consumer that cannot keep up is cut off (it reconnects with since_seq) rather than growing memory.
     try:
-        sub.queue.put_nowait(frame)
+        sub.queue.put_nowait(delivery)
     except asyncio.QueueFull:
         sub.overflowed = True
         sub.overflow_event.set()

@@ -82,7 +82,9 @@ class PatientRuntime:
     last_delivered_rate_ml_min: float | None = None
     # readings clock: (newest placed reading time, server time it arrived), Unix seconds
     clock_anchor: tuple[float, float] | None = None
-    escalations: dict[str, int] = field(default_factory=dict)  # alarm id -> re-notifications sent
+    # after_seq of the session's newest stored recommendation: live frames carry it as the previous
+    # one's, so a WebSocket on another worker sees a gap and fills it from the database (app/api/stream.py)
+    last_recommendation_seq: int | None = None
     urgent_open: bool = True  # may have unacknowledged urgent alarms (checked by the watchdog)
     open: bool = True
     # (seq, the controller's disturbance estimate) per solve, newest last: the fine-tune gate refuses
@@ -96,11 +98,11 @@ class PatientRuntime:
 
     def adopt(self, fresh: PatientRuntime) -> None:
         """Take over the state of ``fresh`` (rebuilt from the database), keeping this object and its lock,
-        so threads queued on the lock find the current state (caller holds ``lock``). The escalation
-        counts (re-notifications this process sent) and the disturbance history (keyed by seq) stay."""
+        so threads queued on the lock find the current state (caller holds ``lock``). The disturbance
+        history (keyed by seq) stays."""
         if fresh.session_id != self.session_id:
             raise ValueError(f"cannot adopt session {fresh.session_id} into {self.session_id}")
-        keep = {"session_id", "lock", "escalations", "disturbance_history"}
+        keep = {"session_id", "lock", "disturbance_history"}
         for f in fields(self):
             if f.name not in keep:
                 setattr(self, f.name, getattr(fresh, f.name))

@@ -21,7 +21,7 @@ import uuid
 import zlib
 from typing import Any
 
-from app.runtime.broker import EventBroker
+from app.runtime.broker import Delivery, EventBroker
 from app.schemas.stream import SERVER_FRAME, ServerFrame
 
 log = logging.getLogger(__name__)
@@ -40,13 +40,14 @@ def libpq_url(url: str) -> str:
     return parsed.set(drivername="postgresql").render_as_string(hide_password=False)
 
 
-def encode(origin: str, session_id: str, frame: ServerFrame) -> str | None:
+def encode(origin: str, session_id: str, frame: ServerFrame, previous_seq: int | None = None) -> str | None:
     """The NOTIFY payload, or None when even compressed it exceeds the limit.
 
     The frame travels as the JSON the WebSocket sends (``SERVER_FRAME``), so the receiving instance
     validates it back into the same typed frame."""
     body: Any = json.loads(SERVER_FRAME.dump_json(frame))
-    text = json.dumps({"o": origin, "s": session_id, "f": body}, separators=(",", ":"), allow_nan=False)
+    message = {"o": origin, "s": session_id, "f": body, "p": previous_seq}
+    text = json.dumps(message, separators=(",", ":"), allow_nan=False)
     if len(text.encode()) <= PAYLOAD_LIMIT:
         return "j" + text
     packed = "z" + base64.b64encode(zlib.compress(text.encode(), 6)).decode("ascii")
@@ -54,9 +55,20 @@ def encode(origin: str, session_id: str, frame: ServerFrame) -> str | None:
 
 
 def decode(payload: str) -> tuple[str, str, ServerFrame]:
+    origin, session_id, delivery = decode_delivery(payload)
+    return origin, session_id, delivery.frame
+
+
+def decode_delivery(payload: str) -> tuple[str, str, Delivery]:
     text = payload[1:] if payload[0] == "j" else zlib.decompress(base64.b64decode(payload[1:])).decode()
     message = json.loads(text)
-    return str(message["o"]), str(message["s"]), SERVER_FRAME.validate_python(message["f"])
+    previous = message.get("p")
+    frame = SERVER_FRAME.validate_python(message["f"])
+    return (
+        str(message["o"]),
+        str(message["s"]),
+        Delivery(frame, previous if isinstance(previous, int) else None),
+    )
 
 
 class PostgresBroker(EventBroker):
@@ -90,10 +102,10 @@ class PostgresBroker(EventBroker):
                 self._send_conn.close()
                 self._send_conn = None
 
-    def publish(self, session_id: str, frame: ServerFrame) -> None:
-        super().publish(session_id, frame)
+    def publish(self, session_id: str, frame: ServerFrame, previous_seq: int | None = None) -> None:
+        super().publish(session_id, frame, previous_seq)
         try:
-            payload = encode(self.origin, session_id, frame)
+            payload = encode(self.origin, session_id, frame, previous_seq)
         except (TypeError, ValueError):
             log.exception("frame for %s is not JSON: delivered locally only", session_id)
             payload = None
@@ -119,12 +131,12 @@ class PostgresBroker(EventBroker):
 
     def _deliver(self, payload: str) -> None:
         try:
-            origin, session_id, frame = decode(payload)
+            origin, session_id, delivery = decode_delivery(payload)
         except Exception:
             log.warning("ignoring a malformed %s payload", self.channel)
             return
         if origin != self.origin:
-            EventBroker.publish(self, session_id, frame)
+            self.deliver(session_id, delivery)
 
     def _listen(self) -> None:
         import psycopg

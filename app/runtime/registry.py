@@ -84,6 +84,7 @@ class Registry:
         recent: Sequence[Any] = (),
         last_enacted_rate_ml_min: float | None = None,
         last_recommended_rate_ml_min: float | None = None,
+        last_recommendation_seq: int | None = None,
     ) -> PatientRuntime:
         """A runtime for a session row, not registered; ``recent`` readings (oldest first) rebuild the
         safety monitor."""
@@ -112,6 +113,7 @@ class Registry:
             first_reading_time=row.first_reading_time,
             last_delivered_rate_ml_min=last.delivered_rate_ml_min if last is not None else None,
             revision=int(getattr(row, "revision", 0) or 0),
+            last_recommendation_seq=last_recommendation_seq,
         )
         placed = safety.monitor.last_time_s
         if placed is not None and last is not None:

@@ -97,20 +97,22 @@ def escalate_due(ctx: ServiceContext, runtime: PatientRuntime, now: datetime) ->
         rows = repo.unacknowledged_alarms(db, runtime.session_id, "urgent")
     if not rows:
         runtime.urgent_open = False
-        runtime.escalations.clear()
         return
     due = []
     for row in rows:
         waited_s = (now - row.created_at).total_seconds()
         count = math.floor(waited_s / interval_s) if interval_s > 0 else 0
-        if count > runtime.escalations.get(row.id, 0):
+        if count > row.escalations:
             due.append((row, count, waited_s))
     if not due:
         return
     pushes = []
     with ctx.db.write() as db:
         for row, count, waited_s in due:
-            runtime.escalations[row.id] = count
+            # The count is stored with the alarm: another worker or instance (or this watchdog's previous
+            # owner) that sent this escalation already makes this a no-op, so each goes out once.
+            if not repo.mark_escalated(db, row.id, count):
+                continue
             escalation = Escalation(count=count, unacknowledged_s=round(waited_s, 1))
             details = {
                 "alarm_id": row.id,

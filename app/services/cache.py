@@ -47,6 +47,7 @@ class Snapshot:
     recent: Sequence[ReadingRow]
     last_enacted_rate_ml_min: float | None
     last_recommended_rate_ml_min: float | None
+    last_recommendation_seq: int | None = None
 
 
 def stamp_of(runtime: PatientRuntime) -> SessionStamp:
@@ -82,7 +83,9 @@ def snapshot(db: Session, row: SessionRow) -> Snapshot:
     if infusion is not None and (not recent or infusion.started_at >= recent[-1].time):
         last_enacted = infusion.rate_ml_min
     latest = repo.latest_recommendation(db, row.id)
-    return Snapshot(row, mv, recent, last_enacted, latest.rate_ml_min if latest is not None else None)
+    if latest is None:
+        return Snapshot(row, mv, recent, last_enacted, None)
+    return Snapshot(row, mv, recent, last_enacted, latest.rate_ml_min, latest.after_seq)
 
 
 def quarantine(ctx: ServiceContext, row: SessionRow, mv: ModelVersionRow, exc: Exception) -> NotReady:
@@ -119,6 +122,7 @@ def make(ctx: ServiceContext, snap: Snapshot) -> PatientRuntime:
         recent=snap.recent,
         last_enacted_rate_ml_min=snap.last_enacted_rate_ml_min,
         last_recommended_rate_ml_min=snap.last_recommended_rate_ml_min,
+        last_recommendation_seq=snap.last_recommendation_seq,
     )
 
 

@@ -15,6 +15,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from app.db import repositories as repo
+from app.db.engine import Database
 from app.db.tables import JobRow, ModelVersionRow, SessionRow
 from app.errors import Conflict, NotReady, TooManyJobs
 from app.ids import new_id
@@ -559,15 +560,16 @@ def adopt_orphans(ctx: ServiceContext) -> list[str]:
 
 
 def fail_interrupted(ctx: ServiceContext) -> list[str]:
-    with ctx.db.write() as db:
-        ids = repo.fail_interrupted_jobs(
-            db,
-            ctx.clock.now(),
-            RESTART_REASON,
-            # several instances may share a PostgreSQL database: leave jobs a live instance holds alone
-            owner=None if ctx.db.backend == "sqlite" else ctx.settings.instance_id,
-            lease_now=repo.lease_now(),
-        )
+    # several instances may share a PostgreSQL database: leave jobs a live instance holds alone
+    owner = None if ctx.db.backend == "sqlite" else ctx.settings.instance_id
+    return fail_interrupted_in(ctx.db, ctx.clock.now(), owner)
+
+
+def fail_interrupted_in(database: Database, now: datetime, owner: str | None) -> list[str]:
+    """Start-up, before this process (or `serve`'s workers) runs any job: the active jobs a previous run
+    left (``owner`` None: every one; else ``repositories.fail_interrupted_jobs``) marked FAILED, audited."""
+    with database.write() as db:
+        ids = repo.fail_interrupted_jobs(db, now, RESTART_REASON, owner=owner, lease_now=repo.lease_now())
         for job_id in ids:
-            audit.record(db, None, "fine_tune.interrupted", at=ctx.clock.now(), details={"job_id": job_id})
+            audit.record(db, None, "fine_tune.interrupted", at=now, details={"job_id": job_id})
     return ids

@@ -42,6 +42,8 @@ def key(frame: ServerFrame) -> tuple[str, str] | None:
     if isinstance(frame, RecommendationFrame):
         return ("recommendation", frame.recommendation.id)
     if isinstance(frame, AlarmFrame):
+        if frame.escalation is not None:  # a re-notification of an alarm the client has: its own record
+            return ("alarm", f"{frame.alarm.id}#{frame.escalation.count}")
         return ("alarm", frame.alarm.id)
     return None
 

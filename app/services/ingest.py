@@ -287,7 +287,8 @@ def _process(
     # 3. Push frames, then maybe schedule a fine-tune (after the solve: a swap never races this step).
     served = frames.recommendation(rec_row, clock_now) if rec_row is not None else None
     if served is not None:
-        ctx.broker.publish(runtime.session_id, served)
+        ctx.broker.publish(runtime.session_id, served, previous_seq=runtime.last_recommendation_seq)
+        runtime.last_recommendation_seq = served.seq
     alarms.publish(ctx, stored_alarms)
     if placed:  # the schedule runs on reading time (session minutes since the first placed reading)
         finetune.maybe_schedule(ctx, runtime, placed[-1].time)

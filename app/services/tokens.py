@@ -11,6 +11,7 @@ from pathlib import Path
 from sqlalchemy.orm import Session
 
 from app.db import repositories as repo
+from app.db.engine import Database
 from app.db.tables import TokenRow
 from app.errors import Invalid, NotFound
 from app.ids import new_id
@@ -19,6 +20,7 @@ from app.schemas.enums import ROLES, Role
 from app.services import audit
 from app.services.auth import Principal, authenticate_cached, hash_token, require_role, require_session_access
 from app.services.context import ServiceContext
+from app.settings import Settings
 
 
 def principal_from_token(ctx: ServiceContext, raw: str | None) -> Principal:
@@ -73,8 +75,13 @@ def create(ctx: ServiceContext, principal: Principal | None, body: TokenCreate) 
     """``principal`` None: the service itself (the bootstrap admin token)."""
     if principal is not None:
         require_role(principal, "admin")
-    now = ctx.clock.now()
-    with ctx.db.write() as db:
+    return _create_in(ctx.db, principal, body, ctx.clock.now())
+
+
+def _create_in(
+    database: Database, principal: Principal | None, body: TokenCreate, now: datetime
+) -> TokenCreated:
+    with database.write() as db:
         row, raw = create_token(
             db,
             role=body.role,
@@ -136,15 +143,20 @@ def grant(ctx: ServiceContext, principal: Principal, session_id: str, token_id: 
 
 
 def bootstrap_admin(ctx: ServiceContext) -> Path | None:
+    return bootstrap_admin_in(ctx.db, ctx.settings, ctx.clock.now())
+
+
+def bootstrap_admin_in(database: Database, settings: Settings, now: datetime) -> Path | None:
     """First start of a fresh database: create an admin token, write it 0600 into the data dir; return its path.
 
     Only when no admin token ever existed: revoking every admin token is a decision that a restart must
-    not undo (the revoked rows stay in the table and record that the bootstrap happened)."""
-    with ctx.db.read() as db:
+    not undo (the revoked rows stay in the table and record that the bootstrap happened). Runs once per
+    start, before `serve`'s workers (app.main.prepare)."""
+    with database.read() as db:
         if repo.admin_token_ever_existed(db):
             return None
-    created = create(ctx, None, TokenCreate(role="admin", label="bootstrap admin"))
-    path = ctx.settings.admin_token_file
+    created = _create_in(database, None, TokenCreate(role="admin", label="bootstrap admin"), now)
+    path = settings.admin_token_file
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as handle:
