@@ -66,7 +66,7 @@ def build_context(settings: Settings, clock: Clock, *, migrate: bool = True) -> 
         absolute_u_max_ml_min=settings.absolute_max_rate_ml_min,
         future_tolerance_s=settings.future_tolerance_s,
     )
-    return ServiceContext(
+    ctx = ServiceContext(
         settings=settings,
         db=db,
         registry=registry,
@@ -76,6 +76,8 @@ def build_context(settings: Settings, clock: Clock, *, migrate: bool = True) -> 
         clock=clock,
         admission=Admission(settings),
     )
+    ctx.broker.on_signal(token_service.TOKENS_REVOKED, ctx.tokens.clear)  # revoked on a sibling worker
+    return ctx
 
 
 def _broker(settings: Settings, url: str) -> EventBroker:

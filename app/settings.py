@@ -177,14 +177,18 @@ class Settings(BaseSettings):
         default_factory=socket.gethostname,
         min_length=1,
         max_length=120,
-        description="Name of this service instance in job leases (default: host name); unique per instance.",
+        description=(
+            "Name of this service instance in job and watchdog leases (default: host name); unique per "
+            "instance. Each worker of `serve --workers N` appends /<pid>."
+        ),
     )
     shared_database: bool | None = Field(
         default=None,
         description=(
             "Other instances write this database too: every batch first checks this instance's cached "
             "session against the stored stamp (~0.6 ms). Default: yes on PostgreSQL, no on SQLite (one "
-            "instance per SQLite file, the embedded default, where the check would find nothing)."
+            "instance per SQLite file, the embedded default, where the check would find nothing). Always on "
+            "in the workers of `serve --workers N` (N > 1), which share the database; false is refused there."
         ),
     )
     job_lease_s: float = Field(
@@ -208,8 +212,9 @@ class Settings(BaseSettings):
     ws_fanout: Literal["local", "postgres"] = Field(
         default="local",
         description=(
-            "WebSocket frames to this instance's sockets only (local), or to every instance on the same "
-            "PostgreSQL database (postgres: LISTEN/NOTIFY)."
+            "WebSocket frames to this instance's sockets only (local; with `serve --workers N`, to the "
+            "sockets of all its workers, over Unix datagram sockets), or to every instance and worker on "
+            "the same PostgreSQL database (postgres: LISTEN/NOTIFY)."
         ),
     )
 

@@ -166,9 +166,9 @@ def test_an_unacknowledged_urgent_alarm_escalates_on_the_stream_and_in_the_audit
     monkeypatch.setattr(
         ctx.broker,
         "publish",
-        lambda sid, frame, *rest: (
+        lambda sid, frame, *rest, **kw: (
             frames.append(frame.model_dump(mode="json")),
-            real_publish(sid, frame, *rest),
+            real_publish(sid, frame, *rest, **kw),
         ),
     )
     send(client, clock, s["id"], admin, [55.0 + 0.3 * (k % 3) for k in range(WINDOW)], start=0)

@@ -43,6 +43,11 @@ AFTER_JOB = 5  # readings streamed through b once the adopted job has finished
 STREAM_TIMEOUT_S = 60.0  # the stream's guard after both servers are up (it takes 25-30 s on 2 loaded cores)
 
 
+def instance(holder: str | None) -> str | None:
+    """The instance of a lease holder: each worker of `serve --workers N` holds as ``<instance>/<pid>``."""
+    return None if holder is None else holder.split("/")[0]
+
+
 @pytest.fixture
 def database(pg_template: pg.Template) -> Iterator[str]:
     """A fresh PostgreSQL database (conftest's template skips, or fails under RDSS_REQUIRE_POSTGRES=1,
@@ -173,7 +178,9 @@ def test_a_killed_instances_session_and_fine_tune_go_on_on_the_other(database: s
         watcher.join(timeout=5)
         assert killed_at, "the scheduled fine-tune never appeared"
         assert a.wait(timeout=30) == -signal.SIGKILL
-        assert state_at_kill[0][0] in ("PENDING", "RUNNING") and state_at_kill[0][1] == "a", state_at_kill
+        assert state_at_kill[0][0] in ("PENDING", "RUNNING") and instance(state_at_kill[0][1]) == "a", (
+            state_at_kill
+        )
         assert done_at is not None, (
             f"the fine-tune did not finish on b in time; b log:\n{(tmp_path / 'b.log').read_text()}"
         )
@@ -215,8 +222,11 @@ def test_a_killed_instances_session_and_fine_tune_go_on_on_the_other(database: s
         # The fine-tune: scheduled on a, adopted by b after a's lease ran out, run to completion there.
         assert len(jobs) == 1
         (job_row,) = jobs
-        assert job_row.status == "SUCCEEDED" and job_row.claimed_by == "b", (job_row.status, job_row.error)
-        assert [(d["from_instance"], d["to_instance"]) for d in adopted] == [("a", "b")]
+        assert job_row.status == "SUCCEEDED" and instance(job_row.claimed_by) == "b", (
+            job_row.status,
+            job_row.error,
+        )
+        assert [(instance(d["from_instance"]), instance(d["to_instance"])) for d in adopted] == [("a", "b")]
         assert job_row.model_version_before == base_version
         # The model version: the base one, then only the completed job's, never back.
         versions = [v for _, v in recs]

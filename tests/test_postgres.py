@@ -32,7 +32,7 @@ def test_migrations_upgrade_match_the_tables_and_downgrade_empties() -> None:
                 MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata
             )
             assert diff == [], diff
-            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0005"
+            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0006"
             assert conn.execute(text("SHOW TimeZone")).scalar() == "UTC"
         tables = set(inspect(engine).get_table_names())
         assert tables == set(Base.metadata.tables) | {"alembic_version"}
@@ -42,7 +42,7 @@ def test_migrations_upgrade_match_the_tables_and_downgrade_empties() -> None:
         sessions = {c["name"]: c for c in inspect(engine).get_columns("sessions")}
         assert "tracking" in str(sessions["cost_mode"]["default"])  # 0003's server default
         assert str(sessions["revision"]["default"]) == "0" and not sessions["revision"]["nullable"]  # 0005
-        for revision in ("0004", "0003", "0002", "0001"):  # one step at a time, each one clean
+        for revision in ("0005", "0004", "0003", "0002", "0001"):  # one step at a time, each one clean
             downgrade(url, revision)
         downgrade(url)
         assert set(inspect(engine).get_table_names()) == {"alembic_version"}
@@ -180,6 +180,6 @@ def test_instances_starting_together_migrate_once_and_store_the_shipped_version_
         assert errors == []
         engine = make_engine(url)
         with engine.connect() as conn:
-            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalars().all() == ["0005"]
+            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalars().all() == ["0006"]
             assert conn.execute(text("SELECT count(*) FROM model_versions")).scalar() == 1
         engine.dispose()

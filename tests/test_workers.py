@@ -339,6 +339,36 @@ def test_an_unacknowledged_urgent_alarm_is_escalated_once_per_interval_across_wo
     assert server.watchdog_owner() == owner  # one watchdog for the database, kept
 
 
+def test_a_token_revoked_on_one_worker_is_refused_by_every_worker(server: Server) -> None:
+    sid = new_session(server)
+    made = httpx.post(
+        f"{server.base}/v1/tokens",
+        json={"role": "device", "label": "workers device", "session_id": sid},
+        headers=server.headers,
+        timeout=30,
+    )
+    assert made.status_code == 201, made.text
+    device = {"Authorization": f"Bearer {made.json()['token']}"}
+    url = f"{server.base}/v1/sessions/{sid}"
+
+    def answered_by(status: int) -> set[int]:
+        """Fresh connections until both workers answered ``status`` (each caches the token on a 200)."""
+        pids: set[int] = set()
+        for _ in range(READINGS_CAP):
+            response = httpx.get(url, headers=device, timeout=30)
+            assert response.status_code == status, response.text
+            pids.add(server.pid_of(response.headers["x-request-id"]))
+            if len(pids) >= WORKERS:
+                break
+        return pids
+
+    assert len(answered_by(200)) >= WORKERS  # the token is in both workers' caches
+    revoked = httpx.delete(f"{server.base}/v1/tokens/{made.json()['id']}", headers=server.headers, timeout=30)
+    assert revoked.status_code == 204, revoked.text
+    time.sleep(0.2)  # the sibling's signal is a datagram away
+    assert len(answered_by(401)) >= WORKERS  # refused by the worker that revoked it and by the other
+
+
 def test_workers_go_down_with_a_sigkilled_parent(server: Server) -> None:
     """Last in the module: kill -9 of the parent leaves no worker serving the port (it is a crash, as
     with one process)."""

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import contextvars
 import json
-import os
 import logging
+import os
 import re
 import sys
 import time

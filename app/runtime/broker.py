@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import threading
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -41,6 +42,19 @@ class EventBroker:
     def __init__(self) -> None:
         self._subs: dict[str, set[Subscription]] = defaultdict(set)
         self._lock = threading.Lock()
+        self._signal_handlers: dict[str, Callable[[], None]] = {}
+
+    def on_signal(self, topic: str, handler: Callable[[], None]) -> None:
+        """Run ``handler`` when a sibling worker signals ``topic`` (e.g. a token was revoked there)."""
+        self._signal_handlers[topic] = handler
+
+    def signal_siblings(self, topic: str) -> None:
+        """Tell this service's other worker processes about ``topic``; one process: nobody to tell."""
+
+    def handle_signal(self, topic: str) -> None:
+        handler = self._signal_handlers.get(topic)
+        if handler is not None:
+            handler()
 
     def subscribe(self, session_id: str, limit: int = QUEUE_LIMIT) -> Subscription:
         sub = Subscription(session_id, asyncio.get_running_loop(), limit)

@@ -34,6 +34,9 @@ MAX_DATAGRAM = 200_000  # below the default socket buffer (net.core.wmem_default
 RECEIVE_TIMEOUT_S = 0.5  # how often the receiver looks at its stop flag
 
 
+SIGNAL = b"\x00"  # a datagram starting with it is a signal (a topic), not a frame (session ids never do)
+
+
 def encode(session_id: str, delivery: Delivery) -> bytes:
     """``session id \\n previous seq (or empty) \\n frame JSON``: the receiver reads the session first."""
     previous = "" if delivery.previous_seq is None else str(delivery.previous_seq)
@@ -92,6 +95,7 @@ class SiblingBroker(EventBroker):
         data = encode(session_id, delivery)
         if len(data) > MAX_DATAGRAM:
             self.dropped += 1
+            metrics.FANOUT_DROPPED.inc()
             log.warning(
                 "frame for %s too large for the worker fan-out (%d bytes): local only", session_id, len(data)
             )
@@ -99,6 +103,11 @@ class SiblingBroker(EventBroker):
         with self._send_lock:
             for peer in peers:
                 self._send(peer, data)
+
+    def signal_siblings(self, topic: str) -> None:
+        with self._send_lock:
+            for peer in self.siblings():
+                self._send(peer, SIGNAL + topic.encode())
 
     def _send(self, peer: Path, data: bytes) -> None:
         try:
@@ -124,6 +133,12 @@ class SiblingBroker(EventBroker):
                 if self._stop.is_set():
                     return
                 log.exception("worker fan-out receiver failed; receiving again")
+                continue
+            if data.startswith(SIGNAL):
+                try:
+                    self.handle_signal(data[1:].decode())
+                except Exception:
+                    log.exception("handling a sibling's signal failed")
                 continue
             try:
                 session_id, previous, body = decode_header(data)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import threading
+import time
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, Protocol, TypeVar, cast
@@ -64,27 +65,34 @@ def authenticate(db: Session, raw: str | None, now: datetime | None = None) -> P
 class TokenCache:
     """Valid tokens already authenticated by this process: digest -> Principal.
 
-    Saves a database read per request. Only this process revokes tokens (POST .../revoke), and it
-    clears the cache after the revocation commits; unknown or revoked tokens are never cached. It also
-    remembers which tokens this process has seen in use (their first use is audited, not every one).
+    Saves a database read per request. The process that revokes a token (POST .../revoke) clears its
+    cache after the revocation commits and tells its sibling workers, which clear theirs
+    (``EventBroker.signal_siblings``); an entry is also read again after ``MAX_AGE_S``, so a revocation
+    on another instance of the database (or a lost signal) holds within that time. Unknown or revoked
+    tokens are never cached. It also remembers which tokens this process has seen in use (their first
+    use is audited, not every one).
     """
 
     MAX_ENTRIES = 10_000
+    MAX_AGE_S = 30.0
 
     def __init__(self) -> None:
-        self._by_digest: dict[str, Principal] = {}
+        self._by_digest: dict[str, tuple[Principal, float]] = {}
         self._used: set[str] = set()
         self._lock = threading.Lock()
 
     def get(self, digest: str) -> Principal | None:
         with self._lock:
-            return self._by_digest.get(digest)
+            entry = self._by_digest.get(digest)
+        if entry is None or time.monotonic() - entry[1] > self.MAX_AGE_S:
+            return None
+        return entry[0]
 
     def put(self, digest: str, principal: Principal) -> None:
         with self._lock:
             if len(self._by_digest) >= self.MAX_ENTRIES:
                 self._by_digest.clear()
-            self._by_digest[digest] = principal
+            self._by_digest[digest] = (principal, time.monotonic())
 
     def clear(self) -> None:
         """Forget the authenticated tokens (after a revocation); their first use stays recorded."""

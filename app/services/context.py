@@ -26,4 +26,5 @@ class ServiceContext:
     clock: Clock
     tokens: TokenCache = field(default_factory=TokenCache)
     admission: Admission | None = None  # None: no admission limits (service code used without the app)
-    watchdog_owner: bool = False  # this process holds the database's watchdog lease (app/services/watchdog.py)
+    # this process holds the database's watchdog lease (app/services/watchdog.py)
+    watchdog_owner: bool = False

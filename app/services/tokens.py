@@ -22,6 +22,8 @@ from app.services.auth import Principal, authenticate_cached, hash_token, requir
 from app.services.context import ServiceContext
 from app.settings import Settings
 
+TOKENS_REVOKED = "tokens.revoked"  # the signal to sibling workers: clear the token cache
+
 
 def principal_from_token(ctx: ServiceContext, raw: str | None) -> Principal:
     """The token's principal (401 if unknown, revoked or expired); its first use is audited."""
@@ -122,8 +124,9 @@ def revoke(ctx: ServiceContext, principal: Principal, token_id: str) -> None:
         if row.revoked_at is None:
             row.revoked_at = now
             audit.record(db, principal, "token.revoke", at=now, details={"token_id": token_id})
-    # Committed: from now on the token must be looked up again (and is refused).
+    # Committed: from now on the token must be looked up again (and is refused), by the sibling workers too.
     ctx.tokens.clear()
+    ctx.broker.signal_siblings(TOKENS_REVOKED)
 
 
 def grant(ctx: ServiceContext, principal: Principal, session_id: str, token_id: str) -> None:
