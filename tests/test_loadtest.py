@@ -17,6 +17,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+import psutil
 import pytest
 from typer.testing import CliRunner
 
@@ -114,6 +115,27 @@ def test_resource_monitor_reads_a_live_process() -> None:
     assert report["cores"] >= 1 and report["cpu_unit"] == "percent of one core"
 
 
+def test_resource_monitor_counts_the_workers_of_a_server() -> None:
+    """`serve --workers N`: the parent supervises, its children do the work; their CPU is the service's."""
+    busy = "import time\nend = time.monotonic() + 20\nwhile time.monotonic() < end: pass"
+    parent = subprocess.Popen(
+        [sys.executable, "-c", f"import subprocess, sys; subprocess.run([sys.executable, '-c', {busy!r}])"]
+    )
+    try:
+        time.sleep(0.5)  # the child is running
+        monitor = ResourceMonitor(parent.pid, period_s=0.2)
+        monitor.start()
+        time.sleep(1.5)
+        monitor.stop()
+        report = monitor.report()
+    finally:
+        for child in psutil.Process(parent.pid).children(recursive=True):
+            child.kill()
+        parent.kill()
+        parent.wait()
+    assert report["server"]["cpu_pct_mean"] > 20, report  # the idle parent alone is ~0
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("transport", ["http", "ws"])
 def test_a_real_bounded_run_reports_and_stops_by_itself(transport: str) -> None:
@@ -195,6 +217,7 @@ def test_canned_answers_are_valid_answers_for_the_bedside_client() -> None:
     """The fake service replays real answers: the full client models accept them (so "before" runs of
     the old, model-validating generator against it measure the real parsing cost)."""
     from clients.bedside.types import IngestResult, Session
+
     FakeService = _fake_service_module().FakeService
     from clients.stream import frames
 

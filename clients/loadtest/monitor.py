@@ -33,6 +33,8 @@ class ResourceMonitor:
         self.period_s = period_s
         pids = [] if server_pid is None else [server_pid] if isinstance(server_pid, int) else list(server_pid)
         self._servers = [proc for proc in map(_process, pids) if proc is not None]
+        # one Process object per pid, so that cpu_percent() keeps its baseline between samples
+        self._known: dict[int, psutil.Process] = {proc.pid: proc for proc in self._servers}
         self._client = psutil.Process(os.getpid())
         self.server_cpu = _Series()
         self.server_rss_mb = _Series()
@@ -43,8 +45,16 @@ class ResourceMonitor:
         self._thread = threading.Thread(target=self._loop, name="resource-monitor", daemon=True)
         self._load_start = os.getloadavg()
 
+    def _tree(self, proc: psutil.Process) -> list[psutil.Process]:
+        """An instance and its worker processes (`serve --workers N`: the parent only supervises)."""
+        try:
+            found = [proc, *proc.children(recursive=True)]
+        except psutil.Error:
+            return [proc]
+        return [self._known.setdefault(p.pid, p) for p in found]
+
     def start(self) -> None:
-        for proc in (*self._servers, self._client):
+        for proc in (*(p for server in self._servers for p in self._tree(server)), self._client):
             _cpu(proc)  # the first cpu_percent() call only sets the baseline
         psutil.cpu_percent(None)
         self._thread.start()
@@ -59,10 +69,12 @@ class ResourceMonitor:
             if self._servers:
                 total_cpu, total_rss, seen = 0.0, 0.0, 0
                 for proc in self._servers:
-                    cpu = _cpu(proc)
-                    if cpu is not None:
-                        self.instance_cpu[proc.pid].add(cpu)
-                        total_cpu, total_rss, seen = total_cpu + cpu, total_rss + _rss_mb(proc), seen + 1
+                    tree = self._tree(proc)
+                    cpus = [c for c in map(_cpu, tree) if c is not None]
+                    if cpus:  # a worker seen for the first time adds from the next sample on
+                        tree_cpu, rss = float(sum(cpus)), sum(map(_rss_mb, tree))
+                        self.instance_cpu[proc.pid].add(tree_cpu)
+                        total_cpu, total_rss, seen = total_cpu + tree_cpu, total_rss + rss, seen + 1
                 if seen:
                     self.server_cpu.add(total_cpu)
                     self.server_rss_mb.add(total_rss)
@@ -107,7 +119,6 @@ def _process(pid: int | None) -> psutil.Process | None:
 
 
 def _cpu(proc: psutil.Process) -> float | None:
-    # `python -m app serve` is one process (its compute threads included), so no children to add.
     try:
         return float(proc.cpu_percent(None))
     except psutil.Error:

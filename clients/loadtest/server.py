@@ -134,9 +134,16 @@ def _wait_ready(server: ServerProcess, popen: subprocess.Popen[bytes], timeout_s
 
 
 def _listens(pid: int, url: str) -> bool:
-    """True if our child (not some other process) is the one listening on the URL's port."""
+    """True if our child (not some other process) is the one listening on the URL's port: the child
+    itself or, with `serve --workers N`, one of its workers (they share its socket)."""
     port = int(url.rsplit(":", 1)[1])
-    return find_listening_pid(port) in (pid, None)
+    listening = find_listening_pid(port)
+    if listening in (pid, None):
+        return True
+    try:
+        return listening in {p.pid for p in psutil.Process(pid).children(recursive=True)}
+    except psutil.Error:
+        return False
 
 
 def find_listening_pid(port: int) -> int | None:
