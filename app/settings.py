@@ -16,6 +16,15 @@ def _cores() -> int:
     return max(1, os.cpu_count() or 1)
 
 
+def _usable_cores() -> int:
+    """The cores this process may run on (a CPU affinity mask counts), at most the field's bound of 64."""
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # no sched_getaffinity outside Linux
+        usable = _cores()
+    return max(1, min(64, usable))
+
+
 class Settings(BaseSettings):
     """Every field is one ``RDSS_<NAME>`` environment variable."""
 
@@ -199,7 +208,7 @@ class Settings(BaseSettings):
     )
 
     workers: int = Field(
-        default_factory=_cores,
+        default_factory=_usable_cores,
         ge=1,
         le=64,
         description=(
@@ -248,7 +257,7 @@ def settings_table_markdown() -> str:
         if field.default_factory is socket.gethostname:
             default = "host name"
         elif field.default_factory is not None:
-            default = "CPU cores"
+            default = "CPU cores"  # _cores, or _usable_cores (the ones this process may use, at most 64)
         else:
             default = "null" if field.default is None else str(field.default)
         lines.append(f"| `RDSS_{name.upper()}` | `{default}` | {field.description} |")

@@ -33,6 +33,7 @@ from sqlalchemy.pool import NullPool
 from websockets.sync.client import ClientConnection, connect
 
 from app.db.tables import AlarmRow, AuditRow, ReadingRow, RecommendationRow
+from clients.loadtest.server import find_listening_pid
 from tests.conftest import T0, iso, wait_until
 from tests.test_durability import REPO, free_port
 
@@ -367,6 +368,13 @@ def test_a_token_revoked_on_one_worker_is_refused_by_every_worker(server: Server
     assert revoked.status_code == 204, revoked.text
     time.sleep(0.2)  # the sibling's signal is a datagram away
     assert len(answered_by(401)) >= WORKERS  # refused by the worker that revoked it and by the other
+
+
+def test_the_load_test_finds_the_parent_and_counts_the_workers(server: Server) -> None:
+    """`clients.loadtest` measures the service's CPU: the listener it finds is the parent, whose process
+    tree (the workers) the resource monitor sums."""
+    port = int(server.base.rsplit(":", 1)[1])
+    assert find_listening_pid(port) == server.proc.pid
 
 
 def test_workers_go_down_with_a_sigkilled_parent(server: Server) -> None:

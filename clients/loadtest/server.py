@@ -147,12 +147,33 @@ def _listens(pid: int, url: str) -> bool:
 
 
 def find_listening_pid(port: int) -> int | None:
-    """The pid listening on a loopback TCP port, if this user may see it."""
+    """The pid listening on a loopback TCP port, if this user may see it. With `serve --workers N` the
+    parent and its workers share the socket (psutil names one of them): the topmost of them, the parent."""
     try:
         connections = psutil.net_connections(kind="tcp")
     except (psutil.AccessDenied, OSError):
         return None
-    for conn in connections:
-        if conn.status == psutil.CONN_LISTEN and conn.laddr and conn.laddr.port == port and conn.pid:
-            return int(conn.pid)
+    found = next(
+        (
+            int(c.pid)
+            for c in connections
+            if c.status == psutil.CONN_LISTEN and c.laddr and c.laddr.port == port and c.pid
+        ),
+        None,
+    )
+    while found is not None:
+        try:
+            parent = psutil.Process(found).parent()
+            if parent is None or not _listens_on(parent, port):
+                return found
+            found = parent.pid
+        except psutil.Error:
+            return found
     return None
+
+
+def _listens_on(proc: psutil.Process, port: int) -> bool:
+    return any(
+        c.status == psutil.CONN_LISTEN and c.laddr and c.laddr.port == port
+        for c in proc.net_connections(kind="tcp")
+    )
