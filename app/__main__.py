@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 from datetime import timedelta
+from pathlib import Path
 from typing import Annotated, Any
 
 import typer
@@ -85,7 +87,6 @@ def _serve_workers(settings: Settings, count: int, options: dict[str, Any]) -> N
     """Once, here in the parent: migrations (done), failing a previous run's jobs, the admin token. Then
     uvicorn's supervisor starts ``count`` workers on one socket (each builds ``app.main:worker_app`` from
     the same environment) and restarts any that dies."""
-    import os
     import shutil
     import tempfile
 
@@ -103,13 +104,34 @@ def _serve_workers(settings: Settings, count: int, options: dict[str, Any]) -> N
         prepare(db, settings, SystemClock())
     finally:
         db.dispose()
-    fanout = tempfile.mkdtemp(prefix="rdss-workers-")  # 0700: the workers' fan-out sockets
+    _remove_stale_fanout_dirs(Path(tempfile.gettempdir()))
+    fanout = tempfile.mkdtemp(prefix=f"rdss-workers-{os.getpid()}-")  # 0700: the workers' fan-out sockets
     os.environ[WORKER_DIR_ENV] = fanout
     os.environ[PARENT_PID_ENV] = str(os.getpid())
     try:
         uvicorn.run("app.main:worker_app", factory=True, workers=count, **options)
     finally:
         shutil.rmtree(fanout, ignore_errors=True)
+
+
+def _remove_stale_fanout_dirs(tmp: Path) -> None:
+    """The fan-out directories of earlier `serve`s that were killed (SIGKILL skips their clean-up)."""
+    import shutil
+
+    for stale in tmp.glob("rdss-workers-*-*"):
+        pid = stale.name.split("-")[2]
+        if pid.isdigit() and not _alive(int(pid)) and stale.stat().st_uid == os.getuid():
+            shutil.rmtree(stale, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: only whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process
+    return True
 
 
 @tokens.command("create")
