@@ -433,10 +433,12 @@ def test_the_watchdog_of_an_instance_whose_copy_is_behind_judges_the_stored_stre
                 return len(db.scalars(query).all())
 
         assert stale_alarms() == 0
-        assert on_b.last_seq == WARM_UP + 5  # judged on the stored stream
+        # judged on the stored stream: its newest reading is fresh, so the copy is not even rebuilt
+        assert on_b.last_seq == WARM_UP - 1
         clock.advance(60)  # nobody sends anything any more; a's watchdog does not run (a is "gone")
         watch_once(ctx_of(b))
         assert stale_alarms() == 1
+        assert on_b.last_seq == WARM_UP + 5  # rebuilt to judge the stored stream exactly
 
 
 def test_a_result_of_a_job_another_instance_took_over_is_dropped(

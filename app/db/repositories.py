@@ -266,6 +266,18 @@ def readings_by_seq(db: Session, session_id: str, seqs: Sequence[int]) -> dict[i
     return {r.seq: r for r in rows}
 
 
+def newest_reading_times(conn: Connection, session_id: str) -> tuple[int, datetime, datetime] | None:
+    """(seq, time, received_at) of the session's newest stored reading (Core: the watchdog's check)."""
+    query = (
+        select(ReadingRow.seq, ReadingRow.time, ReadingRow.received_at)
+        .where(ReadingRow.session_id == session_id)
+        .order_by(ReadingRow.seq.desc())
+        .limit(1)
+    )
+    row = conn.execute(query).first()
+    return None if row is None else (int(row[0]), row[1], row[2])
+
+
 def recent_readings(db: Session, session_id: str, count: int) -> list[ReadingRow]:
     query = (
         select(ReadingRow)

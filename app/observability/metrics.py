@@ -78,12 +78,13 @@ CAPS_BOUND = Counter(
 ALARMS = Counter("rdss_alarms", "Alarms stored, by type and level.", ["type", "level"], registry=REGISTRY)
 RUNTIME_LOADS = Counter(
     "rdss_runtime_loads",
-    "Session runtimes built from the database after start-up: 'miss' (not in this instance's cache) or "
-    "'stale' (rebuilt: another instance took readings, swapped the model or changed settings).",
+    "Session runtimes built from the database after start-up: 'miss' (not in this instance's cache), "
+    "'stale' (rebuilt: another instance took readings, swapped the model or changed settings) or "
+    "'watchdog' (the watchdog's copy of a session another worker or instance serves).",
     ["reason"],
     registry=REGISTRY,
 )
-for _reason in ("miss", "stale"):
+for _reason in ("miss", "stale", "watchdog"):
     RUNTIME_LOADS.labels(_reason)  # both series exist (at 0) from the start
 FANOUT_DROPPED = Counter(
     "rdss_worker_fanout_dropped",

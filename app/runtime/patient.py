@@ -85,7 +85,9 @@ class PatientRuntime:
     # after_seq of the session's newest stored recommendation: live frames carry it as the previous
     # one's, so a WebSocket on another worker sees a gap and fills it from the database (app/api/stream.py)
     last_recommendation_seq: int | None = None
-    urgent_open: bool = True  # may have unacknowledged urgent alarms (checked by the watchdog)
+    urgent_open: bool = True
+    # server time until which the stored stream is known fresh while this copy is behind (watchdog)
+    fresh_elsewhere_until_s: float = 0.0  # may have unacknowledged urgent alarms (checked by the watchdog)
     open: bool = True
     # (seq, the controller's disturbance estimate) per solve, newest last: the fine-tune gate refuses
     # windows in which it moved (a bleed starting or stopping); lost at a restart, then not checked

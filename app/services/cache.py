@@ -211,6 +211,25 @@ def refresh(ctx: ServiceContext, runtime: PatientRuntime) -> None:
         rebuild(ctx, runtime)
 
 
+def fresh_elsewhere(ctx: ServiceContext, runtime: PatientRuntime, server_now_s: float) -> bool:
+    """The copy looks silent, but the stored stream is newer and not stale by the copy's own rule
+    (readings arrive through another worker or instance): one indexed read instead of a rebuild, then
+    none until that newest reading would go stale. False when unsure: the caller rebuilds and judges."""
+    if runtime.fresh_elsewhere_until_s > server_now_s:
+        return True
+    with ctx.db.connection() as conn:
+        newest = repo.newest_reading_times(conn, runtime.session_id)
+    if newest is None or runtime.last_seq is None or newest[0] <= runtime.last_seq:
+        return False
+    _, time, received_at = newest
+    seen_s = (received_at if runtime.settings.readings_clock else time).timestamp()
+    until_s = seen_s + runtime.safety.monitor.cfg.stale_after_s
+    if not seen_s <= server_now_s < until_s:  # stale there too, or a future time: judge it exactly
+        return False
+    runtime.fresh_elsewhere_until_s = until_s
+    return True
+
+
 def note_revision(runtime: PatientRuntime, revision: int) -> None:
     """After this instance bumped the stored revision (lock held): the runtime reflects the change only if
     nobody else's came in between; otherwise it stays behind and the next check rebuilds it."""

@@ -430,7 +430,10 @@ def stale_check(ctx: ServiceContext, runtime: PatientRuntime) -> None:
     try:
         now = ctx.clock.now()
         alarms.escalate_due(ctx, runtime, now)
-        decision = runtime.safety.check_stale(session_now(ctx, runtime).timestamp())
+        session_now_s = session_now(ctx, runtime).timestamp()
+        if runtime.safety.is_stale(session_now_s) and cache.fresh_elsewhere(ctx, runtime, now.timestamp()):
+            return  # readings arrive through another worker or instance: no rebuild needed to know
+        decision = runtime.safety.check_stale(session_now_s)
         if decision is None or not decision.alarms:
             return
         # This cached copy may only look silent: another instance may be taking the readings. Judge on

@@ -14,6 +14,7 @@ from collections.abc import Iterator
 
 from app.db import repositories as repo
 from app.errors import NotReady
+from app.observability import metrics
 from app.runtime.patient import PatientRuntime
 from app.services import cache
 from app.services.context import ServiceContext
@@ -46,20 +47,39 @@ def release(ctx: ServiceContext) -> None:
 
 
 def watched(ctx: ServiceContext) -> Iterator[tuple[PatientRuntime, bool]]:
-    """Every open session of the database as a runtime of this process (loaded when it is not cached
-    here: readings may arrive through other workers), with whether it has unacknowledged urgent alarms."""
+    """Every open session of the database as a runtime of this process, with whether it has
+    unacknowledged urgent alarms. A session this process does not serve (its readings arrive through
+    another worker or instance) is watched on a private copy, kept out of the request path's cache."""
     with ctx.db.read() as db:
         open_ids = repo.open_session_ids(db)
         urgent = repo.sessions_with_unacknowledged(db, "urgent")
+    for gone in set(ctx.watch_only) - set(open_ids):
+        del ctx.watch_only[gone]
     for session_id in open_ids:
         runtime = ctx.registry.get(session_id)
-        if runtime is None:
-            try:
-                runtime = cache.load(ctx, session_id)
-            except NotReady:
-                continue  # quarantined (logged and audited by the load)
-            except Exception:
-                log.exception("watchdog could not load session %s", session_id)
-                continue
+        if runtime is not None:
+            ctx.watch_only.pop(session_id, None)
+        else:
+            runtime = ctx.watch_only.get(session_id) or _load_private(ctx, session_id)
         if runtime is not None:
             yield runtime, session_id in urgent
+
+
+def _load_private(ctx: ServiceContext, session_id: str) -> PatientRuntime | None:
+    if session_id in ctx.registry.quarantined:
+        return None
+    try:
+        with ctx.db.read() as db:
+            row = repo.get_session(db, session_id)
+            if row is None or row.status != "open":
+                return None
+            snap = cache.snapshot(db, row)
+        runtime = cache.make(ctx, snap)
+    except NotReady:
+        return None  # quarantined (logged and audited by make)
+    except Exception:
+        log.exception("watchdog could not load session %s", session_id)
+        return None
+    ctx.watch_only[session_id] = runtime
+    metrics.RUNTIME_LOADS.labels("watchdog").inc()
+    return runtime
