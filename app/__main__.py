@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 from datetime import timedelta
-from typing import Annotated
+from pathlib import Path
+from typing import Annotated, Any
 
 import typer
 from pydantic import ValidationError
@@ -51,25 +53,85 @@ def migrate() -> None:
 def serve(
     host: Annotated[str | None, typer.Option(help="Override RDSS_HOST.")] = None,
     port: Annotated[int | None, typer.Option(help="Override RDSS_PORT.")] = None,
+    workers: Annotated[
+        int | None, typer.Option(min=1, max=64, help="Override RDSS_WORKERS (worker processes on one port).")
+    ] = None,
 ) -> None:
-    """Apply migrations, then serve with uvicorn (one process: sessions live in memory)."""
+    """Apply migrations, then serve with uvicorn: RDSS_WORKERS processes on one port (each its own cache
+    of the sessions, checked against the database)."""
     import uvicorn
 
     from app.main import create_app
     from app.observability.logs import configure as configure_json_logs
 
     settings = _settings()
+    count = workers if workers is not None else settings.workers
+    if count > 1 and settings.shared_database is False:
+        fail("RDSS_WORKERS > 1 needs RDSS_SHARED_DATABASE on (or unset): the workers share the database")
     _migrate(settings)
     configure_json_logs(settings.log_level)
-    uvicorn.run(
-        create_app(settings, migrate=False),  # migrated just above: once per start
-        host=host or settings.host,
-        port=port or settings.port,
-        log_level=settings.log_level.lower(),
-        log_config=None,  # keep the JSON handler configured above for uvicorn's loggers too
-        access_log=False,  # the app logs one JSON event per request (app.observability.logs)
-        workers=1,
+    options: dict[str, Any] = {
+        "host": host or settings.host,
+        "port": port or settings.port,
+        "log_level": settings.log_level.lower(),
+        "log_config": None,  # keep the JSON handler configured above for uvicorn's loggers too
+        "access_log": False,  # the app logs one JSON event per request (app.observability.logs)
+    }
+    if count == 1:
+        uvicorn.run(create_app(settings, migrate=False), workers=1, **options)  # migrated just above
+        return
+    _serve_workers(settings, count, options)
+
+
+def _serve_workers(settings: Settings, count: int, options: dict[str, Any]) -> None:
+    """Once, here in the parent: migrations (done), failing a previous run's jobs, the admin token. Then
+    uvicorn's supervisor starts ``count`` workers on one socket (each builds ``app.main:worker_app`` from
+    the same environment) and restarts any that dies."""
+    import shutil
+    import tempfile
+
+    import uvicorn
+
+    from app.db.engine import Database, make_engine
+    from app.main import prepare
+    from app.runtime.clock import SystemClock
+    from app.runtime.workers import PARENT_PID_ENV, WORKER_DIR_ENV
+
+    db = Database(
+        make_engine(settings.resolved_database_url(), busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     )
+    try:
+        prepare(db, settings, SystemClock())
+    finally:
+        db.dispose()
+    _remove_stale_fanout_dirs(Path(tempfile.gettempdir()))
+    fanout = tempfile.mkdtemp(prefix=f"rdss-workers-{os.getpid()}-")  # 0700: the workers' fan-out sockets
+    os.environ[WORKER_DIR_ENV] = fanout
+    os.environ[PARENT_PID_ENV] = str(os.getpid())
+    try:
+        uvicorn.run("app.main:worker_app", factory=True, workers=count, **options)
+    finally:
+        shutil.rmtree(fanout, ignore_errors=True)
+
+
+def _remove_stale_fanout_dirs(tmp: Path) -> None:
+    """The fan-out directories of earlier `serve`s that were killed (SIGKILL skips their clean-up)."""
+    import shutil
+
+    for stale in tmp.glob("rdss-workers-*-*"):
+        pid = stale.name.split("-")[2]
+        if pid.isdigit() and not _alive(int(pid)) and stale.stat().st_uid == os.getuid():
+            shutil.rmtree(stale, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: only whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process
+    return True
 
 
 @tokens.command("create")

@@ -16,6 +16,15 @@ def _cores() -> int:
     return max(1, os.cpu_count() or 1)
 
 
+def _usable_cores() -> int:
+    """The cores this process may run on (a CPU affinity mask counts), at most the field's bound of 64."""
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # no sched_getaffinity outside Linux
+        usable = _cores()
+    return max(1, min(64, usable))
+
+
 class Settings(BaseSettings):
     """Every field is one ``RDSS_<NAME>`` environment variable."""
 
@@ -177,14 +186,18 @@ class Settings(BaseSettings):
         default_factory=socket.gethostname,
         min_length=1,
         max_length=120,
-        description="Name of this service instance in job leases (default: host name); unique per instance.",
+        description=(
+            "Name of this service instance in job and watchdog leases (default: host name); unique per "
+            "instance. Each worker of `serve --workers N` appends /<pid>."
+        ),
     )
     shared_database: bool | None = Field(
         default=None,
         description=(
             "Other instances write this database too: every batch first checks this instance's cached "
             "session against the stored stamp (~0.6 ms). Default: yes on PostgreSQL, no on SQLite (one "
-            "instance per SQLite file, the embedded default, where the check would find nothing)."
+            "instance per SQLite file, the embedded default, where the check would find nothing). Always on "
+            "in the workers of `serve --workers N` (N > 1), which share the database; false is refused there."
         ),
     )
     job_lease_s: float = Field(
@@ -194,11 +207,23 @@ class Settings(BaseSettings):
         description="A job's lease, renewed every third of it; an expired one is another instance's to claim.",
     )
 
+    workers: int = Field(
+        default_factory=_usable_cores,
+        ge=1,
+        le=64,
+        description=(
+            "Worker processes of `python -m app serve` on one port (default: CPU cores). Each session's "
+            "readings stay in order and once across them (the stored stamp check, RDSS_SHARED_DATABASE on); "
+            "WebSocket frames reach a client whichever worker took the reading; one watchdog per database."
+        ),
+    )
+
     ws_fanout: Literal["local", "postgres"] = Field(
         default="local",
         description=(
-            "WebSocket frames to this instance's sockets only (local), or to every instance on the same "
-            "PostgreSQL database (postgres: LISTEN/NOTIFY)."
+            "WebSocket frames to this instance's sockets only (local; with `serve --workers N`, to the "
+            "sockets of all its workers, over Unix datagram sockets), or to every instance and worker on "
+            "the same PostgreSQL database (postgres: LISTEN/NOTIFY)."
         ),
     )
 
@@ -232,7 +257,7 @@ def settings_table_markdown() -> str:
         if field.default_factory is socket.gethostname:
             default = "host name"
         elif field.default_factory is not None:
-            default = "CPU cores"
+            default = "CPU cores"  # _cores, or _usable_cores (the ones this process may use, at most 64)
         else:
             default = "null" if field.default is None else str(field.default)
         lines.append(f"| `RDSS_{name.upper()}` | `{default}` | {field.description} |")

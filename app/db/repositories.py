@@ -15,6 +15,7 @@ from app.db.tables import (
     AuditRow,
     InfusionRow,
     JobRow,
+    LeaseRow,
     ModelVersionRow,
     ReadingRow,
     RecommendationRow,
@@ -202,6 +203,10 @@ def list_sessions(
     return rows, total
 
 
+def open_session_ids(db: Session) -> list[str]:
+    return list(db.scalars(select(SessionRow.id).where(SessionRow.status == "open")).all())
+
+
 def open_sessions(db: Session) -> Sequence[SessionRow]:
     return db.scalars(
         select(SessionRow).where(SessionRow.status == "open").order_by(SessionRow.created_at)
@@ -259,6 +264,18 @@ def readings_by_seq(db: Session, session_id: str, seqs: Sequence[int]) -> dict[i
         select(ReadingRow).where(ReadingRow.session_id == session_id, ReadingRow.seq.in_(seqs))
     ).all()
     return {r.seq: r for r in rows}
+
+
+def newest_reading_times(conn: Connection, session_id: str) -> tuple[int, datetime, datetime] | None:
+    """(seq, time, received_at) of the session's newest stored reading (Core: the watchdog's check)."""
+    query = (
+        select(ReadingRow.seq, ReadingRow.time, ReadingRow.received_at)
+        .where(ReadingRow.session_id == session_id)
+        .order_by(ReadingRow.seq.desc())
+        .limit(1)
+    )
+    row = conn.execute(query).first()
+    return None if row is None else (int(row[0]), row[1], row[2])
 
 
 def recent_readings(db: Session, session_id: str, count: int) -> list[ReadingRow]:
@@ -493,7 +510,62 @@ def renew_lease(db: Session, job_id: str, owner: str, now: datetime, lease_s: fl
     return int(getattr(result, "rowcount", 0)) == 1
 
 
+def take_named_lease(db: Session, name: str, holder: str, now: datetime, lease_s: float) -> bool:
+    """Hold (or renew) the lease ``name`` until now + lease_s if it is free, expired or already
+    ``holder``'s; False while another holder's lease runs. One conditional UPDATE: the row's write lock
+    orders concurrent takers, so at most one holds it at any time."""
+    values = {"holder": holder, "expires_at": now + timedelta(seconds=lease_s)}
+    result = db.execute(
+        update(LeaseRow)
+        .where(
+            LeaseRow.name == name,
+            or_(LeaseRow.holder == holder, LeaseRow.expires_at.is_(None), LeaseRow.expires_at < now),
+        )
+        .values(**values),
+        execution_options={"synchronize_session": False},
+    )
+    if int(getattr(result, "rowcount", 0)) == 1:
+        return True
+    if db.get(LeaseRow, name) is not None:
+        return False
+    with db.begin_nested():  # first use of this lease name: whoever inserts first holds it
+        db.add(LeaseRow(name=name, **values))
+    return True
+
+
+def release_named_lease(db: Session, name: str, holder: str) -> None:
+    db.execute(
+        update(LeaseRow)
+        .where(LeaseRow.name == name, LeaseRow.holder == holder)
+        .values(holder=None, expires_at=None),
+        execution_options={"synchronize_session": False},
+    )
+
+
 # --- alarms ----------------------------------------------------------------------------------------
+
+
+def sessions_with_unacknowledged(db: Session, level: str) -> set[str]:
+    """Open sessions that have an unacknowledged alarm at ``level`` (the watchdog's escalation list)."""
+    query = (
+        select(AlarmRow.session_id)
+        .join(SessionRow, SessionRow.id == AlarmRow.session_id)
+        .where(AlarmRow.level == level, AlarmRow.acknowledged_at.is_(None), SessionRow.status == "open")
+        .distinct()
+    )
+    return set(db.scalars(query).all())
+
+
+def mark_escalated(db: Session, alarm_id: str, count: int) -> bool:
+    """Record the ``count``-th re-notification of an alarm; False if it was recorded already (by another
+    worker or instance, or before a hand-over of the watchdog): then it must not be sent again."""
+    result = db.execute(
+        update(AlarmRow)
+        .where(AlarmRow.id == alarm_id, AlarmRow.escalations < count, AlarmRow.acknowledged_at.is_(None))
+        .values(escalations=count),
+        execution_options={"synchronize_session": False},
+    )
+    return int(getattr(result, "rowcount", 0)) == 1
 
 
 def get_alarm(db: Session, alarm_id: str) -> AlarmRow | None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextvars
 import json
 import logging
+import os
 import re
 import sys
 import time
@@ -133,6 +134,7 @@ def _emit(scope: Scope, outcome: dict[str, int | None], duration_s: float) -> No
         "route": route,
         "status": outcome["status"],
         "duration_ms": round(duration_s * 1000.0, 3),
+        "pid": os.getpid(),  # which worker process of `serve --workers N` answered
     }
     for key in _PATH_IDS:
         value = params.get(key)

@@ -47,6 +47,7 @@ class Snapshot:
     recent: Sequence[ReadingRow]
     last_enacted_rate_ml_min: float | None
     last_recommended_rate_ml_min: float | None
+    last_recommendation_seq: int | None = None
 
 
 def stamp_of(runtime: PatientRuntime) -> SessionStamp:
@@ -82,7 +83,9 @@ def snapshot(db: Session, row: SessionRow) -> Snapshot:
     if infusion is not None and (not recent or infusion.started_at >= recent[-1].time):
         last_enacted = infusion.rate_ml_min
     latest = repo.latest_recommendation(db, row.id)
-    return Snapshot(row, mv, recent, last_enacted, latest.rate_ml_min if latest is not None else None)
+    if latest is None:
+        return Snapshot(row, mv, recent, last_enacted, None)
+    return Snapshot(row, mv, recent, last_enacted, latest.rate_ml_min, latest.after_seq)
 
 
 def quarantine(ctx: ServiceContext, row: SessionRow, mv: ModelVersionRow, exc: Exception) -> NotReady:
@@ -119,6 +122,7 @@ def make(ctx: ServiceContext, snap: Snapshot) -> PatientRuntime:
         recent=snap.recent,
         last_enacted_rate_ml_min=snap.last_enacted_rate_ml_min,
         last_recommended_rate_ml_min=snap.last_recommended_rate_ml_min,
+        last_recommendation_seq=snap.last_recommendation_seq,
     )
 
 
@@ -205,6 +209,25 @@ def refresh(ctx: ServiceContext, runtime: PatientRuntime) -> None:
         return
     if not is_current(ctx, runtime):
         rebuild(ctx, runtime)
+
+
+def fresh_elsewhere(ctx: ServiceContext, runtime: PatientRuntime, server_now_s: float) -> bool:
+    """The copy looks silent, but the stored stream is newer and not stale by the copy's own rule
+    (readings arrive through another worker or instance): one indexed read instead of a rebuild, then
+    none until that newest reading would go stale. False when unsure: the caller rebuilds and judges."""
+    if runtime.fresh_elsewhere_until_s > server_now_s:
+        return True
+    with ctx.db.connection() as conn:
+        newest = repo.newest_reading_times(conn, runtime.session_id)
+    if newest is None or runtime.last_seq is None or newest[0] <= runtime.last_seq:
+        return False
+    _, time, received_at = newest
+    seen_s = (received_at if runtime.settings.readings_clock else time).timestamp()
+    until_s = seen_s + runtime.safety.monitor.cfg.stale_after_s
+    if not seen_s <= server_now_s < until_s:  # stale there too, or a future time: judge it exactly
+        return False
+    runtime.fresh_elsewhere_until_s = until_s
+    return True
 
 
 def note_revision(runtime: PatientRuntime, revision: int) -> None:

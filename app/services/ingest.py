@@ -287,7 +287,8 @@ def _process(
     # 3. Push frames, then maybe schedule a fine-tune (after the solve: a swap never races this step).
     served = frames.recommendation(rec_row, clock_now) if rec_row is not None else None
     if served is not None:
-        ctx.broker.publish(runtime.session_id, served)
+        ctx.broker.publish(runtime.session_id, served, previous_seq=runtime.last_recommendation_seq)
+        runtime.last_recommendation_seq = served.seq
     alarms.publish(ctx, stored_alarms)
     if placed:  # the schedule runs on reading time (session minutes since the first placed reading)
         finetune.maybe_schedule(ctx, runtime, placed[-1].time)
@@ -431,7 +432,10 @@ def stale_check(ctx: ServiceContext, runtime: PatientRuntime) -> None:
     try:
         now = ctx.clock.now()
         alarms.escalate_due(ctx, runtime, now)
-        decision = runtime.safety.check_stale(session_now(ctx, runtime).timestamp())
+        session_now_s = session_now(ctx, runtime).timestamp()
+        if runtime.safety.is_stale(session_now_s) and cache.fresh_elsewhere(ctx, runtime, now.timestamp()):
+            return  # readings arrive through another worker or instance: no rebuild needed to know
+        decision = runtime.safety.check_stale(session_now_s)
         if decision is None or not decision.alarms:
             return
         # This cached copy may only look silent: another instance may be taking the readings. Judge on
