@@ -213,3 +213,15 @@ def test_screening_against_the_generator_artefacts() -> None:
         assert row["artefact_samples"] > 0
         assert row["sensitivity_pct"] >= 95.0, row
         assert row["false_hold_pct"] <= 0.1, row
+
+
+def test_the_monitor_keeps_every_reading_the_controller_asks_for() -> None:
+    """The controller's disturbance fit reads ``history_length`` readings; a shorter history in the
+    service would fit a shorter stretch than the closed-loop reports did (tests/test_e2e_api_closed_loop.py)."""
+    from models.control import make_controller
+    from models.safety.config import QualityConfig
+    from models.ssm.checkpoints import load_uvae_ssm
+
+    uvae, _ = load_uvae_ssm()
+    for kind in ("srbf", "sq", "q"):
+        assert QualityConfig().history >= make_controller(kind, uvae).history_length, kind

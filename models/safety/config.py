@@ -41,8 +41,9 @@ class QualityConfig:
     profound_hover_mmhg: float = 5.0  # usable readings below plausible_low + this keep the low run going
     stale_after_intervals: float = 2.0
     window: int = 20
-    # readings kept for the controller: the encoder window plus the disturbance estimate's fit stretch
-    history: int = 50
+    # readings kept for the controller: the encoder window (20) plus the disturbance estimate's fit
+    # stretch (DisturbanceConfig.fit_steps, 150; tests/test_safety_quality.py keeps the two in step)
+    history: int = 170
     max_gap_fill_samples: int = 3
     max_filled_in_window: int = 5
 
