@@ -58,6 +58,17 @@ def start_server(
     raise AssertionError(f"server did not become ready:\n{log.read_text()}")
 
 
+def stop_server(proc: subprocess.Popen[bytes]) -> None:
+    """SIGTERM (a graceful shutdown), SIGKILL after 30 s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=30)
+
+
 def test_sigkill_mid_stream_loses_no_acknowledged_reading(tmp_path: Path, database_url: str | None) -> None:
     data_dir, port, log = tmp_path / "var", free_port(), tmp_path / "server.log"
     base = f"http://127.0.0.1:{port}"
@@ -120,8 +131,4 @@ def test_sigkill_mid_stream_loses_no_acknowledged_reading(tmp_path: Path, databa
         assert after["model_version"] == session["model_version"] and after["status"] == "open"
         assert after["last_seq"] == stored_seqs[-1]
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)

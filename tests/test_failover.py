@@ -34,7 +34,7 @@ from sqlalchemy.pool import NullPool
 from app.db.tables import AuditRow, JobRow, ReadingRow, RecommendationRow
 from clients.bedside import BedsideClient, IngestResult, ReadingIn, RetryPolicy
 from tests import pg
-from tests.test_durability import REPO, free_port
+from tests.test_durability import REPO, free_port, stop_server
 
 LEASE_S = 5.0  # the shortest RDSS_JOB_LEASE_S allowed
 SLOT_MIN = 5.0  # the scheduled fine-tune: 5 min of session time = reading 50 at 6 s
@@ -87,16 +87,6 @@ def wait_ready(proc: subprocess.Popen[bytes], base: str, log: Path) -> None:
             pass
         time.sleep(0.2)
     raise AssertionError(f"server did not become ready:\n{log.read_text()}")
-
-
-def stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=30)
 
 
 def test_a_killed_instances_session_and_fine_tune_go_on_on_the_other(database: str, tmp_path: Path) -> None:
@@ -249,4 +239,4 @@ def test_a_killed_instances_session_and_fine_tune_go_on_on_the_other(database: s
         engine.dispose()
         if a.poll() is None:
             a.kill()
-        stop(b)
+        stop_server(b)

@@ -6,7 +6,6 @@ one database (both_backends).
 
 from __future__ import annotations
 
-import types
 from collections.abc import Iterator
 from datetime import timedelta
 from typing import Any
@@ -27,6 +26,7 @@ from app.services import cache, finetune
 from app.services.context import ServiceContext
 from app.services.ingest import INGEST_ATTEMPTS
 from app.settings import Settings
+from models.ssm.fine_tune import FineTuneResult
 from tests.conftest import T0, bearer, new_session, post, reading, wait_until
 
 pytestmark = pytest.mark.both_backends
@@ -305,11 +305,10 @@ def test_a_commit_lost_to_another_instance_is_rebuilt_and_retried(
     assert out["accepted"] == 1 and out["status"] == "ok"
 
 
-def accepted_result(model: Any) -> Any:
-    """A stand-in for an accepted ``fine_tune_transition`` result carrying ``model``."""
-    return types.SimpleNamespace(
+def accepted_result(model: Any) -> FineTuneResult:
+    """An accepted ``fine_tune_transition`` result carrying ``model``."""
+    return FineTuneResult(
         accepted=True,
-        refused=False,
         model=model,
         rmse_before_mmhg=2.0,
         rmse_after_mmhg=1.5,
@@ -320,7 +319,6 @@ def accepted_result(model: Any) -> Any:
         gain_before_mmhg=1.0,
         gain_after_mmhg=1.0,
         gain_reference_mmhg=1.0,
-        checks={},
     )
 
 

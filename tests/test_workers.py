@@ -35,7 +35,7 @@ from websockets.sync.client import ClientConnection, connect
 from app.db.tables import AlarmRow, AuditRow, ReadingRow, RecommendationRow
 from clients.loadtest.server import find_listening_pid
 from tests.conftest import T0, iso, wait_until
-from tests.test_durability import REPO, free_port
+from tests.test_durability import REPO, free_port, stop_server
 
 WORKERS = 2
 WARM_UP = 20  # readings until the encoder window is full (the first recommendation at seq 19)
@@ -121,13 +121,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         yield Server(proc, base, log, data_dir, token, engine)
     finally:
         engine.dispose()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_server(proc)
 
 
 def _ready(proc: subprocess.Popen[bytes], base: str, log: Path) -> bool:
