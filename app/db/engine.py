@@ -1,10 +1,19 @@
 """SQLAlchemy engine for the two supported backends: SQLite (the embedded default) and PostgreSQL.
 
 SQLite done right: WAL, foreign keys, busy timeout, BEGIN IMMEDIATE for writers. SQLite has one writer
-at a time. Writers of this process queue on an in-process lock instead of on SQLite's busy wait (which
-gives up after ``busy_timeout`` and polls with sleeps); the busy timeout is left for other processes
-(the CLI, migrations). The pool holds a connection for every request thread (anyio's default limiter is
-40) plus the watchdog, job and stream threads, so none waits for one.
+at a time. Writers of this process queue on an in-process lock, and the service's processes (the
+workers of ``serve --workers N``) on an exclusive ``flock`` of ``<database>-writer.lock``, instead of on
+SQLite's busy wait (which polls with sleeps of 1 to 100 ms and gives up after ``busy_timeout``): a
+kernel lock wakes the next writer the moment the last one commits. The busy timeout is left for
+processes that do not take the file lock (the CLI, migrations). The pool holds a connection for every
+request thread (anyio's default limiter is 40) plus the watchdog, job and stream threads, so none waits
+for one.
+
+Group commit (``Database.write_grouped``): the hot path's writers (one per ingested batch) hand their
+work to whichever of them holds the write lock; it runs every waiting unit in one transaction, each in
+its own SAVEPOINT (a unit that fails is rolled back alone and its caller gets its error), and commits
+once: one fsync for many sessions' readings. Every caller returns only after that commit, so nothing
+is acknowledged before it is durable.
 
 PostgreSQL (``postgresql+psycopg://...``; a bare ``postgresql://`` is taken to mean psycopg 3): none of
 the SQLite pieces apply. Writers run concurrently (READ COMMITTED); what must not race between writers
@@ -17,18 +26,23 @@ runs with ``TimeZone=UTC`` (the tables store naive UTC, see ``app.db.tables.UTCD
 from __future__ import annotations
 
 import contextlib
+import fcntl
+import os
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Any
+from pathlib import Path
+from typing import Any, Generic, TypeVar
 
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 
 from app import jsonsafe
-from app.observability.metrics import DB_COMMIT_SECONDS, DB_LOCK_WAIT_SECONDS
+from app.observability.metrics import DB_COMMIT_SECONDS, DB_GROUP_COMMIT_UNITS, DB_LOCK_WAIT_SECONDS
+
+T = TypeVar("T")
 
 _IMMEDIATE = "rdss_immediate"
 POOL_SIZE = 48
@@ -42,6 +56,8 @@ PG_POOL_RECYCLE_S = 1800
 # A writer waits at most this long for a row (or the migration lock) another transaction holds, then
 # fails, instead of hanging a request thread behind a stuck instance; every transaction here is short.
 PG_LOCK_TIMEOUT_MS = 15000
+# Units of work in one group commit at most: bounds how long the first of them waits for the fsync.
+GROUP_COMMIT_MAX_UNITS = 64
 
 
 def backend(url: str) -> str:
@@ -126,6 +142,60 @@ def _install_sqlite_pragmas(engine: Engine, busy_timeout_ms: int) -> None:
         conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
+def writer_lock_path(engine: Engine) -> Path | None:
+    """The file the service's processes lock around SQLite writes (None: in-memory or not SQLite)."""
+    url = engine.url
+    if engine.dialect.name != "sqlite" or not url.database or url.database == ":memory:":
+        return None
+    if "memory" in str(url.query.get("mode", "")):
+        return None
+    return Path(url.database).with_name(Path(url.database).name + "-writer.lock")
+
+
+def _end_open_sqlite_transaction(conn: Connection) -> None:
+    raw = conn.connection.dbapi_connection
+    if raw is not None and getattr(raw, "in_transaction", False):
+        with contextlib.suppress(Exception):
+            raw.execute("ROLLBACK")
+
+
+class _Unit(Generic[T]):
+    """One caller's work in a group commit, and what came of it."""
+
+    __slots__ = ("error", "finished", "value", "work")
+
+    def __init__(self, work: Callable[[Session], T]) -> None:
+        self.work = work
+        self.finished = False
+        self.value: T | None = None
+        self.error: BaseException | None = None
+
+    def outcome(self) -> T:
+        if self.error is not None:
+            raise self.error
+        return self.value  # type: ignore[return-value]
+
+
+class _FileLock:
+    """An exclusive ``flock`` between processes; one open file per process (a forked worker must not
+    share its parent's open file description, or the lock would not exclude it)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._fd: int | None = None
+        self._pid = 0
+
+    def acquire(self) -> None:
+        if self._fd is None or self._pid != os.getpid():
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+            self._pid = os.getpid()
+        fcntl.flock(self._fd, fcntl.LOCK_EX)  # releases the GIL while it waits
+
+    def release(self) -> None:
+        if self._fd is not None and self._pid == os.getpid():
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+
+
 class Database:
     """Owns the engine; hands out short ORM sessions, one transaction each."""
 
@@ -137,6 +207,12 @@ class Database:
         self._write_lock: contextlib.AbstractContextManager[Any] = (
             threading.RLock() if self.backend == "sqlite" else contextlib.nullcontext()
         )
+        lock_path = writer_lock_path(engine)
+        self._file_lock = _FileLock(lock_path) if lock_path is not None else None
+        self._depth = threading.local()  # write-lock nesting of this thread: the file lock is taken once
+        self._group = threading.Condition()
+        self._pending: list[_Unit[Any]] = []
+        self._leader_active = False
 
     @contextmanager
     def read(self) -> Iterator[Session]:
@@ -150,15 +226,25 @@ class Database:
             yield conn
 
     @contextmanager
-    def write(self) -> Iterator[Session]:
-        """A writer transaction (BEGIN IMMEDIATE on SQLite: takes the write lock up front, no upgrade deadlock).
-
-        SQLite: writers of this process run one at a time; the commit happens before the lock is released.
-        PostgreSQL: a plain READ COMMITTED transaction; writers run concurrently.
-        """
+    def _exclusive(self) -> Iterator[None]:
+        """The write lock of this process and, on a SQLite file, of every service process on it."""
         waiting = time.perf_counter()
-        with self._write_lock, self.engine.connect() as conn:
+        with self._write_lock:
+            depth = getattr(self._depth, "n", 0)
+            if depth == 0 and self._file_lock is not None:
+                self._file_lock.acquire()
+            self._depth.n = depth + 1
             DB_LOCK_WAIT_SECONDS.observe(time.perf_counter() - waiting)
+            try:
+                yield
+            finally:
+                self._depth.n = depth
+                if depth == 0 and self._file_lock is not None:
+                    self._file_lock.release()
+
+    @contextmanager
+    def _transaction(self) -> Iterator[Session]:
+        with self.engine.connect() as conn:
             conn.execution_options(**{_IMMEDIATE: True})
             with Session(bind=conn, expire_on_commit=False) as session:
                 session.begin()
@@ -168,8 +254,77 @@ class Database:
                     session.rollback()
                     raise
                 committing = time.perf_counter()
-                session.commit()
+                try:
+                    session.commit()
+                except BaseException:
+                    # SQLite keeps the transaction open after a failed COMMIT (a deferred constraint, a
+                    # full disk): end it, or the pooled connection's next BEGIN fails
+                    _end_open_sqlite_transaction(conn)
+                    raise
                 DB_COMMIT_SECONDS.observe(time.perf_counter() - committing)
+
+    @contextmanager
+    def write(self) -> Iterator[Session]:
+        """A writer transaction (BEGIN IMMEDIATE on SQLite: takes the write lock up front, no upgrade deadlock).
+
+        SQLite: writers of the service run one at a time; the commit happens before the lock is released.
+        PostgreSQL: a plain READ COMMITTED transaction; writers run concurrently.
+        """
+        with self._exclusive(), self._transaction() as session:
+            yield session
+
+    def write_grouped(self, work: Callable[[Session], T]) -> T:
+        """``work(session)`` in a writer transaction it may share with other threads' (group commit).
+
+        Returns (or raises) what ``work`` did, once the transaction holding it is committed; if the
+        commit fails, every unit in it raises that error and none of them was written. ``work`` must
+        only touch the database through ``session`` and must not commit. PostgreSQL, whose writers run
+        concurrently, runs it in a transaction of its own.
+        """
+        if self.backend != "sqlite":
+            with self.write() as session:
+                return work(session)
+        unit: _Unit[T] = _Unit(work)
+        with self._group:
+            self._pending.append(unit)
+        while True:
+            with self._group:
+                while self._leader_active and not unit.finished:
+                    self._group.wait()
+                if unit.finished:
+                    return unit.outcome()
+                # no commit under way: this caller commits everything waiting (its own unit included,
+                # unless more than a batch waits ahead of it: then it loops for the next batch)
+                self._leader_active = True
+                batch = self._pending[:GROUP_COMMIT_MAX_UNITS]
+                del self._pending[:GROUP_COMMIT_MAX_UNITS]
+            try:
+                self._commit_group(batch)
+            finally:
+                with self._group:
+                    self._leader_active = False
+                    self._group.notify_all()
+
+    def _commit_group(self, batch: list[_Unit[Any]]) -> None:
+        DB_GROUP_COMMIT_UNITS.observe(len(batch))
+        try:
+            with self._exclusive(), self._transaction() as session:
+                if len(batch) == 1:
+                    batch[0].value = batch[0].work(session)
+                else:
+                    for unit in batch:
+                        try:
+                            with session.begin_nested():  # SAVEPOINT: a failing unit is undone alone
+                                unit.value = unit.work(session)
+                        except BaseException as exc:
+                            unit.error = exc
+        except BaseException as exc:  # nothing of the batch was committed
+            for unit in batch:
+                if unit.error is None:
+                    unit.error = exc
+        finally:
+            for unit in batch:
+                unit.finished = True
 
     def dispose(self) -> None:
         self.engine.dispose()

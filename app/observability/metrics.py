@@ -105,6 +105,12 @@ DB_COMMIT_SECONDS = Histogram(
     buckets=_FAST,
     registry=REGISTRY,
 )
+DB_GROUP_COMMIT_UNITS = Histogram(
+    "rdss_db_group_commit_units",
+    "Writers' units of work (ingested batches) committed together in one transaction.",
+    buckets=(1, 2, 4, 8, 16, 32, 64),
+    registry=REGISTRY,
+)
 DB_LOCK_WAIT_SECONDS = Histogram(
     "rdss_db_write_lock_wait_seconds",
     "Time a writer waited for the process's write lock.",

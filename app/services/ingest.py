@@ -16,9 +16,10 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
+from sqlalchemy.orm import Session
 
 from app.db import repositories as repo
-from app.db.tables import ReadingRow, RecommendationRow
+from app.db.tables import AlarmRow, ReadingRow, RecommendationRow
 from app.errors import Conflict, Invalid, NotReady
 from app.ids import new_id
 from app.observability import metrics
@@ -259,7 +260,8 @@ def _process(
     if window.ready or decision.fallback_reason == ReasonCode.RESCUE_PROFOUND_HYPOTENSION:
         rec_row = _recommendation_row(runtime, decision, outcome, new[-1], now, verdict.codes())
     first_time = runtime.first_reading_time or (placed[0].time if placed else None)
-    with ctx.db.write() as db:
+
+    def commit(db: Session) -> list[tuple[AlarmRow, bool]]:
         if not repo.append_readings(
             db,
             runtime.session_id,
@@ -274,7 +276,11 @@ def _process(
             raise cache.StaleRuntime(runtime.session_id)
         if rec_row is not None:
             repo.insert_rows(db, [rec_row])
-        stored_alarms = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
+        return alarms.store_specs(db, runtime.session_id, decision.alarms, now)
+
+    # Group commit: other sessions' batches waiting at the same moment share the transaction and its
+    # fsync; this returns only once it is committed.
+    stored_alarms = ctx.db.write_grouped(commit)
     runtime.last_seq = new[-1].seq
     if placed:
         runtime.last_time = placed[-1].time
