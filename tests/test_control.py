@@ -173,6 +173,52 @@ def test_infeasible_floor_returns_best_effort_rate_with_flag(plant_model) -> Non
             assert result.min_margin_mmhg >= worst - 0.05
 
 
+def _held_out_window(shipped_model, minute: float):  # type: ignore[no-untyped-def]
+    """The controller's full history at ``minute`` of a held-out cohort subject (hemorrhage, no fluid yet)."""
+    from models.physiology.cohort import make_sheep_cohort
+
+    record = make_sheep_cohort().in_split("held_out")[0]
+    k, n = round(minute / 0.1), make_controller("srbf", shipped_model).history_length
+    return (
+        record.map_mmhg[k - n + 1 : k + 1],
+        record.infusion_ml_min[k - n : k],
+        float(record.infusion_ml_min[k - 1]),
+    )
+
+
+def test_an_unreachable_floor_is_answered_at_the_kkt_corner_as_the_full_solve_answers(shipped_model) -> None:  # type: ignore[no-untyped-def]
+    # MAP ~47 mmHg, the 60 mmHg floor out of reach even at u_max (the sickest patient): the constant
+    # u_max plan is checked for optimality (KKT) instead of SLSQP stalling at the degenerate corner,
+    # and it must be the plan the full solve ends with.
+    y, u, prev = _held_out_window(shipped_model, 30.0)
+    for per_step in (False, True):
+        cfg = ControllerConfig(per_step_slack=per_step)
+        for kind in ("srbf", "sq"):
+            corner = make_controller(kind, shipped_model, cfg).solve(y, u, prev)
+            _check_result(corner, cfg)
+            assert "KKT" in corner.solver_message and corner.iterations == 0
+            assert corner.solver_status == "constraint_unmet" and "u_max" in corner.bound
+            full = make_controller(kind, shipped_model, cfg)
+            full._warm_u = np.full(cfg.horizon, 50.0)  # a warm start: the corner is not tried first
+            solved = full.solve(y, u, prev)
+            assert "KKT" not in solved.solver_message
+            if per_step:
+                # SLSQP stops short of the corner here (u0 88 ml/min): the corner is no worse at any step
+                assert np.all(corner.margin_mmhg >= solved.margin_mmhg - 1e-6)
+            else:
+                np.testing.assert_allclose(corner.planned_ml_min, solved.planned_ml_min, atol=1e-3)
+                assert corner.min_margin_mmhg == pytest.approx(solved.min_margin_mmhg, abs=1e-3)
+
+
+def test_a_corner_that_is_not_optimal_is_solved(plant_model) -> None:  # type: ignore[no-untyped-def]
+    # MAP just under the floor, paper mode (R u^2 on the rate): less than u_max is cheaper later in the
+    # plan, so the u_max corner fails its optimality check and SLSQP solves.
+    y, u = window(58.0, 20.0, np.random.default_rng(3))
+    result = make_controller("srbf", plant_model, CFG).solve(y, u, 20.0)
+    assert "KKT" not in result.solver_message and result.iterations > 0
+    assert float(np.min(result.planned_ml_min)) < CFG.u_max_ml_min - 1.0
+
+
 def test_per_step_slack_does_not_let_one_step_relax_the_others(plant_model) -> None:  # type: ignore[no-untyped-def]
     # early steps cannot be rescued (MAP 66 now, 95 % floor needs ~71): the shared slack relaxes the
     # whole horizon by the first step's shortfall, per-step slacks keep the later steps at the floor
@@ -229,7 +275,9 @@ def test_numpy_model_matches_the_torch_model() -> None:
 
 
 def test_sigma_is_propagated_not_constant(plant_model) -> None:  # type: ignore[no-untyped-def]
-    result = make_controller("srbf", plant_model, CFG).solve(*window(60.0, 20.0, np.random.default_rng(0)), 20.0)
+    result = make_controller("srbf", plant_model, CFG).solve(
+        *window(60.0, 20.0, np.random.default_rng(0)), 20.0
+    )
     assert np.ptp(result.sigma_mmhg) > 0.05
     low = make_controller("srbf", plant_model, CFG).solve(*window(48.0, 20.0, np.random.default_rng(0)), 20.0)
     assert low.sigma_mmhg[0] > result.sigma_mmhg[0]  # this model is less certain at lower MAP
@@ -287,7 +335,9 @@ def test_solver_exception_falls_back_to_best_safe_plan(plant_model, monkeypatch)
         raise RuntimeError("simulated SLSQP failure")
 
     monkeypatch.setattr(mpc_module, "minimize", broken)
-    result = make_controller("srbf", plant_model, CFG).solve(*window(50.0, 20.0, np.random.default_rng(0)), 20.0)
+    result = make_controller("srbf", plant_model, CFG).solve(
+        *window(50.0, 20.0, np.random.default_rng(0)), 20.0
+    )
     _check_result(result)
     assert result.solver_status == "fallback" and "simulated SLSQP failure" in result.solver_message
     assert result.rate_ml_min == 100.0  # of hold / stop / u_max, u_max is the best plan at MAP 50

@@ -114,6 +114,7 @@ class MPCController:
         self._expect_active = False  # did the chance constraint (nearly) bind at the last solve?
         self._steady_rate: float | None = None  # the last steady-state rate: the next search's start
         self._steady_age = 0  # solves since the steady-state rate was computed
+        self._at_unreachable_floor = False  # the last answer: u_max, and the floor still out of reach
         limit_blas_threads()
 
     @property
@@ -145,6 +146,7 @@ class MPCController:
             self._tracker.reset()
             self._steady_rate = None
             self._steady_age = 0
+            self._at_unreachable_floor = False
 
     def solve(
         self, map_window: np.ndarray, infusion_window: np.ndarray, previous_rate_ml_min: float
@@ -182,6 +184,11 @@ class MPCController:
             self._expect_active = self.enforce_chance and not (result.min_margin_mmhg > EXPECT_ACTIVE_MMHG)
             if np.isfinite(result.steady_state_rate_ml_min):
                 self._steady_rate = result.steady_state_rate_ml_min
+            self._at_unreachable_floor = (
+                self.enforce_chance
+                and result.rate_ml_min >= self.config.u_max_ml_min - BOUND_TOL_ML_MIN
+                and result.min_margin_mmhg < 0.0
+            )
             return result
 
     # --- the solve ----------------------------------------------------------------------------------
@@ -248,6 +255,13 @@ class MPCController:
         d = estimate.value_ml_min
         steady = self._steady_state_rate(model, mu_x, d, prev) if cfg.cost_mode == "tracking" else None
         ctx = _Context(mu_x, std_x, d, CostTerms.of(cfg, steady, float(y_win[-1])))
+        if self.enforce_chance and (
+            self._at_unreachable_floor or (self._warm_u is None and float(y_win[-1]) < cfg.floor_mmhg)
+        ):
+            top = self._max_rate_if_optimal(model, ctx, prev)
+            if top is not None:
+                message = "the floor is out of reach: the maximum rate is optimal (KKT at the u_max bound)"
+                return self._result(top, prev, "optimal", message, 0, started, estimate, steady)
         w_ref = self._warm_weights(prev)
         lin: Linearisation | None = None
         if self.enforce_chance and self._expect_active:
@@ -316,6 +330,44 @@ class MPCController:
                 message = f"SLSQP: {message}; a candidate plan (hold / stop / u_max / shifted) is better and is used"
                 return self._result(safe, prev, status, message, iterations, started, estimate, steady)
         return self._result(plan, prev, status, message, iterations, started, estimate, steady)
+
+    def _max_rate_if_optimal(self, model: NumpyUVAESSM, ctx: _Context, prev: float) -> _Plan | None:
+        """The constant ``u_max`` plan, if the floor is out of its reach and it is a KKT point of the
+        solver's problem; else None (solve as usual).
+
+        Where MAP is far below the floor (the sickest patient) the optimum is the corner where every
+        planned rate sits on its upper bound: more active bounds than variables, a degenerate vertex at
+        which SLSQP's line search stalls (``Positive directional derivative``), after which the solve
+        fell back to the same plan among its candidates, at ~4x the CPU of a normal solve. The check is
+        exact: if lowering any planned rate would raise the cost plus the slack penalty (the gradient
+        in ``u`` is <= 0 everywhere), the corner satisfies the KKT conditions with the bounds'
+        multipliers equal to minus that gradient (also in the RBF weights, since ``u = M w``).
+        """
+        cfg = self.config
+        u_top = np.full(cfg.horizon, cfg.u_max_ml_min)
+        moments = unscented_moments(
+            model, ctx.mu_x, ctx.std_x, u_top, with_jacobian=True, disturbance_ml_min=ctx.disturbance
+        )
+        margin = _margin(cfg, moments)
+        if not np.all(np.isfinite(margin)) or float(np.min(margin)) >= 0.0:
+            return None  # the floor is reachable: the constraint, not the bound, decides
+        assert (
+            moments.dcentre_du is not None and moments.dmean_du is not None and moments.dsigma_du is not None
+        )
+        identity = np.eye(cfg.horizon)
+        gradient = evaluate(
+            cfg, identity, u_top, prev, moments.centre_mmhg, moments.dcentre_du, None, ctx.terms
+        ).grad_w  # d cost / d u
+        dmargin = moments.dmean_du - cfg.z * moments.dsigma_du
+        shortfall = -margin
+        if cfg.per_step_slack:  # penalty rho v + kappa v^2 / 2 per step's shortfall v (see _slsqp)
+            weight = np.where(shortfall > 0.0, cfg.slack_penalty + SLACK_CURVATURE * shortfall, 0.0)
+            gradient = gradient - dmargin.T @ weight
+        else:  # one shared slack: rho times the worst step's shortfall
+            gradient = gradient - cfg.slack_penalty * dmargin[int(np.argmax(shortfall))]
+        if not (np.all(np.isfinite(gradient)) and np.all(gradient <= 0.0)):
+            return None
+        return _Plan(u_top, moments)
 
     def _slsqp(
         self, model: NumpyUVAESSM, ctx: _Context, w_ref: np.ndarray, prev: float, lin: Linearisation | None
