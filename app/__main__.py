@@ -76,6 +76,7 @@ def serve(
         "log_level": settings.log_level.lower(),
         "log_config": None,  # keep the JSON handler configured above for uvicorn's loggers too
         "access_log": False,  # the app logs one JSON event per request (app.observability.logs)
+        "timeout_keep_alive": settings.keep_alive_s,
     }
     if count == 1:
         uvicorn.run(create_app(settings, migrate=False), workers=1, **options)  # migrated just above

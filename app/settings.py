@@ -218,6 +218,17 @@ class Settings(BaseSettings):
         ),
     )
 
+    keep_alive_s: float = Field(
+        default=65.0,
+        ge=1,
+        le=3600,
+        description=(
+            "How long an idle HTTP keep-alive connection stays open. Longer than the reading interval, so a "
+            "bedside client keeps its connection (and its worker) from reading to reading; uvicorn's 5 s "
+            "default made every reading at the 6-s cadence open a new one."
+        ),
+    )
+
     ws_fanout: Literal["local", "postgres"] = Field(
         default="local",
         description=(

@@ -42,6 +42,8 @@ class FakeService:
         self.canned = canned or load_canned()
         self._ids = itertools.count()
         self.readings_answered = 0
+        # the client connections (host, port) each session's readings came on: the load test's affinity
+        self.reading_connections: dict[str, set[tuple[str, int]]] = {}
 
     def _session(self) -> dict[str, Any]:
         session = dict(self.canned["session"])
@@ -90,11 +92,16 @@ class FakeService:
         status, answer = 404, {"error": "not_found", "detail": "no such route", "field": None}
         if method == "GET" and parts == ["readyz"]:
             status, answer = 200, self.canned["readyz"]
+        elif method == "GET" and parts == ["fake", "reading-connections"]:
+            counts = [len(c) for c in self.reading_connections.values()]
+            status, answer = 200, {"sessions": len(counts), "max_per_session": max(counts, default=0)}
         elif method == "POST" and parts == ["v1", "sessions"]:
             status, answer = 201, self._session()
         elif method == "POST" and len(parts) == 4 and parts[:2] == ["v1", "sessions"]:
             payload = json.loads(body)
             if parts[3] == "readings":
+                client = scope.get("client") or ("", 0)
+                self.reading_connections.setdefault(parts[2], set()).add((client[0], client[1]))
                 status, answer = 200, self.ingest(parts[2], payload["readings"])
             elif parts[3] == "infusions":
                 status = 201

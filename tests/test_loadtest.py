@@ -348,6 +348,17 @@ def test_against_the_fake_service_every_reading_is_answered_and_the_cpu_share_re
     assert 0.0 < share < 1.0 and 5.5 <= gen["timed_phase"]["wall_s"] <= 30.0
 
 
+def test_each_patient_keeps_its_http_connection_with_affinity() -> None:
+    """A bedside keeps its connection (and so its server worker): 30 patients on 5 connections."""
+    with _started_fake_service() as url:  # its own: the counts are per service
+        result = _loadtest("--url", url, "--token", "x", "--patients", "30", "--duration", "6",
+                           "--accelerate", "6", "--transport", "http", "--max-connections", "5")  # fmt: skip
+        seen = httpx.get(f"{url}/fake/reading-connections", timeout=5).json()
+    assert result["errors"] == 0 and result["readings_answered"] == 150
+    assert result["http_connections"] == {"max": 5, "affinity": True}
+    assert seen == {"sessions": 30, "max_per_session": 1}  # the priming batch and every live reading
+
+
 def test_patients_are_split_over_several_instances_and_their_cpu_summed(fake_service: str) -> None:
     """--url a,b (two instances of one service): patient i goes to instance i % 2, every reading is
     answered, and the report carries both instances' CPU."""

@@ -98,6 +98,13 @@ def main(
         bool, typer.Option(help="Also POST each enacted rate change (more requests).")
     ] = False,
     max_connections: Annotated[int, typer.Option(help="HTTP connection pool size of the client.")] = 100,
+    connection_affinity: Annotated[
+        bool,
+        typer.Option(
+            help="Patient i always uses HTTP connection i mod --max-connections (a bedside keeps its "
+            "connection, and so its server worker); off: one shared pool, any free connection."
+        ),
+    ] = True,
     compute_workers: Annotated[
         int | None, typer.Option(help="RDSS_COMPUTE_WORKERS of the started service.")
     ] = None,
@@ -156,7 +163,15 @@ def main(
         found = [server_pid] if server_pid else [find_listening_pid(urlsplit(u).port or 80) for u in urls]
         pids = [pid for pid in found if pid is not None]
         result = _run(
-            sims, config, urls, token, pids, duration, started_server=False, max_connections=max_connections
+            sims,
+            config,
+            urls,
+            token,
+            pids,
+            duration,
+            started_server=False,
+            max_connections=max_connections,
+            connection_affinity=connection_affinity,
         )
     else:
         # A capacity test, not an admission test: the service it starts admits all the run's sessions
@@ -180,6 +195,7 @@ def main(
                     duration,
                     started_server=True,
                     max_connections=max_connections,
+                    connection_affinity=connection_affinity,
                 )
                 if _has_server_errors(result["errors_by_kind"]):
                     # The service's own account of its 5xx answers, before its temp dir is deleted.
@@ -204,6 +220,7 @@ def _run(
     *,
     started_server: bool,
     max_connections: int,
+    connection_affinity: bool = True,
 ) -> dict[str, Any]:
     recorder = LatencyRecorder()
     monitor = ResourceMonitor(server_pids)
@@ -217,6 +234,7 @@ def _run(
             token=token,
             recorder=recorder,
             max_connections=max(1, max_connections // len(urls)),
+            connection_affinity=connection_affinity,
         )
         for k, u in enumerate(urls)
         if sims[k :: len(urls)]
@@ -296,6 +314,7 @@ def _run(
         "service_started_by_loadtest": started_server,
         "patients": len(sims),
         "transport": config.transport,
+        "http_connections": {"max": max_connections, "affinity": connection_affinity},
         "controller": config.controller,
         "service_model_version": model_version,
         "accelerate": config.accelerate,

@@ -49,6 +49,7 @@ from clients.simulated_patient.driver import (
 from clients.simulated_patient.patients import SimulatedPatient
 
 DEFAULT_SLOTS = 60  # ticks per reading interval (100 ms apart at the real 6-s cadence)
+AFFINITY_IDLE_S = 30.0  # a patient's connection is reused after up to this idle (reading interval: 6 s)
 
 
 class Recorder(Protocol):
@@ -159,6 +160,7 @@ class LoadGenerator:
         token: str,
         recorder: Recorder,
         max_connections: int = 100,
+        connection_affinity: bool = True,
         slots: int = DEFAULT_SLOTS,
         setup_concurrency: int = 16,
     ) -> None:
@@ -172,6 +174,10 @@ class LoadGenerator:
         self.token = token
         self.recorder = recorder
         self.max_connections = max_connections
+        # Affinity: patient i always talks on connection i mod max_connections, as a bedside client
+        # keeps its own connection (and so its server worker) from reading to reading. Without it the
+        # patients share one pool and a reading goes out on whichever connection is free.
+        self.connection_affinity = connection_affinity
         self.slots = max(1, min(slots, len(self.sims)))
         self.setup_concurrency = setup_concurrency
         self.batch: PatientBatch = make_batch([s.patient for s in self.sims])
@@ -199,7 +205,8 @@ class LoadGenerator:
         self.timeouts = 0
         self.ticks = 0
         self._last_stamp = 0.0
-        self._pool: HttpPool | None = None
+        self._pool: HttpPool | None = None  # setup calls, and every request without affinity
+        self._pools: list[HttpPool] = []  # with affinity: one single-connection pool per slot
 
     # ----------------------------------------------------------------------------------- setup
 
@@ -210,6 +217,13 @@ class LoadGenerator:
             now = self._last_stamp + 1e-6
         self._last_stamp = now
         return now
+
+    def _pool_for(self, i: int) -> HttpPool:
+        """The connection patient ``i``'s readings go out on (see ``connection_affinity``)."""
+        if self._pools:
+            return self._pools[i % len(self._pools)]
+        assert self._pool is not None
+        return self._pool
 
     async def _call(self, method: str, path: str, body: bytes) -> tuple[int, bytes, str | None]:
         assert self._pool is not None
@@ -282,9 +296,15 @@ class LoadGenerator:
     ) -> GeneratorResult:
         """Open the sessions (and streams), fast-forward, then the timed phase for ``duration_s``."""
         parts = urlsplit(self.base_url)
-        self._pool = HttpPool(
-            parts.hostname or "127.0.0.1", parts.port or 80, self.token, max_connections=self.max_connections
-        )
+        host, port = parts.hostname or "127.0.0.1", parts.port or 80
+        self._pool = HttpPool(host, port, self.token, max_connections=self.max_connections)
+        if self.connection_affinity:
+            # kept open across the reading interval (the service keeps idle connections RDSS_KEEP_ALIVE_S);
+            # one the server closed anyway is retried once on a new connection
+            self._pools = [
+                HttpPool(host, port, self.token, max_connections=1, idle_s=AFFINITY_IDLE_S)
+                for _ in range(min(self.max_connections, self.p.n))
+            ]
         wall0, cpu0 = time.monotonic(), time.process_time()
         try:
             gate = asyncio.Semaphore(self.setup_concurrency)
@@ -309,7 +329,8 @@ class LoadGenerator:
             stream_reconnects=self.reconnects,
             timeouts=self.timeouts,
             ticks=self.ticks,
-            http_connections_opened=self._pool.connections_opened,
+            http_connections_opened=self._pool.connections_opened
+            + sum(pool.connections_opened for pool in self._pools),
             live_wall_s=wall2 - wall1,
             live_cpu_s=cpu2 - cpu1,
             setup_wall_s=wall1 - wall0,
@@ -353,12 +374,13 @@ class LoadGenerator:
                 for j in range(width)
             )
             if items:
-                assert self._pool is not None
                 # In flight like a reading: no live reading (on either transport) overtakes the window.
                 last_seq = first_seq + width - 1
                 p.in_flight[i], p.sent_at[i], p.priming[i] = last_seq, time.monotonic(), True
                 body = f'{{"readings":[{items}]}}'.encode()
-                self._pool.request("POST", p.readings_path[i], body, partial(self._on_prime, i, last_seq))
+                self._pool_for(i).request(
+                    "POST", p.readings_path[i], body, partial(self._on_prime, i, last_seq)
+                )
 
     def _on_prime(self, i: int, seq: int, status: int, raw: bytes, error: str | None) -> None:
         p = self.p
@@ -402,10 +424,9 @@ class LoadGenerator:
                 p.ack_status[i], p.got_rate[i] = None, None
                 stream.send_text(f'{{"type":"reading",{text[1:]}'.encode())
             else:
-                assert self._pool is not None
                 p.in_flight[i], p.sent_at[i] = seq, scheduled
                 body = f'{{"readings":[{text}]}}'.encode()
-                self._pool.request("POST", p.readings_path[i], body, partial(self._on_http, i, seq))
+                self._pool_for(i).request("POST", p.readings_path[i], body, partial(self._on_http, i, seq))
 
     # ------------------------------------------------------------------------------- answers
 
@@ -427,9 +448,8 @@ class LoadGenerator:
                 body = json.dumps(
                     {"rate_ml_min": new_rate, "recommendation_id": recommendation_id, "by": "simulated-pump"}
                 ).encode()
-                assert self._pool is not None
                 sid = p.session_ids[i]
-                self._pool.request("POST", f"/v1/sessions/{sid}/infusions", body, self._on_infusion)
+                self._pool_for(i).request("POST", f"/v1/sessions/{sid}/infusions", body, self._on_infusion)
 
     def _on_infusion(self, status: int, raw: bytes, error: str | None) -> None:
         if status != 201:
@@ -495,8 +515,9 @@ class LoadGenerator:
                 self.p.streams[i] = None
                 stream.on_close = _nothing
                 stream.close()
-        if self._pool is not None:
-            self._pool.close()
+        for pool in [self._pool, *self._pools]:
+            if pool is not None:
+                pool.close()
 
 
 def _nothing() -> None:
