@@ -11,7 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.runtime.clock import ManualClock
-from app.services import ingest
+from app.services import alarms, ingest
 from tests.conftest import T0, TEST_WATCHDOG_PERIOD_S, iso, new_session, post, reading, wait_until
 from tests.test_api_jobs import wait_job
 from tests.test_api_safety import ScriptedController, script
@@ -195,6 +195,48 @@ def test_an_unacknowledged_urgent_alarm_escalates_on_the_stream_and_in_the_audit
     clock.advance(300)
     ingest.stale_check(ctx, runtime)
     assert len(escalations()) == 1
+
+
+def test_the_watchdog_reads_a_sessions_alarms_again_only_when_one_is_due(
+    client: TestClient, admin: dict[str, str], clock: ManualClock, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The watchdog ticks every second for every session; the escalation query runs once per due time.
+    from app.db import repositories
+
+    s = new_session(client, admin, safety={"escalate_after_min": 1.0})
+    script(client, s["id"], ScriptedController(10.0))
+    ctx = client.app.state.ctx
+    send(client, clock, s["id"], admin, [55.0 + 0.3 * (k % 3) for k in range(WINDOW)], start=0)
+    urgent = [a for a in alarms_of(client, s["id"], admin) if a["level"] == "urgent"]
+    created = datetime.fromisoformat(urgent[0]["created_at"].replace("Z", "+00:00"))
+    runtime = ctx.registry.get(s["id"])
+    reads: list[str] = []
+    real = repositories.unacknowledged_alarms
+    monkeypatch.setattr(
+        repositories,
+        "unacknowledged_alarms",
+        lambda db, sid, level: (reads.append(sid), real(db, sid, level))[1],
+    )
+
+    def escalations() -> list[int]:
+        audit = client.get("/v1/audit", params={"session_id": s["id"]}, headers=admin).json()["items"]
+        return sorted(e["details"]["escalation"] for e in audit if e["action"] == "alarm.escalate")
+
+    with runtime.lock:  # the watchdog thread stays out while the clock moves
+        alarms.escalate_due(ctx, runtime, clock.now())  # whatever was due by now is escalated
+        done = escalations()
+        due = created + timedelta(seconds=60.0 * (len(done) + 1))  # the next one, one interval on
+        before = len(reads)
+        for ahead_s in (50.0, 20.0, 1.0):
+            clock.set(max(clock.now(), due - timedelta(seconds=ahead_s)))
+            alarms.escalate_due(ctx, runtime, clock.now())
+        assert len(reads) == before and escalations() == done  # nothing due: no query
+        clock.set(due + timedelta(seconds=1))
+        alarms.escalate_due(ctx, runtime, clock.now())
+        assert len(reads) == before + 1 and escalations() == [*done, len(done) + 1]
+        clock.set(due + timedelta(seconds=30))
+        alarms.escalate_due(ctx, runtime, clock.now())
+        assert len(reads) == before + 1  # the next is one interval on again
 
 
 # -- 5. time handling -------------------------------------------------------------------------------

@@ -86,6 +86,8 @@ class PatientRuntime:
     # one's, so a WebSocket on another worker sees a gap and fills it from the database (app/api/stream.py)
     last_recommendation_seq: int | None = None
     urgent_open: bool = True
+    # server time (Unix s) before which no stored urgent alarm of the session is due for escalation
+    next_escalation_check_s: float = 0.0
     # server time until which the stored stream is known fresh while this copy is behind (watchdog)
     fresh_elsewhere_until_s: float = 0.0  # may have unacknowledged urgent alarms (checked by the watchdog)
     open: bool = True

@@ -81,6 +81,7 @@ def note_stored(runtime: PatientRuntime, stored: list[tuple[AlarmRow, bool]]) ->
     """Remember that the watchdog has urgent alarms to escalate (saves it a query per second)."""
     if any(row.level == "urgent" for row, _ in stored):
         runtime.urgent_open = True
+        runtime.next_escalation_check_s = 0.0
 
 
 def escalate_due(ctx: ServiceContext, runtime: PatientRuntime, now: datetime) -> None:
@@ -90,7 +91,7 @@ def escalate_due(ctx: ServiceContext, runtime: PatientRuntime, now: datetime) ->
     Runs on the server clock (people answer alarms in real time, whatever clock the readings run on).
     Silenced types are escalated in the audit log but not pushed, like any alarm.
     """
-    if not runtime.urgent_open:
+    if not runtime.urgent_open or now.timestamp() < runtime.next_escalation_check_s:
         return
     interval_s = 60.0 * runtime.settings.safety.escalate_after_min
     with ctx.db.read() as db:
@@ -99,11 +100,18 @@ def escalate_due(ctx: ServiceContext, runtime: PatientRuntime, now: datetime) ->
         runtime.urgent_open = False
         return
     due = []
+    until_next_s = math.inf
     for row in rows:
         waited_s = (now - row.created_at).total_seconds()
         count = math.floor(waited_s / interval_s) if interval_s > 0 else 0
         if count > row.escalations:
             due.append((row, count, waited_s))
+        if interval_s > 0:
+            until_next_s = min(until_next_s, (max(count, row.escalations) + 1) * interval_s - waited_s)
+    # No query until the first of these alarms is next due (the watchdog ticks every second, for every
+    # session). An alarm raised later, here or elsewhere, is first due one interval after it was
+    # raised, never before this (every known one is due again within one interval): nothing is late.
+    runtime.next_escalation_check_s = now.timestamp() + until_next_s
     if not due:
         return
     pushes = []
