@@ -5,7 +5,9 @@
 
 Windows are consecutive receding-horizon steps (0.1 min apart) from a cohort subject's record
 (``models.physiology.cohort``, the shipped generator version and seed) starting at ``--start-min``; each controller
-keeps its warm start from step to step as it would at the bedside.  The three controllers run in the
+keeps its warm start from step to step as it would at the bedside.  Each window holds as many readings as the
+tracking controllers' ``history_length`` (the encoder's window plus the disturbance estimate's fit: 170 with
+the shipped model), the history a bedside solve reads.  The three controllers run in the
 default ``tracking`` cost mode (disturbance estimate and steady-state target included in the time);
 sRBF-MPC also runs in ``paper`` mode, the problem the finite-difference baseline solves, for the
 speed-up ratio.  The process is pinned to one core
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -28,13 +31,14 @@ import typer
 from models.cli.common import fail, print_json
 from models.control import ControllerConfig, ControlResult, make_controller
 from models.control.baseline import FiniteDifferenceSRBF
+from models.control.mpc import MPCController
 from models.control.network import NumpyUVAESSM
 from models.control.uncertainty import monte_carlo_moments, unscented_moments
 from models.physiology.cohort import DEFAULT_SEED, GENERATOR_VERSION, SubjectRecord, make_sheep_cohort
 from models.ssm.checkpoints import CheckpointError, load_uvae_ssm
+from models.ssm.uvae_ssm import UVAESSM
 
 WINDOW = 20
-HISTORY = 50  # encoder window + the disturbance estimate's fit stretch
 app = typer.Typer(add_completion=False, help=__doc__)
 
 
@@ -49,17 +53,24 @@ def _percentiles(values: list[float]) -> dict[str, float]:
     }
 
 
-def _windows(record: SubjectRecord, start_min: float, n: int) -> list[tuple[np.ndarray, np.ndarray, float]]:
+def _history_length(model: UVAESSM, config: ControllerConfig) -> int:
+    """Readings per window: as many as the tracking controllers read at the bedside (encoder + fit)."""
+    return MPCController("srbf", model, replace(config, cost_mode="tracking")).history_length
+
+
+def _windows(
+    record: SubjectRecord, start_min: float, n: int, history: int
+) -> list[tuple[np.ndarray, np.ndarray, float]]:
     first = round(start_min / 0.1)
     last = first + n
-    if first < HISTORY or last > record.map_mmhg.shape[0]:
+    if first < history or last > record.map_mmhg.shape[0]:
         fail(
-            f"--start-min/--steps leave the record (needs {HISTORY} <= step and end <= {record.map_mmhg.shape[0]})"
+            f"--start-min/--steps leave the record (needs {history} <= step and end <= {record.map_mmhg.shape[0]})"
         )
     return [
         (
-            record.map_mmhg[k - HISTORY + 1 : k + 1],
-            record.infusion_ml_min[k - HISTORY : k],
+            record.map_mmhg[k - history + 1 : k + 1],
+            record.infusion_ml_min[k - history : k],
             float(record.infusion_ml_min[k - 1]),
         )
         for k in range(first, last)
@@ -158,7 +169,6 @@ def main(
         record = cohort.in_split(split)[int(index or 0)]
     except (KeyError, ValueError, IndexError):
         fail(f"--subject {subject!r}: use split:index with split in {sorted(cohort.split)}")
-    windows = _windows(record, start_min, steps)
 
     out: dict[str, Any] = {
         "cohort": {
@@ -176,6 +186,8 @@ def main(
         fail("--horizon-min must be between 1 and 10")
     n_basis = max(2, round(horizon_min * 5))
     out["horizon"] = {"minutes": horizon_min, "steps": horizon, "n_basis_srbf": n_basis}
+    history = _history_length(model, ControllerConfig(horizon=horizon, n_basis=n_basis))
+    windows = _windows(record, start_min, steps, history)
     plans: list[np.ndarray] = []
     fast_first: list[float] = []
     for kind, mode in (("srbf", "tracking"), ("sq", "tracking"), ("q", "tracking"), ("srbf", "paper")):

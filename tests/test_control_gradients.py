@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from models.control.config import ControllerConfig
-from models.control.network import NumpyUVAESSM
+from models.control.network import NumpyUVAESSM, _expm1_nonpositive, _gemv_rows
 from models.control.problem import CostTerms, Linearisation, evaluate, gauss_newton_scaling, rbf_basis
 from models.control.uncertainty import unscented_moments
 from models.ssm.uvae_ssm import UVAESSM
@@ -73,6 +73,58 @@ def test_rollout_jacobians_match_finite_differences(data, shape, model_seed) -> 
     )
     # causality: a rate cannot move earlier predictions
     assert np.all(np.triu(roll.dmu_du[0], k=1) == 0.0)
+
+
+def test_kernel_expm1_matches_libm() -> None:
+    """The kernel's vectorisable expm1 reproduces libm's (bit for bit with glibc's FMA build, which the
+    solver's unchanged results rest on; within an ulp on any libm)."""
+    rng = np.random.default_rng(3)
+    x = -np.concatenate(
+        (
+            rng.exponential(1.0, 20_000),
+            rng.uniform(0.0, 45.0, 20_000),
+            rng.exponential(1e-3, 2_000),
+            [0.0, 1e-300, 1e-17, 0.3465735912322998, 1.0397205352783203, 38.81622314453125, 39.0, 1e3],
+        )
+    )
+    ours = np.array([_expm1_nonpositive(v) for v in x])
+    ulp = np.spacing(np.abs(np.expm1(x)))
+    assert np.all(np.abs(ours - np.expm1(x)) <= ulp)
+
+
+@pytest.mark.parametrize("shape", [(8, 48), (48, 48), (48, 6), (6, 48), (48, 2), (10, 5)])
+def test_single_row_products_match_blas(shape: tuple[int, int]) -> None:
+    """The kernel's single-row layer product (BLAS's summation order, without the call) is ``h @ w``."""
+    n_in, n_out = shape
+    rng = np.random.default_rng(n_in * 100 + n_out)
+    h, w = rng.standard_normal((1, n_in)), rng.standard_normal((n_in, n_out))
+    out = np.empty((1, n_out))
+    _gemv_rows(h, w, out)
+    np.testing.assert_allclose(out, h @ w, rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.parametrize("shape", [(4, 1), (8, 2), (12, 3)])
+def test_batched_rollout_rows_match_single_point_rollouts(shape: tuple[int, int]) -> None:
+    """The kernel advances all start states together (sigma points, the estimate's fits): each row must be
+    the roll-out of its own start state, values and Jacobians, whatever the batch around it."""
+    hidden, layers = shape
+    model = _model(1, hidden, layers)
+    rng = np.random.default_rng(7)
+    mu_x, std_x = model.encode(70.0 + rng.normal(0, 3, 20), np.full(20, 30.0))
+    x0 = mu_x[None, :] + std_x[None, :] * rng.standard_normal((13, mu_x.shape[0]))
+    u = rng.uniform(0.0, 100.0, HORIZON)
+    d = rng.uniform(-20.0, 80.0, HORIZON)
+    for with_jacobian in (False, True):
+        batch = model.rollout(x0, u, with_jacobian=with_jacobian, disturbance_ml_min=d)
+        for p in range(x0.shape[0]):
+            one = model.rollout(x0[p], u, with_jacobian=with_jacobian, disturbance_ml_min=d)
+            np.testing.assert_allclose(batch.mu_mmhg[p], one.mu_mmhg[0], rtol=0.0, atol=1e-9)
+            np.testing.assert_allclose(batch.sigma_mmhg[p], one.sigma_mmhg[0], rtol=0.0, atol=1e-9)
+            if with_jacobian:
+                assert batch.dmu_du is not None and one.dmu_du is not None
+                assert batch.dsigma_du is not None and one.dsigma_du is not None
+                np.testing.assert_allclose(batch.dmu_du[p], one.dmu_du[0], rtol=0.0, atol=1e-9)
+                np.testing.assert_allclose(batch.dsigma_du[p], one.dsigma_du[0], rtol=0.0, atol=1e-9)
 
 
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])

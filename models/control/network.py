@@ -73,27 +73,152 @@ def _sigmoid(v: float) -> float:
     return e / (1.0 + e)
 
 
+# fdlibm's expm1 as glibc builds it for x86-64 with FMA (the libm call the kernel made before), for x <= 0:
+# the thresholds on |x| (high words 0x3fd62e42 / 0x3ff0a2b2 / 0x4043687a / 0x3c900000), the Cody-Waite
+# split of ln 2 and the polynomial in Estrin form.  In plain arithmetic, so that a layer's tanh loop
+# vectorises.  Here it is bit-identical to np.expm1 (compared on 650 000 arguments, the thresholds
+# included), which keeps the solver's answers unchanged to the bit; tests/test_control_gradients.py holds
+# it to an ulp of any libm.
+EXPM1_HALF_LN2 = 0.3465735912322998
+EXPM1_1P5_LN2 = 1.0397205352783203
+EXPM1_56_LN2 = 38.81622314453125
+EXPM1_TINY = 5.551115123125783e-17  # 2^-54
+LN2_HI = 6.93147180369123816490e-01
+LN2_LO = 1.90821492927058770002e-10
+INV_LN2 = 1.44269504088896338700e00
+EXPM1_Q = (
+    -3.33333333333331316428e-02,
+    1.58730158725481460165e-03,
+    -7.93650757867487942473e-05,
+    4.00821782732936239552e-06,
+    -2.01099218183624371326e-07,
+)
+
+
+@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy", inline="always")
+def _expm1_nonpositive(x: float) -> float:
+    """``expm1(x)`` for ``x <= 0``, every branch computed and the result selected (no jumps to vectorise)."""
+    q1, q2, q3, q4, q5 = EXPM1_Q
+    y = -x
+    k = 0.0 if y < EXPM1_HALF_LN2 else (-1.0 if y < EXPM1_1P5_LN2 else np.trunc(INV_LN2 * x - 0.5))
+    hi = x - k * LN2_HI  # k = 0 and k = -1 reduce exactly as fdlibm's special cases do
+    lo = k * LN2_LO
+    r = hi - lo
+    c = (hi - r) - lo
+    hfx = 0.5 * r
+    hxs = r * hfx
+    r1 = (1.0 + hxs * q1) + (hxs * hxs) * (q2 + hxs * q3) + ((hxs * hxs) * (hxs * hxs)) * (q4 + hxs * q5)
+    t = 3.0 - r1 * hfx
+    e = hxs * ((r1 - t) / (6.0 - r * t))
+    small = r - (r * e - hxs)  # k = 0
+    e = (r * (e - c) - c) - hxs
+    near = 0.5 * (r - e) - 0.5  # k = -1
+    # k <= -2: (1 - (e - r)) 2^k - 1, with 2^k the product of the exact halvings the bits of -k select
+    m = -k
+    q = np.floor(m * 0.5)
+    scale = 1.0 - 0.5 * (m - 2.0 * q)
+    m = np.floor(q * 0.5)
+    scale *= 1.0 - 0.75 * (q - 2.0 * m)
+    q = np.floor(m * 0.5)
+    scale *= 1.0 - 0.9375 * (m - 2.0 * q)
+    m = np.floor(q * 0.5)
+    scale *= 1.0 - (1.0 - 2.0**-8) * (q - 2.0 * m)
+    q = np.floor(m * 0.5)
+    scale *= 1.0 - (1.0 - 2.0**-16) * (m - 2.0 * q)
+    scale *= 1.0 - (1.0 - 2.0**-32) * q
+    far = (1.0 - (e - r)) * scale - 1.0
+    out = small if k == 0.0 else (near if k == -1.0 else far)
+    out = x if y < EXPM1_TINY else out
+    return -1.0 if y >= EXPM1_56_LN2 else out
+
+
+@numba.njit(cache=True, fastmath={"contract"}, error_model="numpy")
+def _tanh_inplace(z: np.ndarray) -> None:
+    """``z = tanh(z)`` as ``-expm1(-2|v|) / (2 + expm1(-2|v|))`` with the sign restored: exact to rounding
+    and, vectorised, several times faster than a libm call per value (libm's tanh, then expm1, dominated
+    the kernel's time).  Own function: the kernel's fast-math must not reorder the expm1 arithmetic."""
+    for r in range(z.shape[0]):
+        for i in range(z.shape[1]):
+            v = z[r, i]
+            e = _expm1_nonpositive(-2.0 * abs(v))
+            t = -e / (2.0 + e)
+            z[r, i] = t if v >= 0.0 else -t
+
+
+@numba.njit(cache=True, fastmath={"contract"})
+def _gemv_rows(h: np.ndarray, w_t: np.ndarray, out: np.ndarray) -> None:
+    """``out = h @ w_t`` row by row, summed in the order of OpenBLAS's dgemv_n kernel, which single-row
+    products went through before: four inputs per fused group, the outputs past a multiple of four
+    (all of them for two) by a running fused dot product.  The same bits without the BLAS call, whose
+    overhead was most of a small layer's cost; ``_gemv_shape_ok`` says which shapes this covers."""
+    n_in, n_out = w_t.shape
+    main = n_out - n_out % 4 if n_out != 2 else 0
+    for row in range(h.shape[0]):
+        for i in range(main):
+            out[row, i] = 0.0
+        c = 0
+        while c + 4 <= n_in:
+            for i in range(main):
+                t = h[row, c] * w_t[c, i]
+                t = h[row, c + 1] * w_t[c + 1, i] + t
+                t = h[row, c + 2] * w_t[c + 2, i] + t
+                t = h[row, c + 3] * w_t[c + 3, i] + t
+                out[row, i] += t
+            c += 4
+        if c + 2 <= n_in:
+            for i in range(main):
+                t = h[row, c] * w_t[c, i]
+                t = h[row, c + 1] * w_t[c + 1, i] + t
+                out[row, i] += t
+        if n_out == 2:  # OpenBLAS's two-output case: pairs of products per step, per output
+            t0 = 0.0
+            t1 = 0.0
+            c = 0
+            while c + 4 <= n_in:
+                t0 += h[row, c] * w_t[c, 0] + h[row, c + 1] * w_t[c + 1, 0]
+                t1 += h[row, c] * w_t[c, 1] + h[row, c + 1] * w_t[c + 1, 1]
+                t0 += h[row, c + 2] * w_t[c + 2, 0] + h[row, c + 3] * w_t[c + 3, 0]
+                t1 += h[row, c + 2] * w_t[c + 2, 1] + h[row, c + 3] * w_t[c + 3, 1]
+                c += 4
+            while c < n_in:
+                t0 += h[row, c] * w_t[c, 0]
+                t1 += h[row, c] * w_t[c, 1]
+                c += 1
+            out[row, 0] = t0
+            out[row, 1] = t1
+        else:
+            for i in range(main, n_out):
+                acc = 0.0
+                for j in range(n_in):
+                    acc += w_t[j, i] * h[row, j]
+                out[row, i] = acc
+
+
 @numba.njit(cache=True, inline="always")
-def _tanh(v: float) -> float:
-    # exact to rounding and ~3x faster than libm's tanh, which dominated the kernel's time
-    e = np.expm1(-2.0 * abs(v))
-    t = -e / (2.0 + e)
-    return t if v >= 0.0 else -t
+def _gemv_shape_ok(w_t: np.ndarray) -> bool:
+    """Shapes ``_gemv_rows`` reproduces (checked bit for bit against the BLAS): an even input count, and
+    two outputs or at least four, not 3 past a multiple of four.  The networks' layers all qualify;
+    anything else goes to BLAS."""
+    n_in, n_out = w_t.shape
+    return n_in % 2 == 0 and (n_out == 2 or (n_out >= 4 and n_out % 4 != 3))
 
 
-@numba.njit(cache=True, fastmath=True)
-def _dense(h: np.ndarray, w_t: np.ndarray, b: np.ndarray, squash: bool) -> np.ndarray:
-    """``tanh(h @ w_t + b)`` (or without ``tanh``) for a batch of rows; ``w_t`` is the transposed weight."""
-    z = np.dot(h, w_t)
-    n_rows, n_out = z.shape
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _dense(h: np.ndarray, w_t: np.ndarray, b: np.ndarray, squash: bool, out: np.ndarray) -> None:
+    """``out = tanh(h @ w_t + b)`` (or without ``tanh``) for a batch of rows; ``w_t`` is the transposed weight.
+
+    ``out`` is preallocated: allocating each layer's result cost as much as its arithmetic.
+    """
+    if h.shape[0] == 1 and _gemv_shape_ok(w_t):
+        _gemv_rows(h, w_t, out)
+    else:
+        np.dot(h, w_t, out)
+    n_rows, n_out = out.shape
     for r in range(n_rows):
         for i in range(n_out):
-            z[r, i] += b[i]
+            out[r, i] += b[i]
     if squash:
-        for r in range(n_rows):
-            for i in range(n_out):
-                z[r, i] = _tanh(z[r, i])
-    return z
+        _tanh_inplace(out)
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True)  # nogil: sessions on worker threads solve in parallel
@@ -123,7 +248,8 @@ def _rollout_kernel(
     dmu: np.ndarray,  # out (P, Nh, Nh): d mu[p, k] / d u[j]
     dsigma: np.ndarray,  # out (P, Nh, Nh)
 ) -> None:
-    # All P start states advance together, so each layer is one small matrix product (BLAS).
+    # All P start states advance together, so each layer is one small matrix product (BLAS); every
+    # buffer is allocated once, before the time loop.
     n_points, n_latent = x0.shape
     horizon = u.shape[0]
     width = tw_in.shape[1]
@@ -135,8 +261,14 @@ def _rollout_kernel(
     sens = np.zeros((n_points, horizon, n_latent))  # sens[p, j, i] = d x_i / d u_j
     sens_new = np.empty(n_latent)
     acts = np.empty((max(n_mid, n_mid_d) + 1, n_points, width))
+    dx = np.empty((n_points, n_latent))
+    out = np.empty((n_points, 2))
     tan = np.empty((n_points * n_in, width))  # row p * n_in + c: tangent of input c for point p
+    tan_next = np.empty((n_points * n_in, width))
+    jout = np.empty((n_points * n_in, n_latent))  # row p * n_in + c, column i: d dx_i / d input_c
     grad = np.empty((n_points * 2, width))  # row p * 2 + r: d out_r / d activation
+    grad_next = np.empty((n_points * 2, width))
+    gx = np.empty((n_points * 2, n_latent))
     dw_hid_T = np.empty_like(dw_hid)
     for m in range(n_mid_d):
         dw_hid_T[m] = dw_hid[m].T.copy()
@@ -151,24 +283,24 @@ def _rollout_kernel(
                 inp[p, i] = x[p, i]
             inp[p, n_latent] = u[k] / u_scale
             inp[p, n_latent + 1] = d[k] / u_scale
-        acts[0] = _dense(inp, tw_in, tb_in, True)
+        _dense(inp, tw_in, tb_in, True, acts[0])
         for m in range(n_mid):
-            acts[m + 1] = _dense(acts[m], tw_hid[m], tb_hid[m], True)
-        dx = _dense(acts[n_mid], tw_out, tb_out, False)
+            _dense(acts[m], tw_hid[m], tb_hid[m], True, acts[m + 1])
+        _dense(acts[n_mid], tw_out, tb_out, False, dx)
         if with_jacobian:
             # ---- forward mode through the transition MLP: one tangent per input (L + 1) and point
             for p in range(n_points):
                 for c in range(n_in):
                     for i in range(width):
                         tan[p * n_in + c, i] = (1.0 - acts[0, p, i] ** 2) * tw_in[c, i]
-            t = tan
             for m in range(n_mid):
-                t = np.dot(t, tw_hid[m])
+                np.dot(tan, tw_hid[m], tan_next)
+                tan, tan_next = tan_next, tan
                 for p in range(n_points):
                     for c in range(n_in):
                         for i in range(width):
-                            t[p * n_in + c, i] *= 1.0 - acts[m + 1, p, i] ** 2
-            jout = np.dot(t, tw_out)  # row p * n_in + c, column i: d dx_i / d input_c
+                            tan[p * n_in + c, i] *= 1.0 - acts[m + 1, p, i] ** 2
+            np.dot(tan, tw_out, jout)
             # ---- S_{k+1} = (I + J_x) S_k, plus the direct effect of u_k
             for p in range(n_points):
                 base = p * n_in
@@ -185,10 +317,10 @@ def _rollout_kernel(
                     sens[p, k, i] = jout[base + n_latent, i] / u_scale
         x += dx
         # ---- decoder forward
-        acts[0] = _dense(x, dw_in, db_in, True)
+        _dense(x, dw_in, db_in, True, acts[0])
         for m in range(n_mid_d):
-            acts[m + 1] = _dense(acts[m], dw_hid[m], db_hid[m], True)
-        out = _dense(acts[n_mid_d], dw_out, db_out, False)
+            _dense(acts[m], dw_hid[m], db_hid[m], True, acts[m + 1])
+        _dense(acts[n_mid_d], dw_out, db_out, False, out)
         for p in range(n_points):
             mu[p, k] = y_mean + y_std * out[p, 0]
             sigma[p, k] = y_std * (_softplus(out[p, 1]) + sigma_floor)
@@ -198,14 +330,14 @@ def _rollout_kernel(
                 for r in range(2):
                     for i in range(width):
                         grad[p * 2 + r, i] = dw_out[i, r] * (1.0 - acts[n_mid_d, p, i] ** 2)
-            g = grad
             for m in range(n_mid_d - 1, -1, -1):
-                g = np.dot(g, dw_hid_T[m])
+                np.dot(grad, dw_hid_T[m], grad_next)
+                grad, grad_next = grad_next, grad
                 for p in range(n_points):
                     for r in range(2):
                         for i in range(width):
-                            g[p * 2 + r, i] *= 1.0 - acts[m, p, i] ** 2
-            gx = np.dot(g, dw_in_T)
+                            grad[p * 2 + r, i] *= 1.0 - acts[m, p, i] ** 2
+            np.dot(grad, dw_in_T, gx)
             for p in range(n_points):
                 scale_sigma = y_std * _sigmoid(out[p, 1])
                 for j in range(k + 1):
@@ -279,9 +411,12 @@ class NumpyUVAESSM:
         x0 = np.ascontiguousarray(np.atleast_2d(x0), dtype=np.float64)
         u = np.ascontiguousarray(u_ml_min, dtype=np.float64)
         n_points, horizon = x0.shape[0], u.shape[0]
-        d = np.ascontiguousarray(
-            np.broadcast_to(np.asarray(disturbance_ml_min, dtype=np.float64), (horizon,))
-        )
+        if np.ndim(disturbance_ml_min) == 0:
+            d = np.full(horizon, float(disturbance_ml_min))  # the common case, cheaper than broadcast_to
+        else:
+            d = np.ascontiguousarray(
+                np.broadcast_to(np.asarray(disturbance_ml_min, dtype=np.float64), (horizon,))
+            )
         mu = np.empty((n_points, horizon))
         sigma = np.empty((n_points, horizon))
         jac_shape = (n_points, horizon, horizon) if with_jacobian else (1, 1, 1)
