@@ -86,6 +86,7 @@ EXPM1_TINY = 5.551115123125783e-17  # 2^-54
 LN2_HI = 6.93147180369123816490e-01
 LN2_LO = 1.90821492927058770002e-10
 INV_LN2 = 1.44269504088896338700e00
+EXPM1_POW2 = np.array([2.0**-i for i in range(64)])  # 2^k for k = 0, -1, ..., -63, exact
 EXPM1_Q = (
     -3.33333333333331316428e-02,
     1.58730158725481460165e-03,
@@ -113,19 +114,9 @@ def _expm1_nonpositive(x: float) -> float:
     small = r - (r * e - hxs)  # k = 0
     e = (r * (e - c) - c) - hxs
     near = 0.5 * (r - e) - 0.5  # k = -1
-    # k <= -2: (1 - (e - r)) 2^k - 1, with 2^k the product of the exact halvings the bits of -k select
-    m = -k
-    q = np.floor(m * 0.5)
-    scale = 1.0 - 0.5 * (m - 2.0 * q)
-    m = np.floor(q * 0.5)
-    scale *= 1.0 - 0.75 * (q - 2.0 * m)
-    q = np.floor(m * 0.5)
-    scale *= 1.0 - 0.9375 * (m - 2.0 * q)
-    m = np.floor(q * 0.5)
-    scale *= 1.0 - (1.0 - 2.0**-8) * (q - 2.0 * m)
-    q = np.floor(m * 0.5)
-    scale *= 1.0 - (1.0 - 2.0**-16) * (m - 2.0 * q)
-    scale *= 1.0 - (1.0 - 2.0**-32) * q
+    # k <= -2: (1 - (e - r)) 2^k - 1; 2^k from a table (a gather vectorises), the index kept in it for NaN
+    m = -k if -k < 63.0 else 63.0
+    scale = EXPM1_POW2[int(m)]
     far = (1.0 - (e - r)) * scale - 1.0
     out = small if k == 0.0 else (near if k == -1.0 else far)
     out = x if y < EXPM1_TINY else out
