@@ -50,12 +50,20 @@ def test_only_transition_parameters_change_and_the_input_is_untouched(model: UVA
 def test_the_gate_rejects_a_worse_network(model: UVAESSM, data) -> None:
     good = fine_tune_transition(model, *data, epochs=30, lr=3e-3, seed=1, gate=OPEN_GAIN)
     assert good.accepted, good.reason
-    # a destructive step size
-    result = fine_tune_transition(good.model, *data, epochs=2, lr=1.0, seed=1, gate=OPEN_GAIN)
-    assert not result.accepted and "rejected" in result.reason
-    assert result.rmse_after_mmhg > result.rmse_before_mmhg == pytest.approx(good.rmse_after_mmhg)
-    for key, value in result.model.state_dict().items():
-        assert torch.equal(value, good.model.state_dict()[key])
+    # A destructive step size. Whether one such step lands worse depends on the CPU's floating-point
+    # kernels (seed 1 alone got better on one AVX-512 machine), so several seeds: every one that made
+    # the held-back fit worse is refused, with the weights it started from.
+    results = [
+        fine_tune_transition(good.model, *data, epochs=2, lr=1.0, seed=seed, gate=OPEN_GAIN)
+        for seed in range(1, 7)
+    ]
+    worse = [r for r in results if r.rmse_after_mmhg > r.rmse_before_mmhg]
+    assert worse, [(r.rmse_before_mmhg, r.rmse_after_mmhg) for r in results]
+    for result in worse:
+        assert not result.accepted and "rejected" in result.reason
+        assert result.rmse_before_mmhg == pytest.approx(good.rmse_after_mmhg)
+        for key, value in result.model.state_dict().items():
+            assert torch.equal(value, good.model.state_dict()[key])
 
 
 def test_cancellation_and_too_little_data(model: UVAESSM, data) -> None:
