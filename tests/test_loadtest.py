@@ -93,6 +93,16 @@ def test_latency_summary_percentiles() -> None:
     assert summarize_latencies([]).n == 0
 
 
+def test_latency_by_window_splits_the_answers_by_when_they_came() -> None:
+    from clients.loadtest.stats import latency_by_window
+
+    at = [100.0 + t for t in (1.0, 2.0, 31.0, 32.0, 33.0, 95.0)]
+    windows = latency_by_window(at, [10.0, 30.0, 5.0, 5.0, 5.0, 700.0], 100.0, 30.0)
+    assert [(w["from_s"], w["n"]) for w in windows] == [(0.0, 2), (30.0, 3), (90.0, 1)]
+    assert windows[0]["p50_ms"] == 20.0 and windows[2]["p99_ms"] == 700.0
+    assert latency_by_window([], [], 0.0, 30.0) == []
+
+
 def test_recorder_counts_answers_and_errors_by_kind() -> None:
     recorder = LatencyRecorder()
     recorder.record(12.0, got_recommendation=True)

@@ -36,7 +36,7 @@ from clients.loadtest.generator import GeneratorResult, LoadGenerator
 from clients.loadtest.loopback import NotLoopbackError, require_loopback_url
 from clients.loadtest.monitor import ResourceMonitor
 from clients.loadtest.server import ServerStartError, find_listening_pid, log_tail, start_server
-from clients.loadtest.stats import LatencyRecorder, summarize_latencies
+from clients.loadtest.stats import LatencyRecorder, latency_by_window, summarize_latencies
 from clients.simulated_patient.driver import DriveConfig
 from clients.simulated_patient.patients import PATIENT_KINDS, make_patients, provenance
 
@@ -328,6 +328,9 @@ def _run(
         "warming_up_answers": recorder.warming_up,
         "throughput_readings_per_s": round(recorder.n_ok / live_s, 2) if live_s > 0 else 0.0,
         "latency_ms": latency.as_dict(),
+        "latency_by_30s": latency_by_window(
+            recorder.answered_at, recorder.latencies_ms, timing.get("live_start", started), 30.0
+        ),
         "errors": recorder.n_errors,
         "errors_by_kind": dict(sorted(recorder.errors.items())),
         "missed_readings": missed,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -12,12 +13,14 @@ class LatencyRecorder:
     """Collects end-to-end latencies (ms) and error counts by kind."""
 
     latencies_ms: list[float] = field(default_factory=list)
+    answered_at: list[float] = field(default_factory=list)  # time.monotonic() of each answer
     errors: dict[str, int] = field(default_factory=dict)
     recommendations: int = 0
     warming_up: int = 0
 
     def record(self, latency_ms: float, *, got_recommendation: bool) -> None:
         self.latencies_ms.append(latency_ms)
+        self.answered_at.append(time.monotonic())
         if got_recommendation:
             self.recommendations += 1
         else:
@@ -69,3 +72,23 @@ def summarize_latencies(latencies_ms: list[float]) -> LatencySummary:
         p99_ms=round(float(p99), 2),
         max_ms=round(float(arr.max()), 2),
     )
+
+
+def latency_by_window(
+    answered_at: list[float], latencies_ms: list[float], start: float, window_s: float
+) -> list[dict[str, float | int]]:
+    """p50 / p99 of the answers in each ``window_s`` from ``start`` (a backlog shows as it builds and
+    drains: the first interval's priming, a steady state, or a queue that never clears)."""
+    if not answered_at:
+        return []
+    at = (np.asarray(answered_at) - start) // window_s
+    lat = np.asarray(latencies_ms, dtype=float)
+    out: list[dict[str, float | int]] = []
+    for k in np.unique(at[at >= 0]):
+        chunk = lat[at == k]
+        p50, p99 = np.percentile(chunk, [50, 99])
+        out.append(
+            {"from_s": round(float(k * window_s), 1), "n": int(chunk.size),
+             "p50_ms": round(float(p50), 1), "p99_ms": round(float(p99), 1)}
+        )  # fmt: skip
+    return out
