@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import Connection, bindparam, func, insert, or_, select, update
+from sqlalchemy import Connection, Insert, Table, Update, bindparam, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 
 from app.db.tables import (
@@ -104,7 +105,48 @@ def insert_rows(db: Session, rows: Sequence[Any]) -> None:
     table = type(rows[0]).__table__
     # An unset autoincrement key is left to the database; every other column is written as it is.
     keys = [c.key for c in table.columns if not (c.primary_key and getattr(rows[0], c.key) is None)]
-    db.execute(insert(table), [{k: getattr(row, k) for k in keys} for row in rows])
+    # On the transaction's connection, not through Session.execute (whose ORM layer cost several times
+    # the statement); the unit of work holds nothing unflushed here (the ingest writes Core first).
+    db.connection().execute(_insert_of(table), [{k: getattr(row, k) for k in keys} for row in rows])
+
+
+@functools.cache
+def _insert_of(table: Table) -> Insert:
+    """One INSERT object per table: SQLAlchemy compiles and caches it once instead of per call."""
+    return insert(table)
+
+
+@functools.cache
+def _advance_if_current(with_revision: bool, with_model_version: bool) -> Update:
+    """The ingest's conditional advance of the session row, built once per guard shape (bound values
+    only), so the hot path neither rebuilds the expression nor its cache key for every batch."""
+    c = _SESSIONS.c
+    guard = [
+        c.id == bindparam("b_id"),
+        c.status == "open",
+        c.last_seq.is_not_distinct_from(bindparam("b_last")),
+    ]
+    if with_revision:
+        guard.append(c.revision == bindparam("b_revision"))
+    if with_model_version:
+        guard.append(c.model_version_id == bindparam("b_model_version_id"))
+    return (
+        _SESSIONS.update()
+        .where(*guard)
+        .values(
+            last_seq=bindparam("b_new_last"),
+            readings_count=c.readings_count + bindparam("b_added"),
+            first_reading_time=func.coalesce(
+                c.first_reading_time, bindparam("b_first_time", type_=c.first_reading_time.type)
+            ),
+            updated_at=bindparam("b_now", type_=c.updated_at.type),
+        )
+    )
+
+
+_STAMP = select(
+    _SESSIONS.c.status, _SESSIONS.c.last_seq, _SESSIONS.c.model_version_id, _SESSIONS.c.revision
+).where(_SESSIONS.c.id == bindparam("b_id"))
 
 
 @dataclass(frozen=True)
@@ -120,11 +162,7 @@ class SessionStamp:
 
 def session_stamp(db: Session | Connection, session_id: str) -> SessionStamp | None:
     """The session's stamp (one primary-key read of four columns), or None if there is no such session."""
-    row = db.execute(
-        select(
-            SessionRow.status, SessionRow.last_seq, SessionRow.model_version_id, SessionRow.revision
-        ).where(SessionRow.id == session_id)
-    ).first()
+    row = db.execute(_STAMP, {"b_id": session_id}).first()
     return None if row is None else SessionStamp(str(row[0]), row[1], str(row[2]), int(row[3]))
 
 
@@ -165,24 +203,20 @@ def append_readings(
     """
     if not rows:
         return True
-    # A Core UPDATE on the table: the ORM's bulk-update path costs more than the statement itself.
-    c = _SESSIONS.c
-    guard = [c.id == session_id, c.status == "open", c.last_seq.is_not_distinct_from(expected_last_seq)]
-    if expected_revision is not None:
-        guard.append(c.revision == expected_revision)
-    if expected_model_version_id is not None:
-        guard.append(c.model_version_id == expected_model_version_id)
-    result = db.execute(
-        _SESSIONS.update()
-        .where(*guard)
-        .values(
-            last_seq=rows[-1].seq,
-            readings_count=c.readings_count + len(rows),
-            first_reading_time=func.coalesce(
-                c.first_reading_time, bindparam("first_time", first_time, type_=c.first_reading_time.type)
-            ),
-            updated_at=now,
-        )
+    # A Core UPDATE on the table, built once (the ORM's bulk-update path, and rebuilding the statement
+    # per batch, cost several times the statement itself).
+    result = db.connection().execute(
+        _advance_if_current(expected_revision is not None, expected_model_version_id is not None),
+        {
+            "b_id": session_id,
+            "b_last": expected_last_seq,
+            "b_revision": expected_revision,
+            "b_model_version_id": expected_model_version_id,
+            "b_new_last": rows[-1].seq,
+            "b_added": len(rows),
+            "b_first_time": first_time,
+            "b_now": now,
+        },
     )
     if getattr(result, "rowcount", 0) != 1:
         return False
