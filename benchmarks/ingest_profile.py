@@ -86,16 +86,6 @@ class StageTimer:
 
         setattr(owner, attr, timed)
 
-    def wrap_context(self, owner: Any, attr: str, name: str) -> None:
-        original: Callable[..., Any] = getattr(owner, attr)
-
-        @contextmanager
-        def timed(*args: Any, **kwargs: Any) -> Iterator[Any]:
-            with self.stage(name), original(*args, **kwargs) as value:
-                yield value
-
-        setattr(owner, attr, timed)
-
 
 def _instrument(timer: StageTimer) -> None:
     timer.wrap(ingest, "ingest", "ingest (rest: classify, bookkeeping)")
@@ -106,7 +96,7 @@ def _instrument(timer: StageTimer) -> None:
     timer.wrap(MPCController, "_solve", "solve (sRBF-MPC, SLSQP)")
     timer.wrap(SessionSafety, "decide", "caps + supervisor")
     timer.wrap(ingest, "_recommendation_row", "recommendation record")
-    timer.wrap_context(Database, "write", "commit (SQLite, one fsync)")
+    timer.wrap(Database, "write_grouped", "commit (SQLite, one fsync)")  # the ingest's transaction
     timer.wrap(repo, "append_readings", "commit (SQLite, one fsync)")
     timer.wrap(frames, "recommendation", "push (frame + broker)")
     timer.wrap(alarms, "publish", "push (frame + broker)")
@@ -186,8 +176,28 @@ def _stage_table(sessions: int, readings: int) -> dict[str, Any]:
 
 
 def _proc_cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """utime + stime of ``pid`` and its children (the workers of `serve --workers N`, N = cores)."""
+    procs = [pid, *_children(pid)]
+    total = 0
+    for p in procs:
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += int(fields[11]) + int(fields[12])
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+def _children(pid: int) -> list[int]:
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            kids = (task / "children").read_text().split()
+        except OSError:
+            continue
+        for kid in map(int, kids):
+            out += [kid, *_children(kid)]
+    return out
 
 
 def _whole_server(sessions: int, readings: int) -> dict[str, Any]:
