@@ -114,8 +114,9 @@ def escalate_due(ctx: ServiceContext, runtime: PatientRuntime, now: datetime) ->
     runtime.next_escalation_check_s = now.timestamp() + until_next_s
     if not due:
         return
-    pushes = []
-    with ctx.db.write() as db:
+
+    def escalate(db: Session) -> list[tuple[AlarmRow, bool, Escalation]]:
+        pushes = []
         for row, count, waited_s in due:
             # The count is stored with the alarm: another worker or instance (or this watchdog's previous
             # owner) that sent this escalation already makes this a no-op, so each goes out once.
@@ -139,6 +140,11 @@ def escalate_due(ctx: ServiceContext, runtime: PatientRuntime, now: datetime) ->
             )
             push = repo.silenced_until(db, row.session_id, row.type, now) is None
             pushes.append((row, push, escalation))
+        return pushes
+
+    # Grouped with the ingest's commits: a ward whose alarms came due together (a mass-casualty
+    # simulation) shares their fsyncs instead of queueing a transaction per session ahead of them.
+    pushes = ctx.db.write_grouped(escalate)
     for row, push, escalation in pushes:
         if push:
             ctx.broker.publish(row.session_id, frames.alarm(row, escalation=escalation))

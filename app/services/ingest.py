@@ -460,8 +460,8 @@ def stale_check(ctx: ServiceContext, runtime: PatientRuntime) -> None:
             return  # readings keep arriving elsewhere while this copy catches up: not stale
         if not runtime.open:
             return
-        with ctx.db.write() as db:
-            stored = alarms.store_specs(db, runtime.session_id, decision.alarms, now)
+        specs = decision.alarms
+        stored = ctx.db.write_grouped(lambda db: alarms.store_specs(db, runtime.session_id, specs, now))
         alarms.note_stored(runtime, stored)
         # The stale decision is not a new recommendation (no new reading); its fallback rides on the frame.
         fallback = StaleFallback(
