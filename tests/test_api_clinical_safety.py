@@ -155,6 +155,14 @@ def test_a_rebleed_after_recovery_raises_a_new_below_floor_alarm(
     assert below[1]["after_seq"] > WINDOW + len(bleed) + len(recovered)
 
 
+def _raise_urgent_alarm(
+    client: TestClient, admin: dict[str, str], clock: ManualClock, session_id: str
+) -> list[dict[str, Any]]:
+    """A window of MAP ~55 mmHg (below the floor): the session's urgent alarms it raised."""
+    send(client, clock, session_id, admin, [55.0 + 0.3 * (k % 3) for k in range(WINDOW)], start=0)
+    return [a for a in alarms_of(client, session_id, admin) if a["level"] == "urgent"]
+
+
 def test_an_unacknowledged_urgent_alarm_escalates_on_the_stream_and_in_the_audit(
     client: TestClient, admin: dict[str, str], clock: ManualClock, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -171,8 +179,7 @@ def test_an_unacknowledged_urgent_alarm_escalates_on_the_stream_and_in_the_audit
             real_publish(sid, frame, *rest, **kw),
         ),
     )
-    send(client, clock, s["id"], admin, [55.0 + 0.3 * (k % 3) for k in range(WINDOW)], start=0)
-    urgent = [a for a in alarms_of(client, s["id"], admin) if a["level"] == "urgent"]
+    urgent = _raise_urgent_alarm(client, admin, clock, s["id"])
     assert [a["type"] for a in urgent] == ["measured_below_floor"]
     runtime = ctx.registry.get(s["id"])
     clock.set(datetime.fromisoformat(urgent[0]["created_at"].replace("Z", "+00:00")) + timedelta(seconds=61))
@@ -206,8 +213,7 @@ def test_the_watchdog_reads_a_sessions_alarms_again_only_when_one_is_due(
     s = new_session(client, admin, safety={"escalate_after_min": 1.0})
     script(client, s["id"], ScriptedController(10.0))
     ctx = client.app.state.ctx
-    send(client, clock, s["id"], admin, [55.0 + 0.3 * (k % 3) for k in range(WINDOW)], start=0)
-    urgent = [a for a in alarms_of(client, s["id"], admin) if a["level"] == "urgent"]
+    urgent = _raise_urgent_alarm(client, admin, clock, s["id"])
     created = datetime.fromisoformat(urgent[0]["created_at"].replace("Z", "+00:00"))
     runtime = ctx.registry.get(s["id"])
     reads: list[str] = []

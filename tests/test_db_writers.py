@@ -6,6 +6,7 @@ import multiprocessing
 import stat
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from sqlalchemy import event, text
@@ -18,30 +19,39 @@ THREADS = 12
 WRITES_PER_THREAD = 15
 
 
+def _run_in_threads(writer: Callable[[int], None]) -> list[BaseException]:
+    """``writer(k)`` for k < THREADS, started together; what any of them raised."""
+    errors: list[BaseException] = []
+    start = threading.Barrier(THREADS)
+
+    def run(k: int) -> None:
+        start.wait()
+        try:
+            writer(k)
+        except BaseException as exc:  # collected: the caller's assertion names it
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(k,)) for k in range(THREADS)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return errors
+
+
 def test_concurrent_writers_never_meet_the_busy_timeout(tmp_path: Path) -> None:
     # busy_timeout 0: without the in-process lock the second concurrent BEGIN IMMEDIATE fails at once.
     db = Database(make_engine(f"sqlite:///{tmp_path / 'w.db'}", busy_timeout_ms=0))
     with db.write() as s:
         s.execute(text("CREATE TABLE t (thread INTEGER, n INTEGER)"))
-    errors: list[BaseException] = []
-    start = threading.Barrier(THREADS)
 
     def writer(k: int) -> None:
-        start.wait()
-        try:
-            for n in range(WRITES_PER_THREAD):
-                with db.write() as s:
-                    s.execute(text("INSERT INTO t VALUES (:k, :n)"), {"k": k, "n": n})
-                    time.sleep(0.001)  # hold the transaction open so writers overlap
-        except BaseException as exc:  # collected: the assertion below names it
-            errors.append(exc)
+        for n in range(WRITES_PER_THREAD):
+            with db.write() as s:
+                s.execute(text("INSERT INTO t VALUES (:k, :n)"), {"k": k, "n": n})
+                time.sleep(0.001)  # hold the transaction open so writers overlap
 
-    threads = [threading.Thread(target=writer, args=(k,)) for k in range(THREADS)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert errors == []
+    assert _run_in_threads(writer) == []
     with db.read() as s:
         assert s.execute(text("SELECT count(*) FROM t")).scalar_one() == THREADS * WRITES_PER_THREAD
     db.dispose()
@@ -77,30 +87,19 @@ def _count_commits(db: Database) -> list[int]:
 def test_concurrent_grouped_writers_share_commits_and_all_land(tmp_path: Path) -> None:
     db = _table_db(tmp_path / "g.db")
     commits = _count_commits(db)
-    start = threading.Barrier(THREADS)
-    errors: list[BaseException] = []
     returned: list[tuple[int, int]] = []
 
     def writer(k: int) -> None:
-        start.wait()
-        try:
-            for n in range(WRITES_PER_THREAD):
+        for n in range(WRITES_PER_THREAD):
 
-                def work(s: Session, k: int = k, n: int = n) -> tuple[int, int]:
-                    s.execute(text("INSERT INTO t VALUES (:k, :n)"), {"k": k, "n": n})
-                    time.sleep(0.001)  # as long as a real batch's statements: writers pile up behind it
-                    return k, n
+            def work(s: Session, k: int = k, n: int = n) -> tuple[int, int]:
+                s.execute(text("INSERT INTO t VALUES (:k, :n)"), {"k": k, "n": n})
+                time.sleep(0.001)  # as long as a real batch's statements: writers pile up behind it
+                return k, n
 
-                returned.append(db.write_grouped(work))
-        except BaseException as exc:
-            errors.append(exc)
+            returned.append(db.write_grouped(work))
 
-    threads = [threading.Thread(target=writer, args=(k,)) for k in range(THREADS)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert errors == []
+    assert _run_in_threads(writer) == []
     assert sorted(returned) == [(k, n) for k in range(THREADS) for n in range(WRITES_PER_THREAD)]
     with db.read() as s:
         stored = s.execute(text("SELECT k, n FROM t ORDER BY k, n")).all()

@@ -70,26 +70,6 @@ def get_session(db: Session, session_id: str, *, for_update: bool = False) -> Se
     return db.get(SessionRow, session_id, with_for_update=for_update or None, populate_existing=for_update)
 
 
-def advance_session(
-    db: Session, session_id: str, last_seq: int, added: int, first_time: datetime | None, now: datetime
-) -> None:
-    """After new readings: last seq, count, first reading time (kept once set), updated_at; one UPDATE."""
-    first_reading_time = SessionRow.__table__.c.first_reading_time
-    db.execute(
-        update(SessionRow)
-        .where(SessionRow.id == session_id)
-        .values(
-            last_seq=last_seq,
-            readings_count=SessionRow.readings_count + added,
-            first_reading_time=func.coalesce(
-                first_reading_time, bindparam("first_time", first_time, type_=first_reading_time.type)
-            ),
-            updated_at=now,
-        ),
-        execution_options={"synchronize_session": False},
-    )
-
-
 _SESSIONS = SessionRow.metadata.tables[SessionRow.__tablename__]
 
 
