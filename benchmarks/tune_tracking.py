@@ -30,6 +30,7 @@ _FIELDS = {
     "conf": "confidence",
     "tau": "reference_tau_min",
     "ed": "estimate_disturbance",  # ed0: no disturbance estimate (d = 0)
+    "up": "above_target_weight",  # up3: MAP above target weighs 3 x
 }
 # settings of the disturbance estimate (DisturbanceConfig), not of the controller
 _DISTURBANCE_FIELDS = {

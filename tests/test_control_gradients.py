@@ -10,7 +10,14 @@ from hypothesis import strategies as st
 
 from models.control.config import ControllerConfig
 from models.control.network import NumpyUVAESSM, _expm1_nonpositive, _gemv_rows
-from models.control.problem import CostTerms, Linearisation, evaluate, gauss_newton_scaling, rbf_basis
+from models.control.problem import (
+    CostTerms,
+    Linearisation,
+    evaluate,
+    gauss_newton_scaling,
+    rbf_basis,
+    tracking_cost,
+)
 from models.control.uncertainty import unscented_moments
 from models.ssm.uvae_ssm import UVAESSM
 from tests.control_helpers import monotone_model, random_model
@@ -200,3 +207,32 @@ def test_gauss_newton_scaling_whitens_the_cost_hessian() -> None:
         * (cfg.q * g.T @ g + TERMS.q_terminal * g_end.T @ g_end + TERMS.r * basis.T @ basis + TERMS.s * dm.T @ dm)
     )
     np.testing.assert_allclose(scaling.T @ hessian @ scaling, np.eye(cfg.n_basis), atol=1e-6)
+
+
+def test_asymmetric_cost_gradient_matches_finite_differences() -> None:
+    """MAP above target weighs ``above`` x: the cost and its gradient stay exact on both sides."""
+    cfg = ControllerConfig()
+    model = NumpyUVAESSM(monotone_model())
+    rng = np.random.default_rng(5)
+    mu_x, _ = model.encode(55.0 + rng.normal(0, 2, 20), np.full(20, 30.0))
+    basis = rbf_basis(HORIZON, cfg.n_basis, cfg.epsilon)
+    w = np.linalg.pinv(basis) @ np.full(HORIZON, 40.0)
+    centre = model.rollout(mu_x, basis @ w, with_jacobian=False).mu_mmhg[0]
+    # a path the prediction crosses at every step: errors of both signs, none near 0
+    path = centre + np.where(np.arange(HORIZON) % 2 == 0, 1.5, -1.5)
+    symmetric = CostTerms(r=0.02, u_ref_ml_min=35.0, s=0.02, q_terminal=30.0, target_path=path)
+    asymmetric = CostTerms(r=0.02, u_ref_ml_min=35.0, s=0.02, q_terminal=30.0, target_path=path, above=3.0)
+
+    def at(v: np.ndarray, terms: CostTerms):  # type: ignore[no-untyped-def]
+        roll = model.rollout(mu_x, basis @ v, with_jacobian=True)
+        assert roll.dmu_du is not None
+        return evaluate(cfg, basis, v, 25.0, roll.mu_mmhg[0], roll.dmu_du[0], None, terms)
+
+    ev = at(w, asymmetric)
+    _assert_close(ev.grad_w, _central_difference(lambda v: np.array(at(v, asymmetric).cost), w))
+    assert ev.cost == pytest.approx(tracking_cost(cfg, basis @ w, centre, 25.0, asymmetric), rel=1e-12)
+    # the steps above the path (odd steps: error +1.5) cost 3 x, the others as before
+    error = centre - path
+    above = error > 0.0
+    extra = 2.0 * cfg.q * np.sum(error[above] ** 2) + 2.0 * 30.0 * error[-1] ** 2 * above[-1]
+    assert ev.cost - at(w, symmetric).cost == pytest.approx(extra / (cfg.q * HORIZON), rel=1e-9)

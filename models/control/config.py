@@ -45,6 +45,11 @@ class ControllerConfig:
     # time constant (a reference trajectory) instead of a step; 0 tracks the step. Below the floor the
     # path starts at the floor, so a hypotensive patient is brought up at full speed.
     reference_tau_min: float = 0.0
+    # tracking mode: the weight on predicted MAP *above* the target (or path), as a multiple of q. Fluid
+    # cannot be taken back, so MAP above target decays only as fast as the patient loses it, while MAP
+    # below target is corrected at once; a 2-min horizon does not see that persistence. 1 is symmetric;
+    # 5 was chosen on tuning seeds 100-102 (docs/closed_loop.md, "Asymmetric tracking weight").
+    above_target_weight: float = 5.0
     # None: by mode (tracking estimates the disturbance, paper predicts from the infusion only, d = 0)
     estimate_disturbance: bool | None = None
 
@@ -66,6 +71,8 @@ class ControllerConfig:
             raise ValueError(f"cost_mode must be one of {COST_MODES}, got {self.cost_mode!r}")
         if not (np.isfinite(self.reference_tau_min) and self.reference_tau_min >= 0.0):
             raise ValueError(f"reference_tau_min must be finite and >= 0, got {self.reference_tau_min}")
+        if not (np.isfinite(self.above_target_weight) and self.above_target_weight > 0.0):
+            raise ValueError(f"above_target_weight must be finite and > 0, got {self.above_target_weight}")
         if self.epsilon <= 0.0 or self.max_iter < 1 or self.max_outer < 1:
             raise ValueError("epsilon, max_iter and max_outer must be positive")
 

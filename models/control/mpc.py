@@ -386,7 +386,7 @@ class MPCController:
         centre_ref, dcentre_ref = _centre(model, mu_x, basis @ w_ref, d)
         first = evaluate(cfg, basis, w_ref, prev, centre_ref, dcentre_ref, lin, terms)
         # the Gauss-Newton Hessian at the start point defines the variables y: w = w_ref + T y
-        scaling = gauss_newton_scaling(cfg, basis, dcentre_ref, terms)
+        scaling = gauss_newton_scaling(cfg, basis, dcentre_ref, terms, centre_ref)
         cache[np.zeros(n_w).tobytes()] = first
 
         def at(v: np.ndarray) -> Evaluation:

@@ -6,8 +6,11 @@ variable: it is obtained by exact shooting through the transition network (docs/
 
 Cost, normalised by ``Q * Nh`` so that SLSQP's tolerances mean the same thing at any target:
 
-    J = [Q sum (mean_j - target)^2 + Q_T (mean_Nh - target)^2 + R sum (u_j - u_ref)^2
+    J = [Q sum a_j (mean_j - target)^2 + Q_T a_Nh (mean_Nh - target)^2 + R sum (u_j - u_ref)^2
          + S sum (u_j - u_{j-1})^2] / (Q Nh) + rho * s
+
+with ``a_j = above_target_weight`` where the predicted mean is above the target and 1 below (1 in
+``paper`` mode): piecewise quadratic with a continuous gradient, so SLSQP's smoothness holds.
 
 ``paper`` mode is the paper's eq. 16 (``u_ref = 0``, ``Q_T = 0``): R pulls the rate towards zero, so
 MAP settles below target. ``tracking`` mode sets ``u_ref`` to the steady-state rate that holds the
@@ -83,6 +86,7 @@ class CostTerms:
     s: float
     q_terminal: float
     target_path: np.ndarray | None = None  # per-step target (reference trajectory); None: the constant target
+    above: float = 1.0  # weight multiple on errors above the target (1: symmetric)
 
     @classmethod
     def of(
@@ -99,11 +103,18 @@ class CostTerms:
             config.tracking_s,
             config.terminal_q,
             reference_path(config, current_mmhg),
+            config.above_target_weight,
         )
 
     def error(self, config: ControllerConfig, centre: np.ndarray) -> np.ndarray:
         """The predicted MAP's distance from the target (or from the reference path)."""
         return centre - (config.target_mmhg if self.target_path is None else self.target_path)
+
+    def error_weights(self, error: np.ndarray) -> np.ndarray | None:
+        """``a_j`` per step, or None when the cost is symmetric (the plain sums, bit for bit as before)."""
+        if self.above == 1.0:
+            return None
+        return np.where(error > 0.0, self.above, 1.0)
 
 
 @dataclass
@@ -124,9 +135,11 @@ def tracking_cost(
     """The normalised cost without the slack (used by the solver and by the fallback's ranking)."""
     du = np.diff(u, prepend=previous_rate)
     error = terms.error(config, centre)
+    a = terms.error_weights(error)
+    weighted = error if a is None else a * error
     raw = (
-        config.q * np.sum(error**2)
-        + terms.q_terminal * error[-1] ** 2
+        config.q * np.sum(weighted * error)
+        + terms.q_terminal * (error[-1] ** 2 if a is None else a[-1] * error[-1] ** 2)
         + terms.r * np.sum((u - terms.u_ref_ml_min) ** 2)
         + terms.s * np.sum(du**2)
     )
@@ -152,10 +165,12 @@ def evaluate(
     norm = 1.0 / (config.q * config.horizon)
     du = np.diff(u, prepend=previous_rate)
     error = terms.error(config, centre)
+    a = terms.error_weights(error)
+    weighted = error if a is None else a * error  # d/de of a e^2 / 2, continuous at e = 0
     offset = u - terms.u_ref_ml_min
     cost = norm * (
-        config.q * error @ error
-        + terms.q_terminal * error[-1] ** 2
+        config.q * weighted @ error
+        + terms.q_terminal * (error[-1] ** 2 if a is None else a[-1] * error[-1] ** 2)
         + terms.r * offset @ offset
         + terms.s * du @ du
     )
@@ -163,8 +178,8 @@ def evaluate(
     d_smooth = du.copy()
     d_smooth[:-1] -= du[1:]
     grad_u = norm * (
-        2.0 * config.q * (dcentre_du.T @ error)
-        + 2.0 * terms.q_terminal * error[-1] * dcentre_du[-1]
+        2.0 * config.q * (dcentre_du.T @ weighted)
+        + 2.0 * terms.q_terminal * weighted[-1] * dcentre_du[-1]
         + 2.0 * terms.r * offset
         + 2.0 * terms.s * d_smooth
     )
@@ -180,7 +195,11 @@ def evaluate(
 
 
 def gauss_newton_scaling(
-    config: ControllerConfig, basis: np.ndarray, dcentre_du: np.ndarray, terms: CostTerms
+    config: ControllerConfig,
+    basis: np.ndarray,
+    dcentre_du: np.ndarray,
+    terms: CostTerms,
+    centre: np.ndarray | None = None,
 ) -> np.ndarray:
     """``T`` with ``w = w_ref + T y`` making the cost's Gauss-Newton Hessian the identity in ``y``.
 
@@ -190,10 +209,12 @@ def gauss_newton_scaling(
     norm = 2.0 / (config.q * config.horizon)
     g = dcentre_du @ basis
     dm = difference_matrix(config.horizon) @ basis
+    a = None if centre is None else terms.error_weights(terms.error(config, centre))
+    ga = g if a is None else a[:, None] * g  # the asymmetric weights at the start point
     g_end = g[-1:]
     hessian = norm * (
-        config.q * g.T @ g
-        + terms.q_terminal * g_end.T @ g_end
+        config.q * ga.T @ g
+        + terms.q_terminal * ga[-1:].T @ g_end
         + terms.r * basis.T @ basis
         + terms.s * dm.T @ dm
     )
