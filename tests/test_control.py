@@ -115,6 +115,29 @@ def test_the_controllers_infuse_when_map_is_low_and_stop_when_high(plant_model) 
         assert high.rate_ml_min < 1.0 and "u_min" in high.bound, kind
 
 
+def test_map_predicted_above_target_weighs_more_than_below(plant_model) -> None:  # type: ignore[no-untyped-def]
+    """Tracking mode: fluid cannot be taken back, so a plan that predicts MAP above the target is cut back
+    harder with the asymmetric weight; a plan that stays below the target is left as it was."""
+    symmetric = ControllerConfig(above_target_weight=1.0)
+    asymmetric = ControllerConfig()  # the default weight, 5
+    assert asymmetric.above_target_weight > 1.0
+    for level in (81.0, 83.0):  # above the target with fluid running: the prediction overshoots
+        sym = make_controller("srbf", plant_model, symmetric).solve(*window(level, 60.0, np.random.default_rng(0)), 60.0)
+        asym = make_controller("srbf", plant_model, asymmetric).solve(
+            *window(level, 60.0, np.random.default_rng(0)), 60.0
+        )
+        assert np.max(sym.mean_mmhg) > symmetric.target_mmhg
+        assert asym.rate_ml_min < sym.rate_ml_min - 1.0, level
+        assert np.sum(asym.planned_ml_min) < np.sum(sym.planned_ml_min), level
+        assert np.max(asym.mean_mmhg) < np.max(sym.mean_mmhg), level
+    below = [
+        make_controller("srbf", plant_model, cfg).solve(*window(76.0, 30.0, np.random.default_rng(0)), 30.0)
+        for cfg in (symmetric, asymmetric)
+    ]
+    assert np.max(below[0].mean_mmhg) < symmetric.target_mmhg
+    np.testing.assert_array_equal(below[0].planned_ml_min, below[1].planned_ml_min)
+
+
 # ---- the chance constraint --------------------------------------------------------------------------
 def test_margins_shrink_as_the_required_confidence_rises(plant_model) -> None:  # type: ignore[no-untyped-def]
     y, u = window(72.0, 30.0, np.random.default_rng(5))
