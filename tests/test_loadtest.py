@@ -64,6 +64,7 @@ def test_free_port_is_bindable() -> None:
         (["--url", "http://127.0.0.1:1"], "--url needs --token"),
         (["--scenarios", "9"], "unknown scenario"),
         (["--accelerate", "-1"], "--accelerate must be a positive number"),
+        (["--duration", "10", "--ramp", "20"], "--ramp must be in 0..--duration (10) s"),
     ],
 )
 def test_bad_options_fail_cleanly_before_any_load(args: list[str], message: str) -> None:
@@ -152,7 +153,7 @@ def test_a_real_bounded_run_reports_and_stops_by_itself(transport: str) -> None:
     """20 patients at 3x speed for 20 s against a service the load test starts and stops itself."""
     out = subprocess.run(
         [sys.executable, "-m", "clients.loadtest", "--patients", "20", "--duration", "20", "--accelerate", "3",
-         "--transport", transport, "--json"],
+         "--transport", transport, "--ramp", "4", "--json"],
         capture_output=True, text=True, timeout=400, check=False,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-2000:]
@@ -346,7 +347,7 @@ def test_against_the_fake_service_every_reading_is_answered_and_the_cpu_share_re
 ) -> None:
     """30 patients, one reading each per second, 6 s: 5 live rounds of 30 (the first second primes)."""
     result = _loadtest("--url", fake_service, "--token", "x", "--patients", "30", "--duration", "6",
-                       "--accelerate", "6", "--transport", transport)  # fmt: skip
+                       "--accelerate", "6", "--transport", transport, "--ramp", "0")  # fmt: skip
     assert result["errors"] == 0, result["errors_by_kind"]
     assert result["missed_readings"] == 0
     assert result["readings_answered"] == result["recommendations"] == 150
@@ -361,7 +362,7 @@ def test_against_the_fake_service_every_reading_is_answered_and_the_cpu_share_re
 def test_each_patient_keeps_its_http_connection_with_affinity() -> None:
     """A bedside keeps its connection (and so its server worker): 30 patients on 5 connections."""
     with _started_fake_service() as url:  # its own: the counts are per service
-        result = _loadtest("--url", url, "--token", "x", "--patients", "30", "--duration", "6",
+        result = _loadtest("--url", url, "--token", "x", "--patients", "30", "--duration", "6", "--ramp", "0",
                            "--accelerate", "6", "--transport", "http", "--max-connections", "5")  # fmt: skip
         seen = httpx.get(f"{url}/fake/reading-connections", timeout=5).json()
     assert result["errors"] == 0 and result["readings_answered"] == 150
@@ -374,7 +375,7 @@ def test_patients_are_split_over_several_instances_and_their_cpu_summed(fake_ser
     answered, and the report carries both instances' CPU."""
     with _started_fake_service() as second:
         result = _loadtest("--url", f"{fake_service},{second}", "--token", "x", "--patients", "30",
-                           "--duration", "6", "--accelerate", "6")  # fmt: skip
+                           "--duration", "6", "--accelerate", "6", "--ramp", "0")  # fmt: skip
     assert result["errors"] == 0 and result["missed_readings"] == 0
     assert result["readings_answered"] == result["recommendations"] == 150
     assert result["resources"]["generator"]["sessions_opened"] == 30
@@ -395,7 +396,7 @@ def test_a_short_real_run_with_5_patients(real_service: Any, transport: str) -> 
     """5 patients at 3x speed (a reading every 2 s) for 8 s against the real service (shipped weights)."""
     result = _loadtest("--url", real_service.url, "--token", real_service.token,
                        "--server-pid", str(real_service.pid), "--patients", "5", "--duration", "8",
-                       "--accelerate", "3", "--transport", transport)  # fmt: skip
+                       "--accelerate", "3", "--transport", transport, "--ramp", "0")  # fmt: skip
     summary = {k: result[k] for k in ("errors_by_kind", "readings_answered", "missed_readings", "latency_ms")}
     assert result["errors"] == 0, summary
     # 3 live rounds of 5 when the service keeps up; a slow first solve on a loaded machine costs a round
@@ -413,6 +414,7 @@ class _SlowPrimeService:
     def __init__(self, prime_delay_s: float) -> None:
         self.prime_delay_s = prime_delay_s
         self.seqs: dict[str, list[int]] = {}
+        self.primed_at: dict[str, float] = {}  # monotonic arrival of each session's priming batch
 
     async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
@@ -428,6 +430,7 @@ class _SlowPrimeService:
                     sid, readings = path.split("/")[3], payload["readings"]
                     self.seqs[sid] += [r["seq"] for r in readings]
                     if len(readings) > 1:
+                        self.primed_at[sid] = time.monotonic()
                         await asyncio.sleep(self.prime_delay_s)
                     rec = {"id": "rec", "rate_ml_min": 12.5}
                     status, answer = 200, {"status": "ok", "recommendation": rec}
@@ -472,3 +475,42 @@ def test_no_live_reading_overtakes_the_priming_window_and_a_late_answer_is_a_mis
     assert recorder.recommendations == recorder.n_ok
     assert np.all(generator.p.rate == 12.5)  # the answered rate runs (control starts at minute 30)
     assert 0.0 < result.cpu_share < 1.0
+
+
+def test_patients_join_over_the_ramp_one_share_per_interval() -> None:
+    """--ramp: 12 patients over 3 intervals of 0.5 s: 4 priming batches per interval, each patient's live
+    readings starting one interval after its own window, in seq order, with no reading missed."""
+    from clients.loadtest.generator import LoadGenerator, ramp_interval_count
+    from clients.simulated_patient.driver import DriveConfig
+    from clients.simulated_patient.patients import make_patients
+
+    assert ramp_interval_count(0.0, 6.0) == 1 and ramp_interval_count(30.0, 6.0) == 5
+    assert ramp_interval_count(31.0, 6.0) == 6
+    service = _SlowPrimeService(prime_delay_s=0.0)
+    recorder = LatencyRecorder()
+    config = DriveConfig(duration_min=40.0, start_min=30.0, accelerate=12.0, transport="http",
+                         mode="closed_loop", record_infusions=False)  # fmt: skip
+    sims = make_patients(12, kind="cohort", scenarios=["1", "2"], seed=0)
+
+    async def scenario() -> Any:
+        server = await asyncio.start_server(service.handle, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        generator = LoadGenerator(
+            sims, config, base_url=f"http://127.0.0.1:{port}", token="t", recorder=recorder,
+            slots=2, ramp_intervals=3,
+        )  # fmt: skip
+        try:
+            return await generator.run(3.0)
+        finally:
+            server.close()
+
+    result = asyncio.run(scenario())
+    assert recorder.errors == {} and result.missed_readings == 0
+    interval = config.interval_s
+    first = min(service.primed_at.values())  # the first tick (the sessions were opened before it)
+    joined = sorted(int((t - first) // interval) for t in service.primed_at.values())
+    assert joined == [0] * 4 + [1] * 4 + [2] * 4
+    for seqs in service.seqs.values():
+        assert seqs[:20] == list(range(280, 300)) and seqs[20:] == list(range(300, 300 + len(seqs) - 20))
+    # 6 intervals in 3 s: a patient joining in interval m answers 6 - m - 1 live readings
+    assert recorder.n_ok == 4 * (5 + 4 + 3)

@@ -32,7 +32,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from clients.common.cli import fail, print_json
-from clients.loadtest.generator import GeneratorResult, LoadGenerator
+from clients.loadtest.generator import DEFAULT_RAMP_S, GeneratorResult, LoadGenerator, ramp_interval_count
 from clients.loadtest.loopback import NotLoopbackError, require_loopback_url
 from clients.loadtest.monitor import ResourceMonitor
 from clients.loadtest.server import ServerStartError, find_listening_pid, log_tail, start_server
@@ -108,6 +108,13 @@ def main(
     compute_workers: Annotated[
         int | None, typer.Option(help="RDSS_COMPUTE_WORKERS of the started service.")
     ] = None,
+    ramp: Annotated[
+        float,
+        typer.Option(
+            help="Seconds over which the patients join (each primes its encoder window in its own reading "
+            "interval; a spawn rate). 0: all prime in the first interval."
+        ),
+    ] = DEFAULT_RAMP_S,
 ) -> None:
     """Run a bounded load and report throughput, end-to-end latency, errors and the server's CPU and memory."""
     if not 1 <= patients <= MAX_PATIENTS:
@@ -122,6 +129,8 @@ def main(
         fail(f"--controller must be srbf, sq or q, got {controller!r}")
     if seed < 0:
         fail(f"--seed must be a non-negative integer, got {seed}")
+    if not (math.isfinite(ramp) and 0.0 <= ramp <= duration):
+        fail(f"--ramp must be in 0..--duration ({duration:g}) s, got {ramp}")
     if not 1 <= max_connections <= 1000:
         fail(f"--max-connections must be in 1..1000, got {max_connections}")
     if token_file is not None:
@@ -172,6 +181,7 @@ def main(
             started_server=False,
             max_connections=max_connections,
             connection_affinity=connection_affinity,
+            ramp_s=ramp,
         )
     else:
         # A capacity test, not an admission test: the service it starts admits all the run's sessions
@@ -196,6 +206,7 @@ def main(
                     started_server=True,
                     max_connections=max_connections,
                     connection_affinity=connection_affinity,
+                    ramp_s=ramp,
                 )
                 if _has_server_errors(result["errors_by_kind"]):
                     # The service's own account of its 5xx answers, before its temp dir is deleted.
@@ -221,8 +232,10 @@ def _run(
     started_server: bool,
     max_connections: int,
     connection_affinity: bool = True,
+    ramp_s: float = 0.0,
 ) -> dict[str, Any]:
     recorder = LatencyRecorder()
+    ramp_intervals = ramp_interval_count(ramp_s, config.interval_s)
     monitor = ResourceMonitor(server_pids)
     timing: dict[str, float] = {}
     # One generator per instance, on one event loop and one recorder: patient i goes to urls[i % n].
@@ -235,6 +248,7 @@ def _run(
             recorder=recorder,
             max_connections=max(1, max_connections // len(urls)),
             connection_affinity=connection_affinity,
+            ramp_intervals=ramp_intervals,
         )
         for k, u in enumerate(urls)
         if sims[k :: len(urls)]
@@ -315,6 +329,7 @@ def _run(
         "patients": len(sims),
         "transport": config.transport,
         "http_connections": {"max": max_connections, "affinity": connection_affinity},
+        "ramp": {"s": ramp_s, "intervals": ramp_intervals},
         "controller": config.controller,
         "service_model_version": model_version,
         "accelerate": config.accelerate,

@@ -15,6 +15,8 @@ same closed loop, same missed-reading rule), organised for cost rather than per 
 
 Step k of a patient (simulated time k * 0.1 min) is sent at its k-th live tick. Its first tick sends
 the fast-forwarded encoder window as one batch (not timed); the live readings follow, one per tick.
+Patients join over ``ramp_intervals`` reading intervals (each group's members spread evenly over
+them), so the priming batches of a ward are spread over that many intervals.
 Latency runs from the tick's scheduled time to the parsed answer. A patient with a reading still in
 flight at its tick does not send: it lives through the tick at its running rate and the tick counts
 as a **missed reading** (as in the driver: a monitor with one request in flight). A reading with no
@@ -49,6 +51,9 @@ from clients.simulated_patient.driver import (
 from clients.simulated_patient.patients import SimulatedPatient
 
 DEFAULT_SLOTS = 60  # ticks per reading interval (100 ms apart at the real 6-s cadence)
+# The patients join over 30 s (5 reading intervals at 6 s), not all in the first interval: a ward does
+# not fast-forward 1000 encoder windows into the same 6 s, and the load test is not about that burst.
+DEFAULT_RAMP_S = 30.0
 AFFINITY_IDLE_S = 30.0  # a patient's connection is reused after up to this idle (reading interval: 6 s)
 
 
@@ -148,6 +153,11 @@ class _Patients:
     priming: list[bool] = field(default_factory=list)  # the in-flight request is the priming batch
 
 
+def ramp_interval_count(ramp_s: float, interval_s: float) -> int:
+    """The reading intervals the patients join over: ``ceil(ramp_s / interval_s)``, at least 1."""
+    return max(1, math.ceil(ramp_s / interval_s - 1e-9))
+
+
 class LoadGenerator:
     """Drives ``sims`` against ``base_url`` (see the module docstring); ``await run()`` once."""
 
@@ -163,6 +173,7 @@ class LoadGenerator:
         connection_affinity: bool = True,
         slots: int = DEFAULT_SLOTS,
         setup_concurrency: int = 16,
+        ramp_intervals: int = 1,
     ) -> None:
         if not sims:
             raise ValueError("need at least one patient")
@@ -180,6 +191,11 @@ class LoadGenerator:
         self.connection_affinity = connection_affinity
         self.slots = max(1, min(slots, len(self.sims)))
         self.setup_concurrency = setup_concurrency
+        if ramp_intervals < 1:
+            raise ValueError(f"ramp_intervals must be >= 1, got {ramp_intervals}")
+        # Patients join over this many reading intervals (a spawn rate): each primes in its own
+        # interval, so the 20-reading priming batches of a whole ward do not land in one interval.
+        self.ramp_intervals = ramp_intervals
         self.batch: PatientBatch = make_batch([s.patient for s in self.sims])
         n = len(self.sims)
         self.p = _Patients(
@@ -354,10 +370,16 @@ class LoadGenerator:
                 await asyncio.sleep(delay)
             group = groups[j % self.slots]
             if len(group):
-                if j < self.slots:
-                    self._prime(group)
-                else:
-                    self._tick(group, scheduled, first=j < 2 * self.slots)
+                # member r of a group joins in interval floor(r R / m): it primes then, its first live
+                # reading follows one interval later
+                joins = (np.arange(len(group)) * self.ramp_intervals) // len(group)
+                interval = j // self.slots
+                if np.any(joins == interval):
+                    self._prime(group[joins == interval])
+                if np.any(joins == interval - 1):
+                    self._tick(group[joins == interval - 1], scheduled, first=True)
+                if np.any(joins < interval - 1):
+                    self._tick(group[joins < interval - 1], scheduled, first=False)
             self.ticks += 1
             j += 1
 
