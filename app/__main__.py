@@ -79,7 +79,7 @@ def serve(
         "timeout_keep_alive": settings.keep_alive_s,
     }
     if count == 1:
-        uvicorn.run(create_app(settings, migrate=False), workers=1, **options)  # migrated just above
+        uvicorn.run(create_app(settings, migrate=False, served=True), workers=1, **options)  # migrated just above
         return
     _serve_workers(settings, count, options)
 

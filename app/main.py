@@ -19,6 +19,7 @@ from app.db.engine import Database, make_engine
 from app.db.migrate import upgrade
 from app.observability import metrics
 from app.observability.logs import RequestLog
+from app.runtime import heap
 from app.runtime.broker import EventBroker
 from app.runtime.clock import Clock, SystemClock
 from app.runtime.jobs import JobRunner
@@ -158,9 +159,12 @@ def create_app(
     clock: Clock | None = None,
     migrate: bool = True,
     worker: bool = False,
+    served: bool = False,
 ) -> FastAPI:
     """``migrate=False``: the caller has brought the database to head (``python -m app serve``).
-    ``worker``: one of `serve --workers N`'s processes (``worker_app``)."""
+    ``worker``: one of `serve --workers N`'s processes (``worker_app``). ``served``: the process exists
+    to serve this app (`serve`), so it may freeze its startup heap (app/runtime/heap.py); tests that
+    build many apps in one process leave it off."""
     settings = settings or Settings()
     clock = clock or SystemClock()
 
@@ -168,6 +172,10 @@ def create_app(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         ctx = await to_thread.run_sync(lambda: build_context(settings, clock, migrate=migrate))
         await to_thread.run_sync(lambda: start(ctx, worker=worker))
+        if served:
+            heap.watch_pauses()
+            frozen = heap.freeze_startup_heap()
+            log.info("startup heap frozen: %d objects out of every garbage collection", frozen)
         app.state.ctx = ctx  # read through app.api.deps.service_context (typed)
         metrics.LIVE.track(ctx)
         watching = asyncio.create_task(_watchdog(ctx))
@@ -242,4 +250,4 @@ def worker_app() -> FastAPI:
     configure_json_logs(settings.log_level)
     # uvicorn's access log stays off (the app logs one event per request); configure() re-enabled it
     logging.getLogger("uvicorn.access").propagate = False
-    return create_app(settings, migrate=False, worker=True)
+    return create_app(settings, migrate=False, worker=True, served=True)

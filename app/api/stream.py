@@ -178,9 +178,8 @@ async def _read_loop(conn: _Connection, ctx: ServiceContext, token: str, session
         message = await conn.ws.receive()
         if message["type"] == "websocket.disconnect":
             raise WebSocketDisconnect(message.get("code", 1000))
-        principal = await to_thread.run_sync(
-            streams.recheck, ctx, token
-        )  # revoked since the last frame: 1008
+        # the token is re-checked on every frame (revoked since the last one: 1008), in the same trip
+        # to a worker thread as the reading itself
         await conn.send(
-            await to_thread.run_sync(streams.reading, ctx, principal, session_id, message.get("text"))
+            await to_thread.run_sync(streams.checked_reading, ctx, token, session_id, message.get("text"))
         )

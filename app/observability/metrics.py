@@ -52,6 +52,13 @@ RECOMMENDATIONS = Counter(
     ["controller", "fallback_reason"],
     registry=REGISTRY,
 )
+GC_PAUSE_SECONDS = Histogram(
+    "rdss_gc_pause_seconds",
+    "Garbage-collector pauses of this process, by generation (2: a full collection, every thread waits).",
+    ["generation"],
+    buckets=(0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5),
+    registry=REGISTRY,
+)
 SOLVE_SECONDS = Histogram(
     "rdss_solve_seconds",
     "Controller solve time as the solver reports it.",

@@ -83,6 +83,11 @@ def recheck(ctx: ServiceContext, token: str) -> Principal:
         raise TokenRejected(exc.detail) from None
 
 
+def checked_reading(ctx: ServiceContext, token: str, session_id: str, raw: str | None) -> AckFrame | ErrorFrame:
+    """The token re-checked, then the frame: one trip to a worker thread per reading, not two."""
+    return reading(ctx, recheck(ctx, token), session_id, raw)
+
+
 def reading(
     ctx: ServiceContext, principal: Principal, session_id: str, raw: str | None
 ) -> AckFrame | ErrorFrame:

@@ -1,0 +1,40 @@
+"""The served process's garbage collector: pauses measured, the startup heap out of every collection."""
+
+from __future__ import annotations
+
+import gc
+import subprocess
+import sys
+
+
+def test_collections_are_timed_into_the_pause_histogram() -> None:
+    from app.observability.metrics import GC_PAUSE_SECONDS, REGISTRY
+    from app.runtime import heap
+
+    heap.watch_pauses()
+    heap.watch_pauses()  # once per process, however often it is asked
+    assert sum(cb is heap._on_gc for cb in gc.callbacks) == 1
+    before = REGISTRY.get_sample_value("rdss_gc_pause_seconds_count", {"generation": "2"}) or 0.0
+    gc.collect()
+    after = REGISTRY.get_sample_value("rdss_gc_pause_seconds_count", {"generation": "2"})
+    assert after == before + 1
+    assert GC_PAUSE_SECONDS is not None
+
+
+def test_a_frozen_startup_heap_makes_a_full_collection_walk_only_what_came_later() -> None:
+    """In a child process (a freeze is for the life of the process): after the freeze, a full collection
+    still frees new cyclic garbage but no longer walks the objects that were alive at startup."""
+    code = """
+import gc, time
+from app.runtime import heap
+ballast = [[i] for i in range(300_000)]  # the startup heap: long-lived objects
+gc.collect()
+t = time.perf_counter(); gc.collect(); walked = time.perf_counter() - t
+frozen = heap.freeze_startup_heap()
+t = time.perf_counter(); gc.collect(); after = time.perf_counter() - t
+class Node: pass
+a, b = Node(), Node(); a.other, b.other = b, a; del a, b  # new cyclic garbage
+print(frozen >= 300_000, after < walked / 5, gc.collect() >= 2)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.split() == ["True", "True", "True"], out.stdout + out.stderr
