@@ -174,6 +174,7 @@ def create_app(
         await to_thread.run_sync(lambda: start(ctx, worker=worker))
         if served:
             heap.watch_pauses()
+            heap.set_thresholds(settings.gc_young_threshold, settings.gc_full_every)
             frozen = heap.freeze_startup_heap()
             log.info("startup heap frozen: %d objects out of every garbage collection", frozen)
         app.state.ctx = ctx  # read through app.api.deps.service_context (typed)

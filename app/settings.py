@@ -229,6 +229,26 @@ class Settings(BaseSettings):
         ),
     )
 
+    gc_young_threshold: int = Field(
+        default=50_000,
+        ge=100,
+        le=10_000_000,
+        description=(
+            "Allocations between young garbage collections in a served process (Python's default: 700). "
+            "Under load a request's objects outlive a few young collections at 700 and are promoted, and the "
+            "promoted count is what triggers full collections, which stop a worker for 0.1-1 s at a few "
+            "hundred sessions (`rdss_gc_pause_seconds`)."
+        ),
+    )
+    gc_full_every: int = Field(
+        default=100,
+        ge=1,
+        le=100_000,
+        description=(
+            "Middle-generation collections between two full collections at most (Python's default: 10)."
+        ),
+    )
+
     ws_fanout: Literal["local", "postgres"] = Field(
         default="local",
         description=(

@@ -383,3 +383,22 @@ def test_workers_go_down_with_a_sigkilled_parent(server: Server) -> None:
     assert not alive, alive
     with pytest.raises(httpx.TransportError):
         httpx.get(f"{server.base}/healthz", timeout=2)
+
+
+def test_every_worker_froze_its_startup_heap_and_times_its_collections(server: Server) -> None:
+    """`serve` processes freeze their startup heap (app/runtime/heap.py): each worker's /metrics shows
+    the full collection of the freeze in rdss_gc_pause_seconds; the thresholds are the service's."""
+    seen: dict[int, float] = {}
+    for _ in range(READINGS_CAP):
+        response = httpx.get(f"{server.base}/metrics", timeout=30)
+        assert response.status_code == 200
+        pid = server.pid_of(response.headers["x-request-id"])
+        full = [
+            line for line in response.text.splitlines()
+            if line.startswith('rdss_gc_pause_seconds_count{generation="2"}')
+        ]  # fmt: skip
+        assert full, "no full-collection pauses measured"
+        seen[pid] = float(full[0].split()[-1])
+        if len(seen) >= WORKERS:
+            break
+    assert len(seen) >= WORKERS and all(count >= 1 for count in seen.values()), seen
