@@ -371,23 +371,9 @@ def test_the_load_test_finds_the_parent_and_counts_the_workers(server: Server) -
     assert find_listening_pid(port) == server.proc.pid
 
 
-def test_workers_go_down_with_a_sigkilled_parent(server: Server) -> None:
-    """Last in the module: kill -9 of the parent leaves no worker serving the port (it is a crash, as
-    with one process)."""
-    workers = server.workers()
-    assert len(workers) >= WORKERS, workers
-    os.kill(server.proc.pid, signal.SIGKILL)
-    server.proc.wait(timeout=10)
-
-    _, alive = psutil.wait_procs(workers, timeout=10)
-    assert not alive, alive
-    with pytest.raises(httpx.TransportError):
-        httpx.get(f"{server.base}/healthz", timeout=2)
-
-
 def test_every_worker_froze_its_startup_heap_and_times_its_collections(server: Server) -> None:
     """`serve` processes freeze their startup heap (app/runtime/heap.py): each worker's /metrics shows
-    the full collection of the freeze in rdss_gc_pause_seconds; the thresholds are the service's."""
+    the full collection of the freeze in rdss_gc_pause_seconds."""
     seen: dict[int, float] = {}
     for _ in range(READINGS_CAP):
         response = httpx.get(f"{server.base}/metrics", timeout=30)
@@ -402,3 +388,18 @@ def test_every_worker_froze_its_startup_heap_and_times_its_collections(server: S
         if len(seen) >= WORKERS:
             break
     assert len(seen) >= WORKERS and all(count >= 1 for count in seen.values()), seen
+
+
+def test_workers_go_down_with_a_sigkilled_parent(server: Server) -> None:
+    """Last in the module: kill -9 of the parent leaves no worker serving the port (it is a crash, as
+    with one process)."""
+    workers = server.workers()
+    assert len(workers) >= WORKERS, workers
+    os.kill(server.proc.pid, signal.SIGKILL)
+    server.proc.wait(timeout=10)
+
+    _, alive = psutil.wait_procs(workers, timeout=10)
+    assert not alive, alive
+    with pytest.raises(httpx.TransportError):
+        httpx.get(f"{server.base}/healthz", timeout=2)
+
