@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import logging
 import os
+import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -173,6 +174,9 @@ def create_app(
         ctx = await to_thread.run_sync(lambda: build_context(settings, clock, migrate=migrate))
         await to_thread.run_sync(lambda: start(ctx, worker=worker))
         if served:
+            # a thread waiting for the GIL (a commit between two statements, under the write lock) waits
+            # at most this long behind a CPU-bound one (a solve)
+            sys.setswitchinterval(settings.gil_switch_interval_ms / 1000.0)
             heap.watch_pauses()
             heap.set_thresholds(settings.gc_young_threshold, settings.gc_full_every)
             frozen = heap.freeze_startup_heap()

@@ -249,6 +249,16 @@ class Settings(BaseSettings):
         ),
     )
 
+    gil_switch_interval_ms: float = Field(
+        default=1.0,
+        gt=0,
+        le=100,
+        description=(
+            "How long a served process's thread may hold the GIL while others wait (Python's default: 5 ms). "
+            "A commit releases the GIL at every statement and must win it back from the solves each time, "
+            "while it holds the database's write lock."
+        ),
+    )
     ws_fanout: Literal["local", "postgres"] = Field(
         default="local",
         description=(

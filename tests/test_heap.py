@@ -38,3 +38,31 @@ print(frozen >= 300_000, after < walked / 5, gc.collect() >= 2)
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.split() == ["True", "True", "True"], out.stdout + out.stderr
+
+
+def test_a_served_app_tunes_its_process_and_a_test_app_does_not(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """`serve` builds its app with ``served=True``: the lifespan sets the GIL switch interval and the
+    collector's thresholds from the settings and freezes the startup heap. In a child process, since
+    all three are the process's; an app built as the tests build it leaves the process alone."""
+    code = f"""
+import gc, sys
+from pathlib import Path
+from fastapi.testclient import TestClient
+from app.main import create_app
+from app.settings import Settings
+
+def state():
+    return sys.getswitchinterval(), gc.get_threshold(), gc.get_freeze_count()
+
+before = state()
+settings = Settings(data_dir=Path({str(tmp_path / "plain")!r}))
+with TestClient(create_app(settings)):
+    plain = state()
+settings = Settings(data_dir=Path({str(tmp_path / "served")!r}), gil_switch_interval_ms=2.0,
+                    gc_young_threshold=40000, gc_full_every=50)
+with TestClient(create_app(settings, served=True)):
+    served = state()
+print(plain == before, served[0] == 0.002, served[1] == (40000, 10, 50), served[2] > 100000)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+    assert out.stdout.split()[-4:] == ["True", "True", "True", "True"], out.stdout + out.stderr[-2000:]
