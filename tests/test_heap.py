@@ -8,7 +8,7 @@ import sys
 
 
 def test_collections_are_timed_into_the_pause_histogram() -> None:
-    from app.observability.metrics import GC_PAUSE_SECONDS, REGISTRY
+    from app.observability.metrics import REGISTRY
     from app.runtime import heap
 
     heap.watch_pauses()
@@ -18,7 +18,6 @@ def test_collections_are_timed_into_the_pause_histogram() -> None:
     gc.collect()
     after = REGISTRY.get_sample_value("rdss_gc_pause_seconds_count", {"generation": "2"})
     assert after == before + 1
-    assert GC_PAUSE_SECONDS is not None
 
 
 def test_a_frozen_startup_heap_makes_a_full_collection_walk_only_what_came_later() -> None:

@@ -440,25 +440,23 @@ class _SlowPrimeService:
             writer.close()
 
 
-def test_no_live_reading_overtakes_the_priming_window_and_a_late_answer_is_a_missed_reading() -> None:
-    """Readings every 0.5 s; the priming batch is answered after 0.8 s: each patient misses its first
-    live tick (the window is still in flight), sends every later one, and the service sees each
-    session's seqs in order with the one missed seq left out."""
+def _drive_against(service: _SlowPrimeService, patients: int, **generator_options: Any) -> tuple[Any, Any, Any]:
+    """3 s of readings every 0.5 s (12x the cadence, minute 30 on) from ``patients`` cohort patients
+    against ``service`` on a loopback port: (the generator's result, the generator, its recorder)."""
     from clients.loadtest.generator import LoadGenerator
     from clients.simulated_patient.driver import DriveConfig
     from clients.simulated_patient.patients import make_patients
 
-    service = _SlowPrimeService(prime_delay_s=0.8)
     recorder = LatencyRecorder()
     config = DriveConfig(duration_min=40.0, start_min=30.0, accelerate=12.0, transport="http",
                          mode="closed_loop", record_infusions=False)  # fmt: skip
-    sims = make_patients(3, kind="cohort", scenarios=["1", "2"], seed=0)
+    sims = make_patients(patients, kind="cohort", scenarios=["1", "2"], seed=0)
 
     async def scenario() -> Any:
         server = await asyncio.start_server(service.handle, "127.0.0.1", 0)
         port = server.sockets[0].getsockname()[1]
         generator = LoadGenerator(
-            sims, config, base_url=f"http://127.0.0.1:{port}", token="t", recorder=recorder
+            sims, config, base_url=f"http://127.0.0.1:{port}", token="t", recorder=recorder, **generator_options
         )
         try:
             return await generator.run(3.0), generator
@@ -466,6 +464,15 @@ def test_no_live_reading_overtakes_the_priming_window_and_a_late_answer_is_a_mis
             server.close()
 
     result, generator = asyncio.run(scenario())
+    return result, generator, recorder
+
+
+def test_no_live_reading_overtakes_the_priming_window_and_a_late_answer_is_a_missed_reading() -> None:
+    """Readings every 0.5 s; the priming batch is answered after 0.8 s: each patient misses its first
+    live tick (the window is still in flight), sends every later one, and the service sees each
+    session's seqs in order with the one missed seq left out."""
+    service = _SlowPrimeService(prime_delay_s=0.8)
+    result, generator, recorder = _drive_against(service, 3)
     assert recorder.errors == {}
     assert result.sessions_opened == 3 and result.missed_readings == 3
     for seqs in service.seqs.values():
@@ -480,33 +487,14 @@ def test_no_live_reading_overtakes_the_priming_window_and_a_late_answer_is_a_mis
 def test_patients_join_over_the_ramp_one_share_per_interval() -> None:
     """--ramp: 12 patients over 3 intervals of 0.5 s: 4 priming batches per interval, each patient's live
     readings starting one interval after its own window, in seq order, with no reading missed."""
-    from clients.loadtest.generator import LoadGenerator, ramp_interval_count
-    from clients.simulated_patient.driver import DriveConfig
-    from clients.simulated_patient.patients import make_patients
+    from clients.loadtest.generator import ramp_interval_count
 
     assert ramp_interval_count(0.0, 6.0) == 1 and ramp_interval_count(30.0, 6.0) == 5
     assert ramp_interval_count(31.0, 6.0) == 6
     service = _SlowPrimeService(prime_delay_s=0.0)
-    recorder = LatencyRecorder()
-    config = DriveConfig(duration_min=40.0, start_min=30.0, accelerate=12.0, transport="http",
-                         mode="closed_loop", record_infusions=False)  # fmt: skip
-    sims = make_patients(12, kind="cohort", scenarios=["1", "2"], seed=0)
-
-    async def scenario() -> Any:
-        server = await asyncio.start_server(service.handle, "127.0.0.1", 0)
-        port = server.sockets[0].getsockname()[1]
-        generator = LoadGenerator(
-            sims, config, base_url=f"http://127.0.0.1:{port}", token="t", recorder=recorder,
-            slots=2, ramp_intervals=3,
-        )  # fmt: skip
-        try:
-            return await generator.run(3.0)
-        finally:
-            server.close()
-
-    result = asyncio.run(scenario())
+    result, generator, recorder = _drive_against(service, 12, slots=2, ramp_intervals=3)
     assert recorder.errors == {} and result.missed_readings == 0
-    interval = config.interval_s
+    interval = generator.config.interval_s
     first = min(service.primed_at.values())  # the first tick (the sessions were opened before it)
     joined = sorted(int((t - first) // interval) for t in service.primed_at.values())
     assert joined == [0] * 4 + [1] * 4 + [2] * 4

@@ -359,6 +359,9 @@ class LoadGenerator:
 
     async def _ticks(self, groups: list[IntArray], stop_at: float) -> None:
         period = self.config.interval_s / self.slots
+        # member r of a group of m joins in interval floor(r R / m): it primes then, and its first live
+        # reading follows one interval later (fixed for the run: computed once, not at every tick)
+        joined = [(np.arange(len(group)) * self.ramp_intervals) // max(len(group), 1) for group in groups]
         t0 = time.monotonic()  # not loop.time(): uvloop's clock ticks in whole milliseconds
         j = 0
         while True:
@@ -369,11 +372,11 @@ class LoadGenerator:
             if delay > 0:
                 await asyncio.sleep(delay)
             group = groups[j % self.slots]
-            if len(group):
-                # member r of a group joins in interval floor(r R / m): it primes then, its first live
-                # reading follows one interval later
-                joins = (np.arange(len(group)) * self.ramp_intervals) // len(group)
-                interval = j // self.slots
+            interval = j // self.slots
+            if len(group) and interval > self.ramp_intervals:  # all joined, each had its first tick
+                self._tick(group, scheduled, first=False)
+            elif len(group):
+                joins = joined[j % self.slots]
                 if np.any(joins == interval):
                     self._prime(group[joins == interval])
                 if np.any(joins == interval - 1):
