@@ -6,11 +6,12 @@ from __future__ import annotations
 
 import asyncio
 import secrets
+import time
 from pathlib import Path
 
 from anyio import to_thread
 
-from app.runtime.pg_broker import PostgresBroker, decode, encode
+from app.runtime.pg_broker import PostgresBroker, decode, decode_header, encode
 from app.schemas.stream import AckFrame, ErrorFrame, ServerFrame
 from tests import pg
 
@@ -30,6 +31,40 @@ def test_payloads_round_trip_and_compress() -> None:
     payload = encode("o", "s", big)
     assert payload is not None and payload[0] == "z" and decode(payload) == ("o", "s", big)
     assert encode("o", "s", _error(secrets.token_hex(8000))) is None
+
+
+def test_the_header_names_the_session_without_parsing_the_frame() -> None:
+    payload = encode("origin1", "ses_7", _ack(4), previous_seq=3) or ""
+    assert decode_header(payload)[:3] == ("origin1", "ses_7", 3)
+    assert decode_header(encode("o", "ses_8", _ack(5)) or "")[:3] == ("o", "ses_8", None)
+    # a receiver reads the header only: a body it never parses cannot break it
+    assert decode_header("jo\nses_9\n\n{not json")[:3] == ("o", "ses_9", None)
+
+
+def test_publish_queues_and_returns_while_the_database_does_not_answer() -> None:
+    """The NOTIFY is off the request path: an ingest thread never waits for an unreachable database;
+    the frames it could not send are counted, its own subscribers still get them."""
+    broker = PostgresBroker("postgresql+psycopg://nobody@127.0.0.1:1/none", reconnect_s=0.1)
+    broker.start(timeout_s=0.2)
+
+    async def scenario() -> None:
+        local = broker.subscribe("ses_1")
+        started = time.monotonic()
+        for seq in range(50):
+            broker.publish("ses_1", _ack(seq))
+        assert time.monotonic() - started < 0.5
+        assert [(await asyncio.wait_for(local.queue.get(), 5)).frame.seq for _ in range(50)] == list(
+            range(50)
+        )
+
+    try:
+        asyncio.run(scenario())
+        deadline = time.monotonic() + 10
+        while broker.dropped < 50 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert broker.dropped == 50 and broker.pending() == 0
+    finally:
+        broker.close()
 
 
 def test_a_frame_reaches_the_other_instances_subscribers_once() -> None:
@@ -62,6 +97,13 @@ def test_a_frame_reaches_the_other_instances_subscribers_once() -> None:
     try:
         asyncio.run(scenario())
         assert a.dropped == 1 and b.dropped == 0
+        # b has no socket for a third session: a's frame for it is dropped unread there
+        skipped = b.skipped
+        a.publish("ses_3", _ack(1))
+        deadline = time.monotonic() + 10
+        while b.skipped == skipped and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert b.skipped == skipped + 1
     finally:
         a.close()
         b.close()

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from datetime import UTC, datetime
+from typing import Any
 
 import pytest
 from alembic.autogenerate import compare_metadata
@@ -124,6 +125,49 @@ def test_the_engine_uses_a_bounded_pool_and_no_sqlite_pieces() -> None:
         assert conn.execute(text("SELECT current_setting('application_name')")).scalar() == "rdss"
         assert conn.execute(text("SHOW lock_timeout")).scalar() == "15s"
     engine.dispose()
+
+
+def test_an_idle_connection_the_server_closed_is_replaced_and_a_busy_one_is_not_pinged(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Connections idle past PG_PING_AFTER_IDLE_S are pinged at checkout: one the server terminated is
+    replaced, not handed out. One in use a moment ago goes out without a ping (the hot path's saving):
+    if the server closed it meanwhile, that statement fails as a disconnect and the pool starts afresh."""
+    import time
+
+    from sqlalchemy.exc import DBAPIError
+
+    import app.db.engine as engine_module
+
+    pg.require_server()
+    killer = make_engine(pg.server_url())
+
+    def terminate(pid: int) -> None:
+        with killer.connect() as other:
+            other.execute(text("SELECT pg_terminate_backend(:pid)"), {"pid": pid})
+            other.commit()
+
+    def backend_pid(engine: Any) -> int:
+        with engine.connect() as conn:
+            return int(conn.execute(text("SELECT pg_backend_pid()")).scalar_one())
+
+    busy = make_engine(pg.server_url(), pool_size=1, max_overflow=0)  # the default idle limit (2 s)
+    terminate(backend_pid(busy))
+    with pytest.raises(DBAPIError) as failed, busy.connect() as conn:
+        conn.execute(text("SELECT 1"))
+    assert failed.value.connection_invalidated
+    assert backend_pid(busy) > 0  # the next checkout connects afresh
+    busy.dispose()
+
+    monkeypatch.setattr(engine_module, "PG_PING_AFTER_IDLE_S", 0.05)
+    idle = make_engine(pg.server_url(), pool_size=1, max_overflow=0)
+    victim = backend_pid(idle)
+    assert backend_pid(idle) == victim  # reused
+    terminate(victim)
+    time.sleep(0.2)
+    assert backend_pid(idle) != victim  # pinged, replaced: no error reached the caller
+    idle.dispose()
+    killer.dispose()
 
 
 def test_urls_and_settings() -> None:

@@ -1,6 +1,7 @@
 """Stateless instances: two service instances (two ``create_app``) on one database, each holding its own
 cache of the session's runtime, checked against the stored stamp (last_seq, model version, revision)
-before every ingest (app/services/cache.py). On SQLite the two share one database file; on PostgreSQL
+by the conditional append at every ingest's commit, and read before answers that do not reach it
+(app/services/cache.py). On SQLite the two share one database file; on PostgreSQL
 one database (both_backends).
 """
 
@@ -262,29 +263,32 @@ def test_a_model_swapped_by_another_instance_is_used_from_the_next_reading(
 def test_a_commit_lost_to_another_instance_is_rebuilt_and_retried(
     pair: tuple[TestClient, TestClient], admin: dict[str, str], clock: ManualClock, monkeypatch: Any
 ) -> None:
-    """a commits between b's freshness check and b's append: b's append writes nothing, b rebuilds and
-    tries again, so b's reading is stored once after a's (or answered as a's duplicate)."""
+    """a commits while b works on a batch with its cached copy (b reads no stamp first): b's append writes
+    nothing, b rebuilds and tries again, so b's reading is stored once after a's (or answered as a's
+    duplicate)."""
+    from app.services import ingest
+
     a, b = pair
     s = new_session(a, admin, fine_tune={"enabled": False})
     for seq in range(WARM_UP):
         send(b, clock, s["id"], admin, seq)
-    real = cache.read_stamp
+    real = ingest._classify
     interleave: list[int] = []
 
-    def read_then_let_a_commit(ctx: ServiceContext, session_id: str) -> Any:
-        stamp = real(ctx, session_id)
+    def classify_then_let_a_commit(ctx: ServiceContext, runtime: Any, batch: Any) -> Any:
+        out = real(ctx, runtime, batch)
         if ctx is ctx_of(b) and interleave:
             seq = interleave.pop()
             clock.set(T0 + timedelta(seconds=6 * seq))
             assert post(a, s["id"], admin, [reading(seq, 70.0 + seq % 5)]).status_code == 200
-        return stamp
+        return out
 
-    monkeypatch.setattr(cache, "read_stamp", read_then_let_a_commit)
+    monkeypatch.setattr(ingest, "_classify", classify_then_let_a_commit)
     rebuilt = rebuilds_on(ctx_of(b), monkeypatch)
     interleave.append(WARM_UP)
     out = send(b, clock, s["id"], admin, WARM_UP + 1)  # b's view: last seq WARM_UP - 1
     assert out["accepted"] == 1 and out["recommendation"]["after_seq"] == WARM_UP + 1
-    assert rebuilt == [s["id"]]  # the check passed, the append lost, one rebuild, the retry won
+    assert rebuilt == [s["id"]]  # the append lost, one rebuild, the retry won
     interleave.append(WARM_UP + 2)
     out = send(b, clock, s["id"], admin, WARM_UP + 2)  # the same reading a stored meanwhile
     assert (
@@ -489,11 +493,12 @@ def test_a_result_of_a_job_another_instance_took_over_is_dropped(
         assert repo.count_fine_tuned_versions(db, s["id"]) == 0
 
 
-def test_the_sole_instance_of_an_sqlite_file_reads_no_stamp_per_batch(
+def test_an_ingest_reads_no_stamp_while_its_copy_is_current(
     settings: Settings, clock: ManualClock, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The embedded default (one instance per SQLite file) skips the per-batch stamp read; a shared
-    database (PostgreSQL, or RDSS_SHARED_DATABASE=true) reads it once per batch."""
+    """Accepted batches read no stamp on either backend, shared or not (the conditional append checks
+    it at the commit); on a shared database a batch of repeats, whose answer does not reach the append,
+    reads it once."""
     reads: list[str] = []
     real = cache.read_stamp
     monkeypatch.setattr(cache, "read_stamp", lambda ctx, sid: (reads.append(sid), real(ctx, sid))[1])
@@ -502,6 +507,45 @@ def test_the_sole_instance_of_an_sqlite_file_reads_no_stamp_per_batch(
         sid = new_session(client, admin)["id"]
         for seq in range(3):
             send(client, clock, sid, admin, seq)
+        assert reads == []
+        again = post(client, sid, admin, [reading(2, 70.0 + 2 % 5)])
+        assert again.status_code == 200 and again.json()["duplicates"] == 1
         shared = cache.database_shared(ctx_of(client))
     assert shared == (ctx_of(client).db.backend != "sqlite")
-    assert len(reads) == (3 if shared else 0)
+    assert len(reads) == (1 if shared else 0)
+
+
+def test_a_batch_refused_by_a_stale_copy_is_judged_again_on_the_stored_session(
+    pair: tuple[TestClient, TestClient], admin: dict[str, str], clock: ManualClock
+) -> None:
+    """b's copy is behind (a took readings since): a reading b's copy would refuse as a jump of more than
+    a day past its last one is judged against the stored session after one rebuild, and accepted."""
+    from app.services.timecheck import MAX_FORWARD_JUMP_S
+
+    a, b = pair
+    s = new_session(a, admin, fine_tune={"enabled": False})
+    for seq in range(WARM_UP):
+        send(b, clock, s["id"], admin, seq)
+    step = timedelta(seconds=0.9 * MAX_FORWARD_JUMP_S)
+    last_time = T0 + timedelta(seconds=6 * (WARM_UP - 1))
+    for seq in (WARM_UP, WARM_UP + 1):  # a's two readings, each less than a day after the one before
+        last_time += step
+        clock.set(last_time)
+        r = a.post(
+            f"/v1/sessions/{s['id']}/readings",
+            json={"readings": [{**reading(seq, 71.0), "time": last_time.isoformat()}]},
+            headers=admin,
+        )
+        assert r.status_code == 200, r.text
+    clock.set(last_time + timedelta(seconds=6))
+    r = b.post(
+        f"/v1/sessions/{s['id']}/readings",
+        json={
+            "readings": [
+                {**reading(WARM_UP + 2, 72.0), "time": (last_time + timedelta(seconds=6)).isoformat()}
+            ]
+        },
+        headers=admin,
+    )  # 1.8 days after the newest reading b's copy holds
+    assert r.status_code == 200 and r.json()["accepted"] == 1, r.text
+    assert stored_seqs(ctx_of(a), s["id"])[-3:] == [WARM_UP, WARM_UP + 1, WARM_UP + 2]

@@ -18,7 +18,7 @@ is acknowledged before it is durable.
 PostgreSQL (``postgresql+psycopg://...``; a bare ``postgresql://`` is taken to mean psycopg 3): none of
 the SQLite pieces apply. Writers run concurrently (READ COMMITTED); what must not race between writers
 or between service instances (a session's readings, claiming a job) takes row locks in
-``app.db.repositories``. The pool is a bounded QueuePool with pre-ping and recycling; every connection
+``app.db.repositories``. The pool is a bounded QueuePool with a ping of idle connections and recycling; every connection
 runs with ``TimeZone=UTC`` (the tables store naive UTC, see ``app.db.tables.UTCDateTime``) and a
 ``lock_timeout`` (PG_LOCK_TIMEOUT_MS).
 """
@@ -37,6 +37,7 @@ from typing import Any, Generic, TypeVar
 
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import DisconnectionError
 from sqlalchemy.orm import Session
 
 from app import jsonsafe
@@ -53,6 +54,9 @@ PG_POOL_SIZE = 10
 PG_POOL_OVERFLOW = 40
 PG_POOL_TIMEOUT_S = 30.0
 PG_POOL_RECYCLE_S = 1800
+# A pooled connection idle for longer than this is pinged before it is handed out (see
+# _ping_idle_connections); one in use a moment ago is not.
+PG_PING_AFTER_IDLE_S = 2.0
 # A writer waits at most this long for a row (or the migration lock) another transaction holds, then
 # fails, instead of hanging a request thread behind a stuck instance; every transaction here is short.
 PG_LOCK_TIMEOUT_MS = 15000
@@ -106,7 +110,7 @@ def make_engine(
 
 
 def _make_postgres_engine(url: str, *, pool_size: int, max_overflow: int) -> Engine:
-    return create_engine(
+    engine = create_engine(
         url,
         connect_args={
             "options": f"-c TimeZone=UTC -c lock_timeout={PG_LOCK_TIMEOUT_MS}",
@@ -116,11 +120,36 @@ def _make_postgres_engine(url: str, *, pool_size: int, max_overflow: int) -> Eng
         max_overflow=max_overflow,
         pool_timeout=PG_POOL_TIMEOUT_S,
         pool_recycle=PG_POOL_RECYCLE_S,
-        pool_pre_ping=True,  # a connection the server (or a failover) closed is replaced, not handed out
         pool_use_lifo=True,  # idle connections beyond the busy few can time out on the server side
         json_serializer=jsonsafe.dumps,
         json_deserializer=jsonsafe.loads,
     )
+    _ping_idle_connections(engine, PG_PING_AFTER_IDLE_S)
+    return engine
+
+
+def _ping_idle_connections(engine: Engine, idle_s: float) -> None:
+    """Pre-ping, but only connections idle for more than ``idle_s``: a connection the server (or a
+    failover) closed is replaced, not handed out, without a round trip on every checkout of the hot
+    path (LIFO keeps its few busy connections in use). A connection that breaks while in use raises a
+    disconnect, which SQLAlchemy turns into invalidating the pool, as it does with pre-ping."""
+
+    @event.listens_for(engine, "checkin")
+    def _on_checkin(_dbapi_conn: Any, record: Any) -> None:
+        record.info["rdss_idle_since"] = time.monotonic()
+
+    @event.listens_for(engine, "checkout")
+    def _on_checkout(dbapi_conn: Any, record: Any, _proxy: Any) -> None:
+        since = record.info.get("rdss_idle_since")
+        if since is None or time.monotonic() - since <= idle_s:
+            return  # new (it just connected) or in use a moment ago
+        try:
+            with dbapi_conn.cursor() as cur:
+                cur.execute("SELECT 1")
+            if not dbapi_conn.autocommit:
+                dbapi_conn.rollback()  # the ping opened a transaction: end it before handing it out
+        except Exception as exc:
+            raise DisconnectionError("the pooled connection did not answer its ping") from exc
 
 
 def _install_sqlite_pragmas(engine: Engine, busy_timeout_ms: int) -> None:

@@ -191,19 +191,31 @@ def is_current(ctx: ServiceContext, runtime: PatientRuntime) -> bool:
     return read_stamp(ctx, runtime.session_id) == stamp_of(runtime)
 
 
+def raise_if_stale(ctx: ServiceContext, runtime: PatientRuntime) -> None:
+    """On a shared database: ``StaleRuntime`` if the stored stamp moved past this copy (one read). For
+    answers an optimistic ingest gives without reaching the conditional append (a refused batch, a
+    batch of repeats): they must not be judged against a stale copy."""
+    if database_shared(ctx) and not is_current(ctx, runtime):
+        raise StaleRuntime(runtime.session_id)
+
+
 def database_shared(ctx: ServiceContext) -> bool:
     """Whether other instances may write this database (RDSS_SHARED_DATABASE; default: not on SQLite)."""
     shared = ctx.settings.shared_database
     return shared if shared is not None else ctx.db.backend != "sqlite"
 
 
-def refresh(ctx: ServiceContext, runtime: PatientRuntime) -> None:
+def refresh(ctx: ServiceContext, runtime: PatientRuntime, *, optimistic: bool = False) -> None:
     """Make ``runtime`` current (caller holds its lock): one read of the stored stamp; a rebuild if it
     differs (another instance took readings, swapped the model, changed settings or closed it). The sole
-    instance of a database only checks a runtime it marked behind itself (``invalidate``)."""
+    instance of a database only checks a runtime it marked behind itself (``invalidate``).
+
+    ``optimistic`` (the ingest path, whose conditional append checks the same stamp at its commit and
+    raises ``StaleRuntime``): no read here either; a stale copy costs one wasted solve and a rebuild
+    when it happens, instead of a round trip before every batch when it does not."""
     if not runtime.open:
         raise Conflict("the session is closed", code="session_closed")
-    if not database_shared(ctx):
+    if optimistic or not database_shared(ctx):
         if runtime.revision < 0:
             rebuild(ctx, runtime)
         return

@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session
 
 from app.db import repositories as repo
 from app.db.tables import AlarmRow, ReadingRow, RecommendationRow
-from app.errors import Conflict, Invalid, NotReady
+from app.errors import Conflict, Invalid, NotReady, ServiceError
 from app.ids import new_id
 from app.observability import metrics
 from app.runtime.patient import PatientRuntime
@@ -60,10 +60,12 @@ def ingest(
         raise Invalid(f"at most {ctx.settings.max_batch_readings} readings per batch", field="readings")
     runtime = open_runtime_checked(ctx, principal, session_id, *INGEST_ROLES)
     with runtime.lock:
-        # The runtime is this instance's cache: check it against the stored stamp (one primary-key
-        # read), rebuild it if another instance moved the session on. If another instance still commits
-        # between this check and ours, the conditional append refuses (StaleRuntime): rebuild, try again.
-        cache.refresh(ctx, runtime)
+        # The runtime is this instance's cache of the stored session. It is checked against the stored
+        # stamp where that matters, not before every batch: the conditional append checks the stamp at
+        # its commit, and if another instance moved the session on (readings, a model swap, settings,
+        # a close) it writes nothing and raises StaleRuntime: rebuild, try again. Answers that do not
+        # reach the append (a refused batch, repeats) read the stamp first (cache.raise_if_stale).
+        cache.refresh(ctx, runtime, optimistic=True)
         for attempt in range(1, INGEST_ATTEMPTS + 1):
             try:
                 return _ingest_locked(ctx, principal, runtime, batch)
@@ -81,8 +83,13 @@ def ingest(
 def _ingest_locked(
     ctx: ServiceContext, principal: Principal, runtime: PatientRuntime, batch: Sequence[ReadingIn]
 ) -> IngestOut:
-    new, duplicates = _classify(ctx, runtime, batch)
+    try:
+        new, duplicates = _classify(ctx, runtime, batch)
+    except ServiceError:
+        cache.raise_if_stale(ctx, runtime)  # judged against a stale copy: rebuild and judge again
+        raise
     if not new:
+        cache.raise_if_stale(ctx, runtime)
         metrics.DUPLICATES.inc(len(duplicates))
         return _original_result(ctx, runtime, batch, duplicates)
     # The safety monitor learns from each reading before the commit; if anything fails before the

@@ -35,7 +35,13 @@ from clients.common.cli import fail, print_json
 from clients.loadtest.generator import DEFAULT_RAMP_S, GeneratorResult, LoadGenerator, ramp_interval_count
 from clients.loadtest.loopback import NotLoopbackError, require_loopback_url
 from clients.loadtest.monitor import ResourceMonitor
-from clients.loadtest.server import ServerStartError, find_listening_pid, log_tail, start_server
+from clients.loadtest.server import (
+    ServerStartError,
+    TokenCreateError,
+    find_listening_pid,
+    log_tail,
+    start_servers,
+)
 from clients.loadtest.stats import LatencyRecorder, latency_by_window, summarize_latencies
 from clients.simulated_patient.driver import DriveConfig
 from clients.simulated_patient.patients import PATIENT_KINDS, make_patients, provenance
@@ -43,6 +49,7 @@ from clients.simulated_patient.patients import PATIENT_KINDS, make_patients, pro
 MAX_PATIENTS = 2000
 MAX_DURATION_S = 3600.0
 HARD_STOP_GRACE_S = 60.0
+MAX_INSTANCES = 4
 TARGET_P99_MS = 250.0
 GENERATOR_CPU_TARGET = 0.25  # the generator's own CPU at 1000 patients: at most a quarter of a core
 GENERATOR_CPU_TARGET_PATIENTS = 1000
@@ -115,6 +122,20 @@ def main(
             "interval; a spawn rate). 0: all prime in the first interval."
         ),
     ] = DEFAULT_RAMP_S,
+    database_url: Annotated[
+        str | None,
+        typer.Option(
+            help="RDSS_DATABASE_URL of the started service (default: SQLite in its temp dir); an empty "
+            "PostgreSQL database for --instances > 1 (the run leaves its sessions open)."
+        ),
+    ] = None,
+    instances: Annotated[
+        int,
+        typer.Option(
+            help="Service instances to start on --database-url (each RDSS_WORKERS=1, WebSocket fan-out "
+            "over PostgreSQL); the patients are split over them round-robin."
+        ),
+    ] = 1,
 ) -> None:
     """Run a bounded load and report throughput, end-to-end latency, errors and the server's CPU and memory."""
     if not 1 <= patients <= MAX_PATIENTS:
@@ -131,6 +152,12 @@ def main(
         fail(f"--seed must be a non-negative integer, got {seed}")
     if not (math.isfinite(ramp) and 0.0 <= ramp <= duration):
         fail(f"--ramp must be in 0..--duration ({duration:g}) s, got {ramp}")
+    if not 1 <= instances <= MAX_INSTANCES:
+        fail(f"--instances must be in 1..{MAX_INSTANCES}, got {instances}")
+    if instances > 1 and (database_url is None or not database_url.startswith("postgres")):
+        fail("--instances > 1 needs --database-url postgresql://... (instances share one database)")
+    if url is not None and (database_url is not None or instances > 1):
+        fail("--database-url and --instances start services; --url names a running one")
     if not 1 <= max_connections <= 1000:
         fail(f"--max-connections must be in 1..1000, got {max_connections}")
     if token_file is not None:
@@ -192,16 +219,18 @@ def main(
         }
         if compute_workers:
             env["RDSS_COMPUTE_WORKERS"] = str(compute_workers)
-        err.print("starting the service on a free loopback port ...")
+        if database_url is not None:
+            env["RDSS_DATABASE_URL"] = database_url
+        err.print(f"starting {instances} service instance(s) on free loopback ports ...")
         try:
-            with start_server(env=env) as server:
-                err.print(f"service pid {server.pid} at {server.url}")
+            with start_servers(instances, env) as servers:
+                err.print("service " + ", ".join(f"pid {s.pid} at {s.url}" for s in servers))
                 result = _run(
                     sims,
                     config,
-                    [server.url],
-                    server.token,
-                    [server.pid],
+                    [s.url for s in servers],
+                    servers[0].token,
+                    [s.pid for s in servers],
                     duration,
                     started_server=True,
                     max_connections=max_connections,
@@ -209,9 +238,11 @@ def main(
                     ramp_s=ramp,
                 )
                 if _has_server_errors(result["errors_by_kind"]):
-                    # The service's own account of its 5xx answers, before its temp dir is deleted.
-                    result["server_log_tail"] = log_tail(server.log_path, 40).splitlines()
-        except ServerStartError as exc:
+                    # The service's own account of its 5xx answers, before its temp dirs are deleted.
+                    result["server_log_tail"] = [
+                        line for s in servers for line in log_tail(s.log_path, 40).splitlines()
+                    ]
+        except (ServerStartError, TokenCreateError) as exc:
             fail(str(exc))
     result["patients_provenance"] = provenance(patient_kind, seed)
     result["scenarios"] = scenario_list
@@ -326,6 +357,7 @@ def _run(
         "started_utc": started_utc,
         "url": url,
         "service_started_by_loadtest": started_server,
+        "service_instances": len(urls),
         "patients": len(sims),
         "transport": config.transport,
         "http_connections": {"max": max_connections, "affinity": connection_affinity},

@@ -14,6 +14,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -27,6 +29,10 @@ from clients.loadtest.loopback import free_loopback_port
 
 class ServerStartError(RuntimeError):
     """The service did not become ready; the message ends with the tail of its log."""
+
+
+class TokenCreateError(RuntimeError):
+    """``python -m app tokens create`` failed; the message is its error output."""
 
 
 @dataclass
@@ -65,6 +71,47 @@ class ServerProcess:
             self._owns_dir = False
 
 
+@contextmanager
+def start_servers(count: int, env: dict[str, str]) -> Iterator[list[ServerProcess]]:
+    """``count`` instances of one service. One instance: as ``start_server``. Several (they need
+    ``RDSS_DATABASE_URL`` on PostgreSQL): an admin token is created in the database first, then each
+    instance starts as one process (``RDSS_WORKERS=1``, so the instances are the processes), with its own
+    id, port and data dir and its WebSocket frames fanned out over LISTEN/NOTIFY. All stop on exit."""
+    with ExitStack() as stack:
+        if count == 1:
+            yield [stack.enter_context(start_server(env=env))]
+            return
+        token = create_admin_token(env)
+        servers = []
+        for k in range(count):
+            instance_env = {
+                **env,
+                "RDSS_WORKERS": "1",
+                "RDSS_WS_FANOUT": "postgres",
+                "RDSS_INSTANCE_ID": f"loadtest-{k}",
+                "RDSS_BOOTSTRAP_ADMIN_TOKEN": "false",
+            }
+            servers.append(stack.enter_context(start_server(env=instance_env, token=token)))
+        yield servers
+
+
+def create_admin_token(env: dict[str, str], python: str = sys.executable) -> str:
+    """A fresh admin token in the database ``env`` names (``python -m app tokens create``)."""
+    done = subprocess.run(
+        [python, "-m", "app", "tokens", "create", "--role", "admin", "--label", "loadtest"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **env},
+        cwd=Path(__file__).resolve().parents[2],
+        timeout=120,
+        check=False,
+    )
+    lines = done.stdout.strip().splitlines()
+    if done.returncode != 0 or not lines:
+        raise TokenCreateError(f"creating the load test's admin token failed: {done.stderr.strip()[-2000:]}")
+    return lines[-1].strip()
+
+
 def log_tail(path: Path, lines: int = 20) -> str:
     try:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
@@ -79,8 +126,10 @@ def start_server(
     env: dict[str, str] | None = None,
     ready_timeout_s: float = 180.0,
     python: str = sys.executable,
+    token: str | None = None,
 ) -> ServerProcess:
-    """Start the service and wait until ``/readyz`` answers 200 and the admin token is written."""
+    """Start the service and wait until ``/readyz`` answers 200 and the admin token is written (or, given
+    ``token``, only until it is ready: an instance of a database that has its admin token already)."""
     owns_dir = data_dir is None
     data_dir = Path(tempfile.mkdtemp(prefix="rdss-loadtest-")) if data_dir is None else data_dir
     data_dir.mkdir(parents=True, exist_ok=True)
@@ -104,17 +153,26 @@ def start_server(
             cwd=Path(__file__).resolve().parents[2],
         )
     server = ServerProcess(
-        f"http://127.0.0.1:{port}", popen.pid, "", data_dir, log_path, _popen=popen, _owns_dir=owns_dir
+        f"http://127.0.0.1:{port}",
+        popen.pid,
+        token or "",
+        data_dir,
+        log_path,
+        _popen=popen,
+        _owns_dir=owns_dir,
     )
     try:
-        server.token = _wait_ready(server, popen, ready_timeout_s)
+        written = _wait_ready(server, popen, ready_timeout_s, need_token=token is None)
+        server.token = token or written
     except BaseException:
         server.stop()
         raise
     return server
 
 
-def _wait_ready(server: ServerProcess, popen: subprocess.Popen[bytes], timeout_s: float) -> str:
+def _wait_ready(
+    server: ServerProcess, popen: subprocess.Popen[bytes], timeout_s: float, *, need_token: bool = True
+) -> str:
     token_file = server.data_dir / "admin-token"
     deadline = time.monotonic() + timeout_s
     with httpx.Client(base_url=server.url, timeout=2.0) as http:
@@ -127,8 +185,8 @@ def _wait_ready(server: ServerProcess, popen: subprocess.Popen[bytes], timeout_s
                 ready = http.get("/readyz").status_code == 200
             except httpx.TransportError:
                 ready = False
-            if ready and token_file.exists() and _listens(popen.pid, server.url):
-                return token_file.read_text().strip()
+            if ready and (token_file.exists() or not need_token) and _listens(popen.pid, server.url):
+                return token_file.read_text().strip() if need_token else ""
             time.sleep(0.25)
     raise ServerStartError(f"the service was not ready after {timeout_s:.0f} s:\n{log_tail(server.log_path)}")
 
