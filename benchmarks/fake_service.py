@@ -4,7 +4,8 @@
 test uses, each answered with a real answer of the service (``fake_service_answers.json``, captured once from
 ``python -m app serve``) carrying the request's session id and seq: ``GET /readyz``,
 ``POST /v1/sessions``, ``POST /v1/sessions/{id}/readings``, ``POST /v1/sessions/{id}/infusions`` and
-the session WebSocket (auth -> ready; each reading -> ack + recommendation). Any token is accepted.
+the session WebSocket (auth -> ready; each reading -> ack + recommendation; a readings frame -> an ack
+per reading + the recommendation). Any token is accepted.
 It is a raw ASGI app under uvicorn (no framework, no database, no model), so nearly all the CPU a load
 run costs on this side is the generator's. Never imports ``app``; it lives here, not in ``clients``,
 because clients never import the web layer (``tests/test_clients_architecture.py``).
@@ -137,14 +138,18 @@ class FakeService:
                 }
                 await send({"type": "websocket.send", "text": json.dumps(ready)})
                 continue
-            if frame.get("type") != "reading":
+            if frame.get("type") == "readings":  # a batch: an ack per reading, then the recommendation
+                batch = frame["readings"]
+            elif frame.get("type") == "reading":
+                batch = [frame]
+            else:
                 continue
-            seq = frame["seq"]
-            ack = {**self.canned["ws_ack"], "seq": seq}
+            for reading in batch:
+                await send({"type": "websocket.send", "text": json.dumps({**self.canned["ws_ack"], "seq": reading["seq"]})})
+            seq = batch[-1]["seq"]
             rec = {"type": "recommendation", "seq": seq,
-                   "recommendation": self._recommendation(session_id, seq, frame.get("time"))}  # fmt: skip
-            self.readings_answered += 1
-            await send({"type": "websocket.send", "text": json.dumps(ack)})
+                   "recommendation": self._recommendation(session_id, seq, batch[-1].get("time"))}  # fmt: skip
+            self.readings_answered += len(batch)
             await send({"type": "websocket.send", "text": json.dumps(rec)})
 
 

@@ -1,6 +1,7 @@
 """Fine-tuning within budget: the cost of one fine-tune job and what it does to the recommendation latency.
 
     python benchmarks/fine_tune.py --json [--repeats 5] [--solves 100] [--rounds 4] [--subject held_out:0]
+                                          [--job-process] [--job-nice N] [--skip-job-cpu]
 
 1. **Job CPU.** The service's fine-tune (``app/services/finetune.py`` calls
    ``models.ssm.fine_tune.fine_tune_transition`` in its job thread with a private copy of the session's
@@ -100,7 +101,6 @@ def _same_weights(a: UVAESSM, b: UVAESSM) -> bool:
 
 
 def measure_job(model: UVAESSM, y: np.ndarray, u: np.ndarray, repeats: int) -> dict[str, Any]:
-    _timed_job(model, y, u, 1)  # warm up torch's kernels and allocator outside the measurement
     runs = [_timed_job(model, y, u, EPOCHS) for _ in range(repeats)]
     fixed = [_timed_job(model, y, u, 0)[0] for _ in range(repeats)]
     cpu = [c for c, _, _ in runs]
@@ -278,9 +278,13 @@ def main(
         "model": {"version": card.version},
         "machine": {"cpu_count": os.cpu_count(), "loadavg_1min_before": round(os.getloadavg()[0], 2)},
     }  # fmt: skip
-    out["job"] = measure_job(model, y, u, repeats)
+    # Warm up torch's kernels and allocator outside both measurements: a service worker's first job pays
+    # this once in its lifetime (with --skip-job-cpu it would otherwise land in the first busy block).
+    _timed_job(model, y, u, 1)
+    if not skip_job_cpu:
+        out["job"] = measure_job(model, y, u, repeats)
     out["recommendation_latency"] = measure_concurrency(
-        model, record, y, u, first + JOB_READINGS, solves, rounds
+        model, record, y, u, first + JOB_READINGS, solves, rounds, job_nice, job_process
     )
     out["machine"]["loadavg_1min_after"] = round(os.getloadavg()[0], 2)
     if json_output:

@@ -4,7 +4,7 @@
 
 Each variant changes settings of ``ControllerConfig`` (``r`` tracking_r, ``s`` tracking_s, ``tq``
 terminal_q, ``conf`` confidence, ``tau`` reference_tau_min) or of the disturbance estimate (``rw`` its
-random-walk sd, ml/min per reading; ``sy`` its measurement sd, mmHg; ``fit`` its window, readings; ``chg`` its change threshold, mmHg);
+random-walk sd, ml/min per reading; ``sy`` its measurement sd, mmHg; ``fit`` its window, readings; ``chg`` its change threshold, mmHg; ``rec`` its recovery threshold, mmHg);
 ``+`` joins several (``sy2+rw1``). Every variant and PI run on the same patients (cohort and baroreflex families, the chosen
 scenarios, fine-tuning on for the MPC). The report's seeds are 0..9: tuning on seeds >= 100 keeps
 the report's patients out of the choice. It measures and prints means per (family, scenario,
@@ -16,6 +16,7 @@ from __future__ import annotations
 import itertools
 import json
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from typing import Annotated, Any
 
 import numpy as np
@@ -38,6 +39,7 @@ _DISTURBANCE_FIELDS = {
     "sy": "measurement_sd_mmhg",
     "fit": "fit_steps",
     "chg": "change_threshold_mmhg",
+    "rec": "recovery_threshold_mmhg",  # rec2: a recovery restarts the fit at 2 mmHg above the prediction
 }
 
 
@@ -69,7 +71,7 @@ def _job(args: tuple[str, str, str, int]) -> tuple[str, str, str, int, dict[str,
     import torch
 
     from models.control import ControllerConfig, make_controller
-    from models.control.disturbance import DisturbanceConfig
+    from models.control.disturbance import CONTROL_DISTURBANCE
     from models.simulation.engine import FineTuneSettings, run_closed_loop
     from models.simulation.multiseed import job_metrics
     from models.simulation.patients import make_scenario_patient
@@ -96,7 +98,7 @@ def _job(args: tuple[str, str, str, int]) -> tuple[str, str, str, int, dict[str,
             config["estimate_disturbance"] = bool(config["estimate_disturbance"])
         controller = make_controller("srbf", uvae, ControllerConfig(**config))
         if estimate:
-            controller.disturbance_config = DisturbanceConfig(**estimate)
+            controller.disturbance_config = replace(CONTROL_DISTURBANCE, **estimate)
         fine_tune = FineTuneSettings(enabled=True)
     run = run_closed_loop(patient, controller, uvae, seed=seed, fine_tune=fine_tune)
     return variant, family, scenario, seed, job_metrics(run)

@@ -370,6 +370,18 @@ def test_each_patient_keeps_its_http_connection_with_affinity() -> None:
     assert seen == {"sessions": 30, "max_per_session": 1}  # the priming batch and every live reading
 
 
+def test_over_the_websocket_the_window_is_primed_on_the_stream_not_over_http() -> None:
+    """The priming batch goes as one readings frame on the session's stream, so the worker holding the
+    stream is the one that builds the runtime: no reading at all reaches the service over HTTP."""
+    with _started_fake_service() as url:  # its own: the counts are per service
+        result = _loadtest("--url", url, "--token", "x", "--patients", "10", "--duration", "3", "--ramp", "0",
+                           "--accelerate", "6", "--transport", "ws")  # fmt: skip
+        seen = httpx.get(f"{url}/fake/reading-connections", timeout=5).json()
+    assert result["errors"] == 0 and result["missed_readings"] == 0
+    assert result["readings_answered"] == result["recommendations"] == 20
+    assert seen == {"sessions": 0, "max_per_session": 0}
+
+
 def test_patients_are_split_over_several_instances_and_their_cpu_summed(fake_service: str) -> None:
     """--url a,b (two instances of one service): patient i goes to instance i % 2, every reading is
     answered, and the report carries both instances' CPU."""

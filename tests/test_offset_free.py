@@ -154,3 +154,36 @@ def test_change_detection_follows_a_new_bleed_at_once_and_stays_quiet_before_it(
     assert not [k for k in detected_at if k < step], "a change was detected before the bleed"
     assert detected_at and detected_at[0] - step <= 40, detected_at[:3]
     assert values[step + 60] > 100.0  # 6 min after the start the estimate has followed most of it
+
+
+def test_a_recovery_restarts_the_fit_at_a_smaller_offset_than_a_fall(models) -> None:
+    """MAP above the prediction (a bleed stopped, refill) restarts the fit at ``recovery_threshold_mmhg``;
+    MAP as far below it (a new bleed) needs ``change_threshold_mmhg``: the answer to a recovery, less
+    fluid, cannot overshoot, while fluid given on a phantom bleed cannot be taken back."""
+    from models.control.disturbance import DisturbanceConfig
+
+    uvae, _ = models
+    net = NumpyUVAESSM(uvae)
+    rng = np.random.default_rng(5)
+    n = 200
+    u = np.full(n, 30.0)
+    y = np.empty(n)
+    y[:20] = 76.0 + 0.2 * rng.standard_normal(20)
+    x, _ = net.encode(y[:20], u[:20])
+    y[20:] = net.rollout(x, u[19:-1], with_jacobian=False, disturbance_ml_min=0.0).mu_mmhg[0][: n - 20]
+    y[20:] += 0.2 * rng.standard_normal(n - 20)
+    u_hist = np.concatenate(([30.0], u[:-1]))
+    config = DisturbanceConfig(change_threshold_mmhg=6.0, recovery_threshold_mmhg=2.0)
+    recent = config.min_fit_steps
+
+    def detected(offset_mmhg: float, cfg: DisturbanceConfig = config) -> bool:
+        shifted = y.copy()
+        shifted[-recent:] += offset_mmhg
+        return estimate_disturbance(net, shifted, u_hist, 0.0, cfg).change_detected
+
+    assert not detected(0.0)
+    assert detected(+4.0)  # recovering: above the 2-mmHg recovery threshold
+    assert not detected(-4.0)  # falling by as much: below the 6-mmHg change threshold
+    assert detected(-8.0)
+    symmetric = DisturbanceConfig(change_threshold_mmhg=6.0, recovery_threshold_mmhg=None)
+    assert not detected(+4.0, symmetric) and detected(+8.0, symmetric)

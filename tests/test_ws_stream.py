@@ -83,6 +83,39 @@ def test_readings_are_acked_and_recommendations_pushed(
     assert [r["seq"] for r in stored] == list(range(20))
 
 
+def test_a_readings_frame_is_one_batch_with_an_ack_per_reading(
+    client: TestClient, admin: dict[str, str], clock: ManualClock
+) -> None:
+    """The encoder window in one frame: one ack per reading in seq order and the recommendation after
+    the last; a batch with one bad reading is refused whole (one error frame, nothing stored)."""
+    s = new_session(client, admin)
+    device = new_token(client, admin, "device", s["id"])
+    clock.set(T0 + timedelta(seconds=6 * 19))
+    with client.websocket_connect(url(s["id"])) as ws:
+        ws.send_json({"type": "auth", "token": token_of(device)})
+        assert ws.receive_json()["type"] == "ready"
+        bad = [reading(i, 70.0) for i in range(20)]
+        bad[7] = {**bad[7], "map_mmhg": 1000}
+        ws.send_json({"type": "readings", "readings": bad})
+        error = ws.receive_json()
+        assert error["type"] == "error" and error["field"] == "readings.7.map_mmhg", error
+        assert client.get(f"/v1/sessions/{s['id']}/readings", headers=admin).json()["items"] == []
+        ws.send_json({"type": "readings", "readings": [reading(i, 70.0 + i % 3) for i in range(20)]})
+        got = [ws.receive_json() for _ in range(21)]
+        acks = [f for f in got if f["type"] == "ack"]
+        assert [a["seq"] for a in acks] == list(range(20))
+        assert acks[-1]["status"] == "ok" and not any(a["duplicate"] for a in acks)
+        (rec,) = [f for f in got if f["type"] == "recommendation"]
+        assert rec["seq"] == 19
+        ws.send_json({"type": "readings", "readings": [reading(18, 70.0), reading(19, 71.0)]})  # repeats
+        again = [ws.receive_json(), ws.receive_json()]
+        assert [(f["seq"], f["duplicate"]) for f in again] == [(18, True), (19, True)]
+        ws.send_json({"type": "readings", "readings": []})
+        assert ws.receive_json()["field"] == "readings"
+    stored = client.get(f"/v1/sessions/{s['id']}/readings", headers=admin).json()["items"]
+    assert [r["seq"] for r in stored] == list(range(20))
+
+
 def test_http_readings_are_pushed_and_reconnect_replays_without_duplicates(
     client: TestClient, admin: dict[str, str], clock: ManualClock
 ) -> None:

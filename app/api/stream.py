@@ -180,6 +180,6 @@ async def _read_loop(conn: _Connection, ctx: ServiceContext, token: str, session
             raise WebSocketDisconnect(message.get("code", 1000))
         # the token is re-checked on every frame (revoked since the last one: 1008), in the same trip
         # to a worker thread as the reading itself
-        await conn.send(
-            await to_thread.run_sync(streams.checked_reading, ctx, token, session_id, message.get("text"))
-        )
+        answer = await to_thread.run_sync(streams.checked_reading, ctx, token, session_id, message.get("text"))
+        for frame in answer if isinstance(answer, list) else [answer]:
+            await conn.send(frame)

@@ -1,4 +1,4 @@
-"""WebSocket frames: in (auth, reading) and out (ready, ack, recommendation, alarm, job, error).
+"""WebSocket frames: in (auth, reading, readings) and out (ready, ack, recommendation, alarm, job, error).
 
 Every outgoing frame is one of the models below, joined by its ``type`` (``ServerFrame``); the records
 inside them are the same schemas the HTTP routes serve. ``app.services.frames`` builds them, for the
@@ -32,6 +32,16 @@ class ReadingFrame(ReadingIn):
     type: Literal["reading"]
 
     model_config = with_examples({"type": "reading", **ex.READING_BATCH_ONE["readings"][0]})
+
+
+class ReadingsFrame(Strict):
+    """Several readings in one frame, ingested as one batch, as ``POST .../readings`` takes them (a monitor
+    catching up after a gap, or the first encoder window at once); one ack frame per reading, in seq order."""
+
+    type: Literal["readings"]
+    readings: list[ReadingIn] = Field(min_length=1)
+
+    model_config = with_examples({"type": "readings", "readings": ex.READING_BATCH_ONE["readings"]})
 
 
 class ReadyFrame(Out):

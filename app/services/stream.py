@@ -1,23 +1,35 @@
 """The WebSocket stream's decisions (the route, app/api/stream.py, only moves frames): who may open a
 session's stream, the ready frame, the replay since a seq, whether an open connection's token still
-holds, and what a reading frame becomes (an ack, or an error frame)."""
+holds, and what a reading frame becomes (acks, or an error frame)."""
 
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 
 from pydantic import ValidationError
 
 from app.db import repositories as repo
 from app.errors import ServiceError, Unauthorized, validation_field
-from app.schemas.stream import AckFrame, AuthFrame, ErrorFrame, ReadingFrame, ReadyFrame, ServerFrame
+from app.schemas.readings import ReadingIn
+from app.schemas.stream import (
+    AckFrame,
+    AuthFrame,
+    ErrorFrame,
+    ReadingFrame,
+    ReadingsFrame,
+    ReadyFrame,
+    ServerFrame,
+)
 from app.services import frames, ingest
 from app.services.auth import Principal, can_see
 from app.services.context import ServiceContext
 from app.services.tokens import principal_from_token
 
 MAX_FRAME_BYTES = 65_536
+# A readings frame names its type so (no reading has a "type" field): found without a second JSON parse.
+_READINGS_TYPE = re.compile(r'"type"\s*:\s*"readings"')
 
 
 class StreamRefused(Exception):
@@ -83,38 +95,49 @@ def recheck(ctx: ServiceContext, token: str) -> Principal:
         raise TokenRejected(exc.detail) from None
 
 
-def checked_reading(ctx: ServiceContext, token: str, session_id: str, raw: str | None) -> AckFrame | ErrorFrame:
-    """The token re-checked, then the frame: one trip to a worker thread per reading, not two."""
+def checked_reading(
+    ctx: ServiceContext, token: str, session_id: str, raw: str | None
+) -> list[AckFrame] | ErrorFrame:
+    """The token re-checked, then the frame: one trip to a worker thread per frame, not two."""
     return reading(ctx, recheck(ctx, token), session_id, raw)
 
 
 def reading(
     ctx: ServiceContext, principal: Principal, session_id: str, raw: str | None
-) -> AckFrame | ErrorFrame:
-    """A frame the client sent: ingested (its ack), or why not (an error frame, never a dropped connection)."""
+) -> list[AckFrame] | ErrorFrame:
+    """A frame the client sent: ingested (an ack per reading: one for a ``reading`` frame, one for each
+    reading of a ``readings`` frame, in seq order), or why not (an error frame, never a dropped
+    connection; a ``readings`` frame is one batch: refused whole, nothing of it stored)."""
     if raw is None:
         return ErrorFrame(error="bad_request", detail="binary frames are not accepted; send JSON text frames")
     if len(raw) > MAX_FRAME_BYTES:
         return ErrorFrame(error="payload_too_large", detail=f"frames are limited to {MAX_FRAME_BYTES} bytes")
+    batch: list[ReadingIn]
     try:
-        frame = ReadingFrame.model_validate_json(raw)
+        if _READINGS_TYPE.search(raw):
+            batch = list(ReadingsFrame.model_validate_json(raw).readings)
+        else:
+            batch = [ReadingFrame.model_validate_json(raw)]
     except ValidationError as exc:
         field, detail = validation_field(exc.errors())
         return ErrorFrame(error="validation_error", detail=detail, field=field, seq=_seq_of(raw))
     except (RecursionError, ValueError) as exc:  # nesting too deep for the parser
         return ErrorFrame(error="bad_request", detail=f"the frame could not be parsed: {type(exc).__name__}")
     try:
-        result = ingest.ingest(ctx, principal, session_id, [frame])
+        result = ingest.ingest(ctx, principal, session_id, batch)
     except ServiceError as exc:
-        return ErrorFrame(error=exc.code, detail=exc.detail, field=exc.field, seq=frame.seq)
-    mine = next(r for r in result.readings if r.seq == frame.seq)
-    return AckFrame(
-        seq=frame.seq,
-        duplicate=mine.duplicate,
-        status=result.status,
-        readings_needed=result.readings_needed,
-        quality_flags=mine.quality_flags,
-    )
+        return ErrorFrame(error=exc.code, detail=exc.detail, field=exc.field, seq=batch[-1].seq)
+    by_seq = {r.seq: r for r in result.readings}
+    return [
+        AckFrame(
+            seq=r.seq,
+            duplicate=by_seq[r.seq].duplicate,
+            status=result.status,
+            readings_needed=result.readings_needed,
+            quality_flags=by_seq[r.seq].quality_flags,
+        )
+        for r in batch
+    ]
 
 
 def _seq_of(raw: str) -> int | None:

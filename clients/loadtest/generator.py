@@ -14,7 +14,8 @@ same closed loop, same missed-reading rule), organised for cost rather than per 
   and only its status and recommended rate are read (no response models in the hot loop).
 
 Step k of a patient (simulated time k * 0.1 min) is sent at its k-th live tick. Its first tick sends
-the fast-forwarded encoder window as one batch (not timed); the live readings follow, one per tick.
+the fast-forwarded encoder window as one batch (not timed: over HTTP a POST, over the WebSocket one
+``readings`` frame on the session's stream); the live readings follow, one per tick.
 Patients join over ``ramp_intervals`` reading intervals (each group's members spread evenly over
 them), so the priming batches of a ward are spread over that many intervals.
 Latency runs from the tick's scheduled time to the parsed answer. A patient with a reading still in
@@ -402,6 +403,14 @@ class LoadGenerator:
                 # In flight like a reading: no live reading (on either transport) overtakes the window.
                 last_seq = first_seq + width - 1
                 p.in_flight[i], p.sent_at[i], p.priming[i] = last_seq, time.monotonic(), True
+                stream = p.streams[i] if self.config.transport == "ws" else None
+                if stream is not None and not stream.closed:
+                    # On the session's WebSocket, as one readings frame: the worker that holds the
+                    # stream builds the session's runtime once (over HTTP the window could land on the
+                    # other worker, which would build it a second time).
+                    p.ack_status[i], p.got_rate[i] = None, None
+                    stream.send_text(f'{{"type":"readings","readings":[{items}]}}'.encode())
+                    continue
                 body = f'{{"readings":[{items}]}}'.encode()
                 self._pool_for(i).request(
                     "POST", p.readings_path[i], body, partial(self._on_prime, i, last_seq)
@@ -500,6 +509,12 @@ class LoadGenerator:
         if seq < 0 or frame.get("seq") != seq:
             return  # an alarm, a job, or a frame of a reading that timed out
         kind = frame.get("type")
+        if p.priming[i]:  # the window's last ack (or its refusal) ends the priming; nothing is timed
+            if kind in ("ack", "error"):
+                p.in_flight[i], p.priming[i] = -1, False
+                if kind == "error":
+                    self.recorder.record_error(f"prime:{frame.get('error', 'ReadingRejected')}")
+            return
         if kind == "ack":
             p.ack_status[i] = status = str(frame.get("status"))
             if status != "ok":

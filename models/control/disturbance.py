@@ -30,6 +30,10 @@ class DisturbanceConfig:
     # a change (a bleed starting or stopping): the newest min_fit_steps readings sit further than this
     # from the prediction at the last estimate, on average; the fit then restarts on them alone
     change_threshold_mmhg: float = 6.0
+    # the same for readings *above* the prediction (the patient recovering: a bleed stopped, refill);
+    # None: change_threshold_mmhg (symmetric: the offline predictions and the training calibration).
+    # The controllers use CONTROL_DISTURBANCE, which sets it lower.
+    recovery_threshold_mmhg: float | None = None
     measurement_sd_mmhg: float = 0.7  # s_y: reading noise plus the model's short-term error
     random_walk_sd_ml_min: float = 3.0  # s_d: how far the disturbance may move between two readings
     lower_ml_min: float = -60.0  # net gain (refill, fluid shift) down to this
@@ -41,6 +45,13 @@ class DisturbanceConfig:
     def history_length(self) -> int:
         """Readings the estimate needs: one encoder window before the fitted stretch (added by the model)."""
         return self.fit_steps
+
+
+# The controllers' estimate: a recovery restarts the fit at 1.5 mmHg above the prediction, a fall at 6 below.
+# The controller's answer to a recovery seen early, less fluid, cannot overshoot, while fluid given on a
+# phantom bleed cannot be taken back. 1.5 was chosen on tuning seeds 100-102 (docs/closed_loop.md,
+# "Recovery seen sooner").
+CONTROL_DISTURBANCE = DisturbanceConfig(recovery_threshold_mmhg=1.5)
 
 
 @dataclass(frozen=True)
@@ -72,8 +83,9 @@ def estimate_disturbance(
     Change detection: a long fit averages out the slow variation of MAP, which a 3-min fit mistakes for
     bleeding and refill (and the controller, which cannot give negative fluid, answers every phantom
     bleed with fluid it cannot take back). But a real change must still show at once: when the newest
-    ``min_fit_steps`` readings sit further than ``change_threshold_mmhg`` on average from the
-    prediction at the prior, the fit restarts on them alone.
+    ``min_fit_steps`` readings sit further than ``change_threshold_mmhg`` below the prediction at the
+    prior on average, or further than ``recovery_threshold_mmhg`` above it, the fit restarts on them
+    alone. The asymmetry is the fluid's: a recovery seen early only stops fluid sooner.
     """
     cfg = config or DisturbanceConfig()
     y = np.asarray(map_history_mmhg, dtype=np.float64)
@@ -95,8 +107,11 @@ def estimate_disturbance(
     if m < shortest:
         return DisturbanceEstimate(prior, cfg.random_walk_sd_ml_min, math.nan, False)
     changed = False
-    if m > shortest and _recent_bias_mmhg(model, y, u, prior, shortest) > cfg.change_threshold_mmhg:
-        m, changed = shortest, True
+    if m > shortest:
+        bias = _recent_bias_mmhg(model, y, u, prior, shortest)
+        up = cfg.change_threshold_mmhg if cfg.recovery_threshold_mmhg is None else cfg.recovery_threshold_mmhg
+        if bias > up or -bias > cfg.change_threshold_mmhg:
+            m, changed = shortest, True
     # reading index t in the history: y[t]; the start state is encoded at t0 = T - 1 - m
     t0 = y.size - 1 - m
     mu_x, _ = model.encode(y[t0 - n + 1 : t0 + 1], u[t0 - n + 1 : t0 + 1])
@@ -124,12 +139,13 @@ def estimate_disturbance(
 
 
 def _recent_bias_mmhg(model: NumpyUVAESSM, y: np.ndarray, u: np.ndarray, d: float, steps: int) -> float:
-    """``|mean(y - yhat)|`` over the newest ``steps`` readings, predicted from the state ``steps`` back."""
+    """``mean(y - yhat)`` over the newest ``steps`` readings, predicted from the state ``steps`` back
+    (positive: MAP above the prediction)."""
     n = model.window
     t0 = y.size - 1 - steps
     mu_x, _ = model.encode(y[t0 - n + 1 : t0 + 1], u[t0 - n + 1 : t0 + 1])
     predicted = model.rollout(mu_x, u[t0 + 1 :], with_jacobian=False, disturbance_ml_min=d).mu_mmhg[0]
-    return abs(float(np.mean(y[t0 + 1 :] - predicted)))
+    return float(np.mean(y[t0 + 1 :] - predicted))
 
 
 class DisturbanceTracker:

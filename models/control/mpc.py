@@ -29,7 +29,12 @@ from scipy.optimize import minimize
 from threadpoolctl import threadpool_limits
 
 from models.control.config import CONTROLLER_NAMES, ControllerConfig, ControlResult
-from models.control.disturbance import DisturbanceConfig, DisturbanceEstimate, DisturbanceTracker
+from models.control.disturbance import (
+    CONTROL_DISTURBANCE,
+    DisturbanceConfig,
+    DisturbanceEstimate,
+    DisturbanceTracker,
+)
 from models.control.network import NumpyUVAESSM
 from models.control.problem import (
     CostTerms,
@@ -109,7 +114,7 @@ class MPCController:
         self._basis_pinv = np.linalg.pinv(self.basis)
         self._lock = threading.Lock()
         self._model = NumpyUVAESSM(model)
-        self._tracker = DisturbanceTracker(disturbance)
+        self._tracker = DisturbanceTracker(disturbance or CONTROL_DISTURBANCE)
         self._warm_u: np.ndarray | None = None
         self._expect_active = False  # did the chance constraint (nearly) bind at the last solve?
         self._steady_rate: float | None = None  # the last steady-state rate: the next search's start
