@@ -65,6 +65,7 @@ def test_free_port_is_bindable() -> None:
         (["--scenarios", "9"], "unknown scenario"),
         (["--accelerate", "-1"], "--accelerate must be a positive number"),
         (["--duration", "10", "--ramp", "20"], "--ramp must be in 0..--duration (10) s"),
+        (["--prime-readings", "0"], "--prime-readings must be in 1..600"),
     ],
 )
 def test_bad_options_fail_cleanly_before_any_load(args: list[str], message: str) -> None:
@@ -494,6 +495,15 @@ def test_no_live_reading_overtakes_the_priming_window_and_a_late_answer_is_a_mis
     assert recorder.recommendations == recorder.n_ok
     assert np.all(generator.p.rate == 12.5)  # the answered rate runs (control starts at minute 30)
     assert 0.0 < result.cpu_share < 1.0
+
+
+def test_the_priming_batch_holds_the_chosen_stretch_of_the_fast_forward() -> None:
+    """--prime-readings 170 (the controller's history): the 170 readings before minute 30, then live."""
+    service = _SlowPrimeService(prime_delay_s=0.0)
+    result, _, recorder = _drive_against(service, 2, prime_readings=170)
+    assert recorder.errors == {} and result.sessions_opened == 2
+    for seqs in service.seqs.values():
+        assert seqs[:170] == list(range(130, 300)) and seqs[170] == 300
 
 
 def test_patients_join_over_the_ramp_one_share_per_interval() -> None:

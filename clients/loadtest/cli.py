@@ -43,13 +43,14 @@ from clients.loadtest.server import (
     start_servers,
 )
 from clients.loadtest.stats import LatencyRecorder, latency_by_window, summarize_latencies
-from clients.simulated_patient.driver import DriveConfig
+from clients.simulated_patient.driver import ENCODER_WINDOW, DriveConfig
 from clients.simulated_patient.patients import PATIENT_KINDS, make_patients, provenance
 
 MAX_PATIENTS = 2000
 MAX_DURATION_S = 3600.0
 HARD_STOP_GRACE_S = 60.0
 MAX_INSTANCES = 4
+MAX_PRIME_READINGS = 600  # the service's default batch limit (RDSS_MAX_BATCH_READINGS)
 TARGET_P99_MS = 250.0
 GENERATOR_CPU_TARGET = 0.25  # the generator's own CPU at 1000 patients: at most a quarter of a core
 GENERATOR_CPU_TARGET_PATIENTS = 1000
@@ -122,6 +123,13 @@ def main(
             "interval; a spawn rate). 0: all prime in the first interval."
         ),
     ] = DEFAULT_RAMP_S,
+    prime_readings: Annotated[
+        int,
+        typer.Option(
+            help="Readings of the fast-forward each patient primes with (20: the encoder window; 170: the "
+            "controller's whole history, so the disturbance estimate fits its full 15 min from the start)."
+        ),
+    ] = ENCODER_WINDOW,
     database_url: Annotated[
         str | None,
         typer.Option(
@@ -152,6 +160,8 @@ def main(
         fail(f"--seed must be a non-negative integer, got {seed}")
     if not (math.isfinite(ramp) and 0.0 <= ramp <= duration):
         fail(f"--ramp must be in 0..--duration ({duration:g}) s, got {ramp}")
+    if not 1 <= prime_readings <= MAX_PRIME_READINGS:
+        fail(f"--prime-readings must be in 1..{MAX_PRIME_READINGS}, got {prime_readings}")
     if not 1 <= instances <= MAX_INSTANCES:
         fail(f"--instances must be in 1..{MAX_INSTANCES}, got {instances}")
     if instances > 1 and (database_url is None or not database_url.startswith("postgres")):
@@ -209,6 +219,7 @@ def main(
             max_connections=max_connections,
             connection_affinity=connection_affinity,
             ramp_s=ramp,
+            prime_readings=prime_readings,
         )
     else:
         # A capacity test, not an admission test: the service it starts admits all the run's sessions
@@ -236,6 +247,7 @@ def main(
                     max_connections=max_connections,
                     connection_affinity=connection_affinity,
                     ramp_s=ramp,
+                    prime_readings=prime_readings,
                 )
                 if _has_server_errors(result["errors_by_kind"]):
                     # The service's own account of its 5xx answers, before its temp dirs are deleted.
@@ -264,6 +276,7 @@ def _run(
     max_connections: int,
     connection_affinity: bool = True,
     ramp_s: float = 0.0,
+    prime_readings: int = ENCODER_WINDOW,
 ) -> dict[str, Any]:
     recorder = LatencyRecorder()
     ramp_intervals = ramp_interval_count(ramp_s, config.interval_s)
@@ -280,6 +293,7 @@ def _run(
             max_connections=max(1, max_connections // len(urls)),
             connection_affinity=connection_affinity,
             ramp_intervals=ramp_intervals,
+            prime_readings=prime_readings,
         )
         for k, u in enumerate(urls)
         if sims[k :: len(urls)]
@@ -362,6 +376,7 @@ def _run(
         "transport": config.transport,
         "http_connections": {"max": max_connections, "affinity": connection_affinity},
         "ramp": {"s": ramp_s, "intervals": ramp_intervals},
+        "prime_readings": prime_readings,
         "controller": config.controller,
         "service_model_version": model_version,
         "accelerate": config.accelerate,

@@ -143,7 +143,7 @@ class _Patients:
     measured: FloatArray
     rate: FloatArray  # the running rate (enacted now, delivered over the coming interval)
     delivered: FloatArray  # the rate delivered over the interval that ended at the current reading
-    window: FloatArray  # the last ENCODER_WINDOW measured values of the fast-forward
+    window: FloatArray  # the last prime_readings measured values of the fast-forward
     in_flight: list[int]  # seq in flight, -1 if none
     sent_at: list[float]
     ack_status: list[str | None]
@@ -175,9 +175,16 @@ class LoadGenerator:
         slots: int = DEFAULT_SLOTS,
         setup_concurrency: int = 16,
         ramp_intervals: int = 1,
+        prime_readings: int = ENCODER_WINDOW,
     ) -> None:
         if not sims:
             raise ValueError("need at least one patient")
+        if prime_readings < 1:
+            raise ValueError(f"prime_readings must be >= 1, got {prime_readings}")
+        # Readings of the fast-forward each patient sends as its priming batch: the encoder window by
+        # default; the controller's whole history (170) makes the timed phase a steady state, in which
+        # the disturbance estimate fits its full 15 min from the first live reading.
+        self.prime_readings = prime_readings
         if config.interval_s <= 0:
             raise ValueError("the load generator needs a finite cadence (accelerate < inf)")
         self.sims = list(sims)
@@ -281,7 +288,7 @@ class LoadGenerator:
             measured = self.batch.step(everyone, zeros)
         p.measured[:] = measured
         p.k[:] = n_steps
-        width = min(ENCODER_WINDOW, n_steps)
+        width = min(self.prime_readings, n_steps)
         p.window = history[:, n_steps - width : n_steps] if n_steps else np.zeros((p.n, 0))
 
     async def _open_stream(self, i: int, since_seq: int | None) -> None:
