@@ -39,18 +39,39 @@ def models():
     return uvae, bnssm
 
 
+def _map_from_the_model(
+    net: NumpyUVAESSM,
+    rng: np.random.Generator,
+    u: np.ndarray,
+    *,
+    start_mmhg: float,
+    noise_sd: float,
+    disturbance_ml_min: float | np.ndarray,
+    start_rates: np.ndarray | None = None,
+    start_noise_sd: float | None = None,
+) -> np.ndarray:
+    """MAP the model itself predicts under the rates ``u`` and a disturbance (a constant, or one value per
+    reading), from 20 noisy readings at ``start_mmhg``, with measurement noise: the estimate's own world."""
+    n = u.size
+    y = np.empty(n)
+    y[:20] = start_mmhg + (noise_sd if start_noise_sd is None else start_noise_sd) * rng.standard_normal(20)
+    x, _ = net.encode(y[:20], u[:20] if start_rates is None else start_rates)
+    d = disturbance_ml_min if np.ndim(disturbance_ml_min) == 0 else np.asarray(disturbance_ml_min)[19:-1]
+    y[20:] = net.rollout(x, u[19:-1], with_jacobian=False, disturbance_ml_min=d).mu_mmhg[0][: n - 20]
+    y[20:] += noise_sd * rng.standard_normal(n - 20)
+    return y
+
+
 def test_the_disturbance_estimate_recovers_a_constant_disturbance_of_the_model_itself(models) -> None:
     uvae, _ = models
     net = NumpyUVAESSM(uvae)
     rng = np.random.default_rng(3)
     n = 200
     u = np.repeat(rng.choice([20.0, 40.0, 60.0], size=n // 20), 20)
-    y = np.empty(n)
-    y[:20] = 75.0 + 0.3 * rng.standard_normal(20)
-    x, _ = net.encode(y[:20], np.full(20, 40.0))
     true_d = 30.0
-    mu = net.rollout(x, u[19:-1], with_jacobian=False, disturbance_ml_min=true_d).mu_mmhg[0]
-    y[20:] = mu[: n - 20] + 0.3 * rng.standard_normal(n - 20)
+    y = _map_from_the_model(
+        net, rng, u, start_mmhg=75.0, noise_sd=0.3, disturbance_ml_min=true_d, start_rates=np.full(20, 40.0)
+    )
     u_hist = np.concatenate(([40.0], u[:-1]))  # u[k-T..k-1] for y[k-T+1..k]
     prior = 0.0
     for k in range(60, n):  # the sequential estimate, as the controller runs it
@@ -85,12 +106,10 @@ def test_the_estimate_fits_the_finite_stretch_after_a_flagged_reading(models) ->
     rng = np.random.default_rng(5)
     n = 220
     u = np.full(n, 30.0)
-    y = np.empty(n)
-    y[:20] = 75.0 + 0.3 * rng.standard_normal(20)
-    x, _ = net.encode(y[:20], u[:20])
     true_d = 25.0
-    mu = net.rollout(x, u[19:-1], with_jacobian=False, disturbance_ml_min=true_d).mu_mmhg[0]
-    y[20:] = mu[: n - 20] + 0.2 * rng.standard_normal(n - 20)
+    y = _map_from_the_model(
+        net, rng, u, start_mmhg=75.0, noise_sd=0.2, disturbance_ml_min=true_d, start_noise_sd=0.3
+    )
     cfg = DisturbanceConfig(fit_steps=150, min_fit_steps=30)
     whole = estimate_disturbance(net, y, u, 0.0, cfg)
     assert whole.fitted
@@ -137,11 +156,7 @@ def test_change_detection_follows_a_new_bleed_at_once_and_stays_quiet_before_it(
     u = np.full(n, 30.0)
     # a bleed of 150 ml/min (MAP falls ~4.5 mmHg/min, scenario 4's re-bleed) starts at reading 300
     d = np.where(np.arange(n) >= step, 150.0, 0.0)
-    y = np.empty(n)
-    y[:20] = 78.0 + 0.3 * rng.standard_normal(20)
-    x, _ = net.encode(y[:20], u[:20])
-    mu = net.rollout(x, u[19:-1], with_jacobian=False, disturbance_ml_min=d[19:-1]).mu_mmhg[0]
-    y[20:] = mu[: n - 20] + 0.3 * rng.standard_normal(n - 20)
+    y = _map_from_the_model(net, rng, u, start_mmhg=78.0, noise_sd=0.3, disturbance_ml_min=d)
     tracker = DisturbanceTracker()
     history = 20 + tracker.config.fit_steps
     detected_at: list[int] = []
@@ -167,11 +182,7 @@ def test_a_recovery_restarts_the_fit_at_a_smaller_offset_than_a_fall(models) -> 
     rng = np.random.default_rng(5)
     n = 200
     u = np.full(n, 30.0)
-    y = np.empty(n)
-    y[:20] = 76.0 + 0.2 * rng.standard_normal(20)
-    x, _ = net.encode(y[:20], u[:20])
-    y[20:] = net.rollout(x, u[19:-1], with_jacobian=False, disturbance_ml_min=0.0).mu_mmhg[0][: n - 20]
-    y[20:] += 0.2 * rng.standard_normal(n - 20)
+    y = _map_from_the_model(net, rng, u, start_mmhg=76.0, noise_sd=0.2, disturbance_ml_min=0.0)
     u_hist = np.concatenate(([30.0], u[:-1]))
     config = DisturbanceConfig(change_threshold_mmhg=6.0, recovery_threshold_mmhg=2.0)
     recent = config.min_fit_steps

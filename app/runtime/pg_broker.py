@@ -70,22 +70,22 @@ def encode(origin: str, session_id: str, frame: ServerFrame, previous_seq: int |
 
 
 def decode_header(payload: str) -> tuple[str, str, int | None, str]:
-    """``(origin, session id, previous seq, rest)`` of a payload; ``rest`` goes to ``decode_body``."""
+    """``(origin, session id, previous seq, body)`` of a payload, split once; the body, still as sent,
+    goes to ``decode_body`` with the payload's kind (``payload[0]``) only when someone wants the frame."""
     if payload[:1] not in ("j", "z"):
         raise ValueError("not a frame payload")
-    origin, session_id, previous, _ = payload[1:].split("\n", 3)
-    return origin, session_id, int(previous) if previous else None, payload
+    origin, session_id, previous, body = payload[1:].split("\n", 3)
+    return origin, session_id, int(previous) if previous else None, body
 
 
-def decode_body(payload: str) -> ServerFrame:
-    body = payload[1:].split("\n", 3)[3]
-    text = body if payload[0] == "j" else zlib.decompress(base64.b64decode(body)).decode()
+def decode_body(kind: str, body: str) -> ServerFrame:
+    text = body if kind == "j" else zlib.decompress(base64.b64decode(body)).decode()
     return SERVER_FRAME.validate_json(text)
 
 
 def decode(payload: str) -> tuple[str, str, ServerFrame]:
-    origin, session_id, _, rest = decode_header(payload)
-    return origin, session_id, decode_body(rest)
+    origin, session_id, _, body = decode_header(payload)
+    return origin, session_id, decode_body(payload[0], body)
 
 
 class PostgresBroker(EventBroker):
@@ -185,13 +185,13 @@ class PostgresBroker(EventBroker):
 
     def _deliver(self, payload: str) -> None:
         try:
-            origin, session_id, previous, rest = decode_header(payload)
+            origin, session_id, previous, body = decode_header(payload)
             if origin == self.origin:
                 return
             if not self.has_subscribers(session_id):
                 self.skipped += 1  # nobody here watches that session: skip the JSON
                 return
-            frame = decode_body(rest)
+            frame = decode_body(payload[0], body)
         except Exception:
             log.warning("ignoring a malformed %s payload", self.channel)
             return
